@@ -1,0 +1,40 @@
+"""Constants of the tabletop pushing board (Language-Table-like), in metres and seconds."""
+
+import numpy as np
+
+# Board extent, as in Language Table (x: away from the robot, y: left/right).
+X_MIN, X_MAX = 0.15, 0.60
+Y_MIN, Y_MAX = -0.3048, 0.3048
+BOARD_CENTER = np.array([(X_MIN + X_MAX) / 2, 0.0], np.float32)
+
+# Collision radii (all collision is planar circle-circle: spheres on planar joints).
+BLOCK_RADIUS = 0.025
+PUSHER_RADIUS = 0.012
+
+# Control.
+CTRL_DT = 0.1  # 10 Hz control
+SIM_DT = 0.02  # physics step; CTRL_DT / SIM_DT substeps in a lax.scan
+N_SUBSTEPS = int(round(CTRL_DT / SIM_DT))
+ACTION_LIMIT = 0.1  # |delta x|, |delta y| of the pusher target per control step
+
+# The 8-block set: 4 colours x 2 shapes. Order is the block index everywhere (qpos, poses, labels).
+COLORS = ("red", "blue", "green", "yellow")
+SHAPES = ("cube", "moon")
+BLOCKS = tuple((c, s) for c in COLORS for s in SHAPES)
+BLOCK_NAMES = tuple(f"{c} {s}" for c, s in BLOCKS)
+NUM_BLOCKS = len(BLOCKS)
+BLOCK_COLOR_INDEX = np.array([COLORS.index(c) for c, _ in BLOCKS], np.int32)
+BLOCK_SHAPE_INDEX = np.array([SHAPES.index(s) for _, s in BLOCKS], np.int32)
+
+RGB = {
+    "red": (220, 40, 40),
+    "blue": (40, 80, 230),
+    "green": (30, 170, 60),
+    "yellow": (240, 210, 30),
+}
+BOARD_RGB = (200, 200, 200)
+BORDER_RGB = (90, 90, 90)
+PUSHER_RGB = (255, 255, 255)
+
+# Minimum centre distance between blocks (and block-pusher) in a sampled layout.
+MIN_SEPARATION = 2 * BLOCK_RADIUS + 0.02

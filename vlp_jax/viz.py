@@ -1,0 +1,72 @@
+"""Images and videos a person looks at: captioned GIFs and frame grids (PIL only)."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+
+import numpy as np
+from PIL import Image, ImageDraw, ImageFont
+
+_FONT = ImageFont.load_default()
+
+
+def to_uint8(frames) -> np.ndarray:
+    """float in [0, 1] or uint8 -> uint8, same shape."""
+    frames = np.asarray(frames)
+    if frames.dtype == np.uint8:
+        return frames
+    return (np.clip(frames, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+
+
+def upscale(frame: np.ndarray, scale: int) -> np.ndarray:
+    """Nearest-neighbour upscaling of [H, W, 3] so that 24x40 frames are visible."""
+    return np.repeat(np.repeat(frame, scale, axis=0), scale, axis=1)
+
+
+def caption(frame: np.ndarray, text: str, height: int = 14) -> np.ndarray:
+    """Adds a black band with `text` under a uint8 [H, W, 3] frame."""
+    h, w, _ = frame.shape
+    img = Image.new("RGB", (w, h + height), (0, 0, 0))
+    img.paste(Image.fromarray(frame), (0, 0))
+    draw = ImageDraw.Draw(img)
+    draw.text((2, h + 1), text, fill=(255, 255, 255), font=_FONT)
+    return np.asarray(img)
+
+
+def grid(frames: np.ndarray, cols: int, pad: int = 2) -> np.ndarray:
+    """[N, H, W, 3] uint8 -> one image with `cols` columns."""
+    n, h, w, c = frames.shape
+    rows = -(-n // cols)
+    out = np.full((rows * (h + pad) + pad, cols * (w + pad) + pad, c), 255, np.uint8)
+    for i in range(n):
+        r, k = divmod(i, cols)
+        out[pad + r * (h + pad) : pad + r * (h + pad) + h, pad + k * (w + pad) : pad + k * (w + pad) + w] = frames[i]
+    return out
+
+
+def write_gif(
+    path: str,
+    frames,
+    captions: Sequence[str] | None = None,
+    fps: float = 8.0,
+    scale: int = 8,
+) -> str:
+    """Writes frames [T, H, W, 3] (uint8 or float in [0, 1]) as a looping GIF, with one caption per
+    frame if given. Returns the path."""
+    frames = to_uint8(frames)
+    if frames.ndim != 4 or frames.shape[-1] != 3:
+        raise ValueError(f"write_gif expects frames [T, H, W, 3], got shape {frames.shape}")
+    if captions is not None and len(captions) != len(frames):
+        raise ValueError(f"{len(captions)} captions for {len(frames)} frames")
+    images = []
+    for t, frame in enumerate(frames):
+        frame = upscale(frame, scale)
+        if captions is not None:
+            frame = caption(frame, captions[t])
+        images.append(Image.fromarray(frame))
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    images[0].save(
+        path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0, optimize=True
+    )
+    return path

@@ -134,7 +134,7 @@ class Tokenizer:
         if d.get("format_version") != _FORMAT_VERSION or not isinstance(d.get("words"), list):
             raise ValueError(
                 f"expected a tokenizer dict with format_version={_FORMAT_VERSION} and a 'words' "
-                "list, got keys {sorted(d)}"
+                f"list, got keys {sorted(d)}"
             )
         return cls(d["words"])
 

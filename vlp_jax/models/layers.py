@@ -1,0 +1,224 @@
+"""Building blocks shared by every model: transformer blocks, the text encoder, the image encoder.
+
+All modules are Flax linen and take float inputs; converting uint8 images to float32 in [0, 1]
+happens in each model's public functions, not here. Key masks are bool [B, L] with True = attend.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import flax.linen as nn
+import jax.numpy as jnp
+
+from vlp_jax.text import PAD
+
+
+def attention_mask(
+    query_len: int, key_mask: jnp.ndarray | None, causal: bool, batch: int
+) -> jnp.ndarray | None:
+    """bool [B, 1, Lq, Lk] from a key mask [B, Lk] and/or a causal constraint (Lq == Lk)."""
+    mask = None
+    if key_mask is not None:
+        mask = jnp.broadcast_to(
+            key_mask[:, None, None, :], (batch, 1, query_len, key_mask.shape[-1])
+        )
+    if causal:
+        causal_mask = nn.make_causal_mask(jnp.ones((batch, query_len), jnp.int32)).astype(bool)
+        mask = causal_mask if mask is None else mask & causal_mask
+    return mask
+
+
+class MLP(nn.Module):
+    """Pre-LN residual feed-forward block: x + W2 gelu(W1 LN(x))."""
+
+    width: int
+    mlp_ratio: int = 4
+    dropout: float = 0.0
+
+    @nn.compact
+    def __call__(self, x: jnp.ndarray, train: bool = False) -> jnp.ndarray:  # [B, L, D]
+        h = nn.LayerNorm()(x)
+        h = nn.gelu(nn.Dense(self.width * self.mlp_ratio)(h))
+        h = nn.Dense(self.width)(h)
+        return x + nn.Dropout(self.dropout, deterministic=not train)(h)
+
+
+class SelfAttention(nn.Module):
+    """Pre-LN residual self-attention; `key_mask` [B, L] hides PAD keys, `causal` the future."""
+
+    width: int
+    heads: int
+    dropout: float = 0.0
+
+    @nn.compact
+    def __call__(
+        self,
+        x: jnp.ndarray,  # [B, L, D]
+        key_mask: jnp.ndarray | None = None,  # [B, L] bool
+        causal: bool = False,
+        train: bool = False,
+    ) -> jnp.ndarray:  # [B, L, D]
+        mask = attention_mask(x.shape[1], key_mask, causal, x.shape[0])
+        h = nn.LayerNorm()(x)
+        h = nn.MultiHeadDotProductAttention(
+            num_heads=self.heads,
+            qkv_features=self.width,
+            out_features=self.width,
+            dropout_rate=self.dropout,
+            deterministic=not train,
+        )(h, h, mask=mask)
+        return x + h
+
+
+class CrossAttention(nn.Module):
+    """Pre-LN residual cross-attention from queries x to a context with key mask [B, Lc]."""
+
+    width: int
+    heads: int
+    dropout: float = 0.0
+
+    @nn.compact
+    def __call__(
+        self,
+        x: jnp.ndarray,  # [B, Lq, D]
+        context: jnp.ndarray,  # [B, Lc, Dc]
+        context_mask: jnp.ndarray | None = None,  # [B, Lc] bool
+        train: bool = False,
+    ) -> jnp.ndarray:  # [B, Lq, D]
+        mask = attention_mask(x.shape[1], context_mask, False, x.shape[0])
+        h = nn.LayerNorm()(x)
+        c = nn.LayerNorm()(context)
+        h = nn.MultiHeadDotProductAttention(
+            num_heads=self.heads,
+            qkv_features=self.width,
+            out_features=self.width,
+            dropout_rate=self.dropout,
+            deterministic=not train,
+        )(h, c, mask=mask)
+        return x + h
+
+
+class TransformerBlock(nn.Module):
+    """Self-attention (key mask, optional causal), cross-attention when a context is given, MLP.
+
+    With `context=None` it is an encoder block; with `causal=True` and a context it is a decoder
+    block. The cross-attention parameters exist only in blocks that are called with a context.
+    """
+
+    width: int
+    heads: int
+    mlp_ratio: int = 4
+    dropout: float = 0.0
+
+    @nn.compact
+    def __call__(
+        self,
+        x: jnp.ndarray,  # [B, L, D]
+        key_mask: jnp.ndarray | None = None,  # [B, L] bool
+        context: jnp.ndarray | None = None,  # [B, Lc, Dc]
+        context_mask: jnp.ndarray | None = None,  # [B, Lc] bool
+        causal: bool = False,
+        train: bool = False,
+    ) -> jnp.ndarray:  # [B, L, D]
+        x = SelfAttention(self.width, self.heads, self.dropout)(x, key_mask, causal, train)
+        if context is not None:
+            x = CrossAttention(self.width, self.heads, self.dropout)(
+                x, context, context_mask, train
+            )
+        return MLP(self.width, self.mlp_ratio, self.dropout)(x, train)
+
+
+class TextEncoder(nn.Module):
+    """Small pre-LN transformer encoder over word tokens with learned positions.
+
+    `__call__(tokens [B, L] int32, train=False) -> (emb [B, L, width], mask [B, L] bool)` with
+    mask = tokens != PAD; L may be anything up to `max_len`.
+    """
+
+    vocab_size: int
+    width: int
+    depth: int
+    heads: int
+    max_len: int
+    mlp_ratio: int = 4
+    dropout: float = 0.0
+
+    @nn.compact
+    def __call__(self, tokens: jnp.ndarray, train: bool = False):
+        if tokens.ndim != 2 or not jnp.issubdtype(tokens.dtype, jnp.integer):
+            raise ValueError(f"expected int tokens [B, L], got {tokens.dtype} {tokens.shape}")
+        length = tokens.shape[1]
+        if length > self.max_len:
+            raise ValueError(f"text length {length} exceeds the encoder's max_len {self.max_len}")
+        mask = tokens != PAD  # [B, L]
+        x = nn.Embed(self.vocab_size, self.width)(tokens)  # [B, L, D]
+        pos = self.param(
+            "pos_embedding", nn.initializers.normal(0.02), (self.max_len, self.width)
+        )  # [max_len, D]
+        x = x + pos[None, :length]
+        x = nn.Dropout(self.dropout, deterministic=not train)(x)
+        for _ in range(self.depth):
+            x = TransformerBlock(self.width, self.heads, self.mlp_ratio, self.dropout)(
+                x, key_mask=mask, train=train
+            )
+        return nn.LayerNorm()(x), mask
+
+
+def _groups(channels: int, groups: int) -> int:
+    """Largest group count <= `groups` that divides `channels`."""
+    g = min(groups, channels)
+    while channels % g:
+        g -= 1
+    return g
+
+
+class ResBlock(nn.Module):
+    """GroupNorm-swish-conv twice, with a 1x1 projection on the skip when channels change."""
+
+    channels: int
+    groups: int = 8
+
+    @nn.compact
+    def __call__(self, x: jnp.ndarray) -> jnp.ndarray:  # [B, H, W, C_in] -> [B, H, W, C]
+        h = nn.GroupNorm(num_groups=_groups(x.shape[-1], self.groups))(x)
+        h = nn.Conv(self.channels, (3, 3))(nn.swish(h))
+        h = nn.GroupNorm(num_groups=_groups(self.channels, self.groups))(h)
+        h = nn.Conv(self.channels, (3, 3), kernel_init=nn.initializers.zeros)(nn.swish(h))
+        if x.shape[-1] != self.channels:
+            x = nn.Conv(self.channels, (1, 1))(x)
+        return x + h
+
+
+class ImageEncoder(nn.Module):
+    """ResNet-style conv encoder: images [B, H, W, 3] -> (tokens [B, h*w, D], pooled [B, D]).
+
+    Each entry of `stage_channels` is one stage of `blocks_per_stage` ResBlocks followed by a
+    stride-2 downsampling, so h = H / 2**len(stage_channels) (rounded up), likewise w. Tokens carry
+    a learned position embedding; `pooled` is the LayerNormed mean of the tokens.
+    """
+
+    width: int
+    stage_channels: Sequence[int] = (32, 64)
+    blocks_per_stage: int = 1
+    groups: int = 8
+
+    @nn.compact
+    def __call__(self, images: jnp.ndarray):
+        if images.ndim != 4 or images.shape[-1] != 3:
+            raise ValueError(f"expected images [B, H, W, 3], got shape {images.shape}")
+        if not jnp.issubdtype(images.dtype, jnp.floating):
+            raise ValueError(f"expected float images in [0, 1], got dtype {images.dtype}")
+        x = nn.Conv(self.stage_channels[0], (3, 3))(images * 2.0 - 1.0)  # [B, H, W, C0]
+        for channels in self.stage_channels:
+            for _ in range(self.blocks_per_stage):
+                x = ResBlock(channels, self.groups)(x)
+            x = nn.Conv(channels, (3, 3), strides=(2, 2))(x)  # [B, H/2, W/2, C]
+        x = nn.GroupNorm(num_groups=_groups(x.shape[-1], self.groups))(x)
+        x = nn.Dense(self.width)(nn.swish(x))  # [B, h, w, D]
+        b, h, w, d = x.shape
+        tokens = x.reshape(b, h * w, d)  # [B, h*w, D]
+        pos = self.param("pos_embedding", nn.initializers.normal(0.02), (h * w, d))
+        tokens = tokens + pos[None]
+        pooled = nn.LayerNorm()(tokens.mean(axis=1))  # [B, D]
+        return tokens, pooled

@@ -1,0 +1,251 @@
+"""Episode dataset: round trip, flat layout, samplers, and the errors for bad datasets."""
+
+import os
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from vlp_jax import data
+
+H, W = 24, 40
+LENGTHS = (7, 1, 12, 5)  # one single-step episode exercises the edge cases
+
+
+def make_episode(rng, length, seed, num_segments=3):
+    # Segments of roughly equal length; instructions name their segment.
+    segment = np.minimum(np.arange(length) * num_segments // length, num_segments - 1)
+    segment = segment.astype(np.int32)  # [T]
+    seg_end = np.array([np.flatnonzero(segment == s).max() for s in segment])  # [T]
+    instruction = [f"push block {seed} to spot {s}" for s in segment]
+    return {
+        "image": rng.integers(0, 256, (length, H, W, 3), dtype=np.uint8),
+        "effector_translation": rng.normal(size=(length, 2)).astype(np.float32),
+        "effector_target": rng.normal(size=(length, 2)).astype(np.float32),
+        "block_poses": rng.normal(size=(length, 8, 3)).astype(np.float32),
+        "action": rng.normal(size=(length, 2)).astype(np.float32),
+        "reward": rng.uniform(0, 100, length).astype(np.float32),
+        "instruction": instruction,
+        "goal": f"goal {seed % 2}",
+        "segment_index": segment,
+        "steps_to_go_segment": (seg_end - np.arange(length)).astype(np.int32),
+        "steps_to_go_episode": (length - 1 - np.arange(length)).astype(np.int32),
+        "is_terminal": np.arange(length) == length - 1,
+        "task": "group_by_color",
+        "seed": 1000 + seed,
+        "success": seed % 2 == 0,
+    }
+
+
+@pytest.fixture(scope="module")
+def episodes():
+    rng = np.random.default_rng(0)
+    return {
+        "train": [make_episode(rng, n, i) for i, n in enumerate(LENGTHS)],
+        "validation": [make_episode(rng, 4, 10 + i) for i in range(2)],
+    }
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory, episodes):
+    path = tmp_path_factory.mktemp("data") / "tabletop"
+    # A generator, as data generation will pass, for the train split.
+    splits = {"train": (ep for ep in episodes["train"]), "validation": episodes["validation"]}
+    data.write_dataset(path, splits, image_shape=(H, W), num_shards=2)
+    return path
+
+
+@pytest.fixture(scope="module")
+def flat(dataset):
+    return data.load_flat(dataset, "train", progress=False)
+
+
+def test_round_trip_is_exact(dataset, episodes):
+    for split in ("train", "validation"):
+        reader = data.open_dataset(dataset, split)
+        assert len(reader) == len(episodes[split])
+        for want, got in zip(episodes[split], reader, strict=True):
+            for key, value in want.items():
+                if isinstance(value, np.ndarray):
+                    assert got[key].dtype == value.dtype, key
+                    np.testing.assert_array_equal(got[key], value, err_msg=key)
+                else:
+                    assert got[key] == value, key
+            length = len(want["image"])
+            assert got["num_steps"] == length
+            np.testing.assert_array_equal(got["is_first"], np.arange(length) == 0)
+            np.testing.assert_array_equal(got["is_last"], np.arange(length) == length - 1)
+            np.testing.assert_array_equal(got["discount"], 1.0 - want["is_terminal"])
+    assert data.open_dataset(dataset)[-1]["seed"] == episodes["train"][-1]["seed"]
+
+
+def test_layout_is_rlds_for_tfds(dataset):
+    import tensorflow_datasets as tfds
+
+    builder = tfds.builder_from_directory(str(dataset / "tabletop" / data.VERSION))
+    features = builder.info.features
+    assert isinstance(features["steps"], tfds.features.Dataset)
+    assert set(features["steps"].feature.keys()) >= {
+        "observation",
+        "action",
+        "reward",
+        "discount",
+        "is_first",
+        "is_last",
+        "is_terminal",
+    }
+    assert builder.info.splits["train"].num_shards == 2
+    assert not [p for p in os.listdir(dataset.parent) if "incomplete" in p]
+
+
+def test_flat_indices(flat, episodes):
+    eps = episodes["train"]
+    assert flat.num_steps == sum(LENGTHS) and flat.num_episodes == len(LENGTHS)
+    np.testing.assert_array_equal(flat.episode_length, LENGTHS)
+    np.testing.assert_array_equal(flat.episode_start, np.cumsum([0, *LENGTHS])[:-1])
+    for e, ep in enumerate(eps):
+        sl = slice(flat.episode_start[e], flat.episode_start[e] + LENGTHS[e])
+        np.testing.assert_array_equal(flat.image[sl], ep["image"])
+        np.testing.assert_array_equal(flat.action[sl], ep["action"])
+        np.testing.assert_array_equal(flat.episode_index[sl], e)
+        np.testing.assert_array_equal(flat.step_index[sl], np.arange(LENGTHS[e]))
+        assert [flat.instructions[i] for i in flat.instruction_id[sl]] == ep["instruction"]
+        assert {flat.goals[i] for i in flat.goal_id[sl]} == {ep["goal"]}
+        np.testing.assert_array_equal(flat.episode_end[sl], sl.stop - 1)
+        # Within an episode, steps_to_go_segment counts to the segment's last step.
+        np.testing.assert_array_equal(
+            flat.segment_end[sl] - np.arange(sl.start, sl.stop), ep["steps_to_go_segment"]
+        )
+    assert flat.seed.tolist() == [ep["seed"] for ep in eps]
+    assert flat.task == ("group_by_color",) * len(eps)
+    texts = data.all_texts(flat)
+    assert texts == sorted({s for ep in eps for s in ep["instruction"]} | {"goal 0", "goal 1"})
+
+
+def _episode_of(flat, index):
+    return flat.episode_index[index]
+
+
+def test_video_clips_clamp_at_segment_and_episode_end(flat):
+    rng = np.random.default_rng(1)
+    for text in ("instruction", "goal"):
+        b = data.sample_video_clips(flat, rng, 64, num_frames=4, frame_stride=2, text=text)
+        assert b["first_frame"].shape == (64, H, W, 3) and b["first_frame"].dtype == np.uint8
+        assert b["clip"].shape == (64, 4, H, W, 3)
+        idx = b["index"]  # [B, S + 1]
+        np.testing.assert_array_equal(b["first_frame"], flat.image[idx[:, 0]])
+        np.testing.assert_array_equal(b["clip"], flat.image[idx[:, 1:]])
+        assert (np.diff(idx, axis=1) >= 0).all()
+        assert (_episode_of(flat, idx) == _episode_of(flat, idx[:, :1])).all()
+        limit = flat.segment_end if text == "instruction" else flat.episode_end
+        want = np.minimum(idx[:, :1] + 2 * np.arange(5), limit[idx[:, :1]])
+        np.testing.assert_array_equal(idx, want)
+        if text == "instruction":
+            seg = flat.segment_index[idx]
+            assert (seg == seg[:, :1]).all()
+            assert b["text"] == [flat.instructions[i] for i in flat.instruction_id[idx[:, 0]]]
+        else:
+            assert b["text"] == [flat.goals[i] for i in flat.goal_id[idx[:, 0]]]
+    # A start on an episode's last step repeats that frame for the whole clip.
+    last = int(flat.episode_end[0])
+    clamped = np.minimum(last + 2 * np.arange(1, 5), flat.episode_end[last])
+    assert (clamped == last).all()
+
+
+def test_pair_samplers_stay_in_episode(flat):
+    rng = np.random.default_rng(2)
+    gp = data.sample_goal_policy(flat, rng, 256, max_horizon=3)
+    assert gp["image"].shape == gp["goal_image"].shape == (256, H, W, 3)
+    assert gp["action"].shape == (256, 2) and gp["action"].dtype == np.float32
+    assert gp["horizon"].min() >= 1 and gp["horizon"].max() <= 3
+    assert set(gp["horizon"].tolist()) == {1, 2, 3}
+    # Recover each sample's step from its action (actions are distinct random floats).
+    step = np.array([np.flatnonzero((flat.action == a).all(1))[0] for a in gp["action"]])
+    np.testing.assert_array_equal(gp["image"], flat.image[step])
+    np.testing.assert_array_equal(gp["goal_image"], flat.image[step + gp["horizon"]])
+    assert (step + gp["horizon"] <= flat.episode_end[step]).all()
+    assert (flat.episode_length[flat.episode_index[step]] > 1).all()
+
+    inv = data.sample_inverse(flat, rng, 256)
+    step = np.array([np.flatnonzero((flat.action == a).all(1))[0] for a in inv["action"]])
+    assert (step < flat.episode_end[step]).all()
+    np.testing.assert_array_equal(inv["next_image"], flat.image[step + 1])
+    # Every step with a successor is reachable: 25 steps less one last step per episode.
+    assert len(set(step.tolist())) == sum(LENGTHS) - len(LENGTHS)
+
+
+def test_text_samplers(flat):
+    rng = np.random.default_rng(3)
+    vlm = data.sample_vlm(flat, rng, 32)
+    assert vlm["image"].shape == (32, H, W, 3)
+    assert vlm["steps_to_go"].dtype == np.int32 and vlm["steps_to_go"].shape == (32,)
+    assert len(vlm["goal"]) == len(vlm["action_text"]) == 32
+    for goal, action in zip(vlm["goal"], vlm["action_text"], strict=True):
+        assert goal in flat.goals and action in flat.instructions
+    for text in ("goal", "instruction"):
+        lp = data.sample_language_policy(flat, rng, 16, text=text)
+        assert lp["image"].shape == (16, H, W, 3) and lp["action"].shape == (16, 2)
+        assert all(t in (flat.goals if text == "goal" else flat.instructions) for t in lp["text"])
+    with pytest.raises(ValueError, match="text must be"):
+        data.sample_language_policy(flat, rng, 4, text="task")
+    with pytest.raises(ValueError, match="Generator"):
+        data.sample_vlm(flat, np.random.RandomState(0), 4)
+
+
+def test_missing_path(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nowhere"):
+        data.open_dataset(tmp_path / "nowhere")
+
+
+def test_incomplete_dataset(dataset, tmp_path):
+    copy = tmp_path / "copy"
+    shutil.copytree(dataset, copy)
+    os.remove(copy / data.MARKER)
+    with pytest.raises(ValueError, match=r"incomplete \(half-written\?\)"):
+        data.load_flat(copy)
+
+
+def test_truncated_record_file(dataset, tmp_path):
+    copy = tmp_path / "copy"
+    shutil.copytree(dataset, copy)
+    shard = copy / "tabletop" / data.VERSION / "tabletop-train.array_record-00001-of-00002"
+    with open(shard, "r+b") as f:
+        f.truncate(os.path.getsize(shard) // 2)
+    with pytest.raises(ValueError, match="00001-of-00002.*corrupt"):
+        data.load_flat(copy)
+
+
+def test_unknown_split(dataset):
+    with pytest.raises(ValueError, match="no split 'test'.*'train', 'validation'"):
+        data.open_dataset(dataset, "test")
+
+
+def test_write_rejects_bad_episodes_and_existing_path(dataset, episodes, tmp_path):
+    bad = dict(episodes["train"][0], action=np.zeros((3, 2), np.float32))
+    with pytest.raises(ValueError, match=r"episode 0: action must have shape \[7, 2\]"):
+        data.write_episodes(tmp_path / "bad", [bad], image_shape=(H, W))
+    assert not os.path.exists(tmp_path / "bad")
+    assert not os.listdir(tmp_path)  # the temporary directory is gone too
+    with pytest.raises(FileExistsError):
+        data.write_episodes(dataset, [], image_shape=(H, W))
+
+
+def test_no_tensorflow_import(tmp_path):
+    script = f"""
+import sys, numpy as np
+from vlp_jax import data
+ep = dict(image=np.zeros((2, 4, 6, 3), np.uint8), effector_translation=np.zeros((2, 2)),
+          effector_target=np.zeros((2, 2)), block_poses=np.zeros((2, 8, 3)),
+          action=np.zeros((2, 2)), reward=np.zeros(2), instruction=["a", "b"], goal="g",
+          segment_index=np.zeros(2, np.int32), steps_to_go_segment=np.zeros(2, np.int32),
+          steps_to_go_episode=np.zeros(2, np.int32), is_terminal=np.zeros(2, bool),
+          task="t", seed=0, success=True)
+data.write_episodes({str(tmp_path / "d")!r}, [ep], image_shape=(4, 6))
+flat = data.load_flat({str(tmp_path / "d")!r}, progress=False)
+assert flat.instructions == ("a", "b")
+assert "tensorflow" not in sys.modules, "tensorflow was imported"
+"""
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr[-2000:]

@@ -1,0 +1,698 @@
+"""Episode dataset (RLDS layout, tensorflow-datasets array_record files) and training samplers.
+
+Layout on disk. A dataset is one directory written atomically by `write_dataset`:
+
+    <path>/COMPLETE.json             completion marker: name, version, image shape, split sizes
+    <path>/<name>/1.0.0/             a tensorflow-datasets builder directory (dataset_info.json,
+                                     features.json, <name>-<split>.array_record-NNNNN-of-MMMMM)
+
+RLDS tooling opens it with `tfds.builder_from_directory("<path>/<name>/1.0.0")`. One episode is
+`{"steps": Dataset({...per step...}), "episode_metadata": {...}}`; see `episode_features`.
+
+Nothing here imports TensorFlow: tensorflow-datasets writes array_record files without it, and
+reading parses the stored examples with tensorflow-datasets' NumPy example parser. The public
+decoding path (`as_data_source()`) decodes a `tfds.features.Dataset` one step at a time; parsing
+the record once and decoding whole columns keeps `load_flat` free of per-step Python work apart
+from one zlib call per image and one table lookup per instruction.
+
+Splits. "train" is for training; "validation" (`EVAL_SPLIT`) holds the held-out episodes that
+evaluation and validation losses use. Write both in one `write_dataset` call.
+
+Samplers draw training examples from a `FlatDataset` (every step in memory) with a
+`np.random.Generator`; they never pair frames of two different episodes. Text stays as Python
+strings; tokenisation belongs to the trainer.
+"""
+
+from __future__ import annotations
+
+import collections.abc
+import dataclasses
+import json
+import os
+import re
+import shutil
+import tempfile
+import zlib
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+
+import numpy as np
+import tensorflow_datasets as tfds
+from array_record.python import array_record_module
+from google.protobuf.message import DecodeError
+from tensorflow_datasets.core import example_parser
+from tqdm import tqdm
+
+TRAIN_SPLIT = "train"
+EVAL_SPLIT = "validation"
+NUM_BLOCKS = 8
+VERSION = "1.0.0"
+MARKER = "COMPLETE.json"
+_FORMAT = 1
+_READ_CHUNK = 64  # records read from a shard at once by load_flat
+
+# Per-step numeric arrays of the flat episode dict: key -> (path inside an RLDS step, dtype,
+# per-step shape). Images and text are handled separately.
+_STEP_ARRAYS = {
+    "effector_translation": (("observation", "effector_translation"), np.float32, (2,)),
+    "effector_target": (("observation", "effector_target"), np.float32, (2,)),
+    "block_poses": (("observation", "block_poses"), np.float32, (NUM_BLOCKS, 3)),
+    "action": (("action",), np.float32, (2,)),
+    "reward": (("reward",), np.float32, ()),
+    "segment_index": (("segment_index",), np.int32, ()),
+    "steps_to_go_segment": (("steps_to_go_segment",), np.int32, ()),
+    "steps_to_go_episode": (("steps_to_go_episode",), np.int32, ()),
+    "is_terminal": (("is_terminal",), np.bool_, ()),
+}
+_EPISODE_KEYS = ("image", "instruction", "goal", "task", "seed", "success", *_STEP_ARRAYS)
+
+
+def _image_hw3(image_shape: Sequence[int]) -> tuple[int, int, int]:
+    shape = tuple(int(s) for s in image_shape)
+    if len(shape) == 2:
+        shape = (*shape, 3)
+    if len(shape) != 3 or shape[2] != 3 or min(shape) <= 0:
+        raise ValueError(f"image_shape must be (H, W) or (H, W, 3), got {tuple(image_shape)}")
+    return shape
+
+
+def episode_features(image_shape: Sequence[int]) -> tfds.features.FeaturesDict:
+    """The RLDS feature spec of one episode, images `uint8 [H, W, 3]` stored zlib-compressed.
+
+    Images use `tfds.features.Tensor`, not `tfds.features.Image`, whose encoder needs TensorFlow.
+    `tfds.features.Dataset` (RLDS's steps feature) writes and reads without TensorFlow.
+    """
+    h, w, c = _image_hw3(image_shape)
+    tensor = tfds.features.Tensor
+    scalar = tfds.features.Scalar
+    observation = {
+        "image": tensor(shape=(h, w, c), dtype=np.uint8, encoding=tfds.features.Encoding.ZLIB),
+        "effector_translation": tensor(shape=(2,), dtype=np.float32),
+        "effector_target": tensor(shape=(2,), dtype=np.float32),
+        "block_poses": tensor(shape=(NUM_BLOCKS, 3), dtype=np.float32),
+    }
+    steps = {
+        "observation": observation,
+        "action": tensor(shape=(2,), dtype=np.float32),
+        "reward": scalar(dtype=np.float32, doc="task reward in [0, 100] after this step"),
+        "discount": scalar(dtype=np.float32, doc="0 at terminal steps, else 1"),
+        "is_first": scalar(dtype=np.bool_),
+        "is_last": scalar(dtype=np.bool_),
+        "is_terminal": scalar(dtype=np.bool_),
+        "instruction": tfds.features.Text(doc="short-horizon instruction active at this step"),
+        "goal": tfds.features.Text(doc="long-horizon goal of the episode"),
+        "segment_index": scalar(dtype=np.int32),
+        "steps_to_go_segment": scalar(dtype=np.int32),
+        "steps_to_go_episode": scalar(dtype=np.int32),
+    }
+    metadata = {
+        "task": tfds.features.Text(),
+        "goal": tfds.features.Text(),
+        "seed": scalar(dtype=np.int64),
+        "success": scalar(dtype=np.bool_),
+        "num_steps": scalar(dtype=np.int32),
+    }
+    return tfds.features.FeaturesDict(
+        {"steps": tfds.features.Dataset(steps), "episode_metadata": metadata}
+    )
+
+
+def _check_episode(ep: Mapping, index: int, image_shape: tuple[int, int, int]) -> int:
+    """Validates one flat episode dict; returns its length T."""
+    where = f"episode {index}"
+    if not isinstance(ep, Mapping):
+        raise ValueError(f"{where}: expected a dict, got {type(ep).__name__}")
+    missing = [k for k in _EPISODE_KEYS if k not in ep]
+    if missing:
+        raise ValueError(f"{where}: missing keys {missing}; expected {list(_EPISODE_KEYS)}")
+    image = np.asarray(ep["image"])
+    if image.dtype != np.uint8 or image.ndim != 4 or image.shape[1:] != image_shape:
+        raise ValueError(
+            f"{where}: image must be uint8 [T, {', '.join(map(str, image_shape))}], "
+            f"got {image.dtype} {list(image.shape)}"
+        )
+    length = image.shape[0]
+    if length == 0:
+        raise ValueError(f"{where}: an episode needs at least one step, got T=0")
+    for key, (_, dtype, shape) in _STEP_ARRAYS.items():
+        value = np.asarray(ep[key])
+        if value.shape != (length, *shape):
+            raise ValueError(
+                f"{where}: {key} must have shape {[length, *shape]} (T={length}), "
+                f"got {list(value.shape)}"
+            )
+        if not np.can_cast(value.dtype, dtype, casting="same_kind"):
+            raise ValueError(f"{where}: {key} must be {np.dtype(dtype)}, got {value.dtype}")
+    instruction = ep["instruction"]
+    if isinstance(instruction, str) or len(instruction) != length:
+        raise ValueError(f"{where}: instruction must be a list of {length} strings")
+    if not all(isinstance(s, str) for s in instruction):
+        raise ValueError(f"{where}: instruction must hold str values")
+    for key in ("goal", "task"):
+        if not isinstance(ep[key], str):
+            raise ValueError(f"{where}: {key} must be a str, got {type(ep[key]).__name__}")
+    return length
+
+
+def _to_rlds(ep: Mapping, length: int) -> dict:
+    """Flat episode dict -> nested RLDS example (arrays with a leading T axis)."""
+    steps = {"observation": {"image": np.asarray(ep["image"])}}  # [T, H, W, 3]
+    for key, (path, dtype, _) in _STEP_ARRAYS.items():
+        node = steps
+        for part in path[:-1]:
+            node = node.setdefault(part, {})
+        node[path[-1]] = np.asarray(ep[key], dtype=dtype)
+    is_terminal = steps["is_terminal"]  # [T]
+    steps["discount"] = (~is_terminal).astype(np.float32)  # [T]
+    steps["is_first"] = np.arange(length) == 0  # [T]
+    steps["is_last"] = np.arange(length) == length - 1  # [T]
+    steps["instruction"] = list(ep["instruction"])
+    steps["goal"] = [ep["goal"]] * length
+    metadata = {
+        "task": ep["task"],
+        "goal": ep["goal"],
+        "seed": np.int64(ep["seed"]),
+        "success": bool(ep["success"]),
+        "num_steps": np.int32(length),
+    }
+    return {"steps": steps, "episode_metadata": metadata}
+
+
+class _EpisodeBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
+    """Writes the episodes handed to it; one builder per `write_dataset` call."""
+
+    VERSION = tfds.core.Version(VERSION)
+
+    def __init__(self, *, name: str, image_shape, splits: Mapping[str, Iterable], **kwargs):
+        self.name = name
+        self._image_shape = _image_hw3(image_shape)
+        self._splits = splits
+        self.counts: dict[str, dict[str, int]] = {}
+        super().__init__(file_format="array_record", **kwargs)
+
+    def _info(self) -> tfds.core.DatasetInfo:
+        return tfds.core.DatasetInfo(
+            builder=self,
+            description="Scripted-expert pushing episodes for Video Language Planning.",
+            features=episode_features(self._image_shape),
+            disable_shuffling=True,  # episode i of a split is the i-th episode written
+        )
+
+    def _split_generators(self, dl_manager):
+        del dl_manager
+        return {split: self._generate_examples(split) for split in self._splits}
+
+    def _generate_examples(self, split):
+        episodes = self._splits[split]
+        total = len(episodes) if isinstance(episodes, collections.abc.Sized) else None
+        counts = self.counts.setdefault(split, {"episodes": 0, "steps": 0})
+        for index, ep in enumerate(tqdm(episodes, desc=f"{split} episodes", total=total)):
+            length = _check_episode(ep, index, self._image_shape)
+            counts["episodes"] += 1
+            counts["steps"] += length
+            yield index, _to_rlds(ep, length)
+
+
+def write_dataset(
+    path: str | os.PathLike,
+    splits: Mapping[str, Iterable[Mapping]],
+    *,
+    image_shape: Sequence[int],
+    name: str = "tabletop",
+    num_shards: int | None = None,
+    overwrite: bool = False,
+) -> str:
+    """Writes every split of a dataset at once, e.g. `{"train": eps, "validation": eps}`.
+
+    Each episode is a flat dict of numpy arrays with a leading T axis: "image" uint8
+    [T, H, W, 3], "effector_translation" / "effector_target" / "action" float32 [T, 2],
+    "block_poses" float32 [T, 8, 3], "reward" float32 [T], "segment_index" /
+    "steps_to_go_segment" / "steps_to_go_episode" int32 [T], "is_terminal" bool [T],
+    "instruction" list of T str, and "goal" (str), "task" (str), "seed" (int), "success" (bool).
+    is_first, is_last, discount (0 where terminal) and num_steps are derived.
+
+    The data is written to a temporary sibling directory and renamed to `path` only after every
+    split is complete and the completion marker is in place, so a crash never leaves a dataset
+    that reads as whole. An existing `path` is replaced only with `overwrite=True`.
+    `num_shards` per split: None lets tensorflow-datasets choose by size. Returns `path`.
+    """
+    path = os.path.abspath(os.fspath(path))
+    if not re.fullmatch(r"[a-z][a-z0-9_]*", name):
+        raise ValueError(f"name must be lower_snake_case, got {name!r}")
+    if not splits or not all(isinstance(s, str) and re.fullmatch(r"\w+", s) for s in splits):
+        raise ValueError(f"splits must map split names to episode iterables, got {list(splits)}")
+    if num_shards is not None and num_shards < 1:
+        raise ValueError(f"num_shards must be >= 1 or None, got {num_shards}")
+    image_shape = _image_hw3(image_shape)
+    if os.path.exists(path) and not overwrite:
+        raise FileExistsError(f"dataset path {path} exists; pass overwrite=True to replace it")
+    parent = os.path.dirname(path)
+    os.makedirs(parent, exist_ok=True)
+    tmp = tempfile.mkdtemp(prefix=f".{os.path.basename(path)}.incomplete-", dir=parent)
+    try:
+        builder = _EpisodeBuilder(name=name, image_shape=image_shape, splits=splits, data_dir=tmp)
+        downloads = os.path.join(tmp, "downloads")
+        builder.download_and_prepare(
+            download_dir=downloads,
+            download_config=tfds.download.DownloadConfig(num_shards=num_shards),
+        )
+        shutil.rmtree(downloads, ignore_errors=True)
+        marker = {
+            "format": _FORMAT,
+            "name": name,
+            "version": VERSION,
+            "image_shape": list(image_shape),
+            "splits": builder.counts,
+        }
+        with open(os.path.join(tmp, MARKER), "w") as f:
+            json.dump(marker, f, indent=1)
+        if os.path.exists(path):
+            old = tempfile.mkdtemp(prefix=f".{os.path.basename(path)}.old-", dir=parent)
+            os.rename(path, os.path.join(old, "dataset"))
+            os.rename(tmp, path)
+            shutil.rmtree(old)
+        else:
+            os.rename(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            shutil.rmtree(tmp)
+    return path
+
+
+def write_episodes(
+    path: str | os.PathLike,
+    episodes: Iterable[Mapping],
+    *,
+    image_shape: Sequence[int],
+    name: str = "tabletop",
+    split: str = TRAIN_SPLIT,
+    num_shards: int | None = None,
+    overwrite: bool = False,
+) -> str:
+    """Writes a dataset holding one split; see `write_dataset` for the episode dict."""
+    return write_dataset(
+        path,
+        {split: episodes},
+        image_shape=image_shape,
+        name=name,
+        num_shards=num_shards,
+        overwrite=overwrite,
+    )
+
+
+def _read_marker(path: str) -> dict:
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"no dataset at {path}: the path does not exist")
+    marker_path = os.path.join(path, MARKER)
+    if not os.path.isfile(marker_path):
+        raise ValueError(
+            f"dataset at {path} is incomplete (half-written?) or not a dataset: no {MARKER}"
+        )
+    try:
+        with open(marker_path) as f:
+            marker = json.load(f)
+        if marker["format"] != _FORMAT:
+            raise ValueError(f"format {marker['format']}, expected {_FORMAT}")
+        marker["image_shape"] = _image_hw3(marker["image_shape"])
+        splits = marker["splits"]
+        marker["splits"] = {s: (int(c["episodes"]), int(c["steps"])) for s, c in splits.items()}
+    except (ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"dataset marker {marker_path} is corrupt: {e}") from e
+    return marker
+
+
+def _get(tree: Mapping, path: Sequence[str]):
+    for part in path:
+        tree = tree[part]
+    return tree
+
+
+class EpisodeReader(collections.abc.Sequence):
+    """Random access to the episodes of one split; `reader[i]` is the flat episode dict.
+
+    The dict holds what `write_dataset` took (strings as str, "instruction" a list of str) plus
+    "is_first", "is_last", "discount" and "num_steps".
+    """
+
+    def __init__(self, path: str | os.PathLike, split: str = TRAIN_SPLIT):
+        path = os.path.abspath(os.fspath(path))
+        marker = _read_marker(path)
+        if split not in marker["splits"]:
+            raise ValueError(
+                f"dataset at {path} has no split {split!r}; it has {sorted(marker['splits'])}"
+            )
+        self.path = path
+        self.split = split
+        self.image_shape: tuple[int, int, int] = marker["image_shape"]
+        self.num_episodes, self.num_steps = marker["splits"][split]
+        builder_dir = os.path.join(path, marker["name"], marker["version"])
+        try:
+            info = tfds.builder_from_directory(builder_dir).info
+            split_info = info.splits[split]
+        except Exception as e:  # tfds raises assorted types for a broken builder directory
+            raise ValueError(f"dataset at {path} is corrupt: cannot read {builder_dir}: {e}") from e
+        self._parser = example_parser.ExampleParserNp(info.features.get_serialized_info())
+        self._files = [os.path.join(builder_dir, f) for f in split_info.filenames]
+        self._readers = []
+        for file, expected in zip(self._files, split_info.shard_lengths, strict=True):
+            try:
+                reader = array_record_module.ArrayRecordReader(file)
+                found = reader.num_records()
+            except (RuntimeError, OSError, ValueError) as e:
+                raise ValueError(f"dataset file {file} is corrupt or unreadable: {e}") from e
+            if found != expected:
+                raise ValueError(
+                    f"dataset file {file} is corrupt: {found} records, {expected} expected"
+                )
+            self._readers.append(reader)
+        self._offsets = np.cumsum([0, *split_info.shard_lengths])  # [num_shards + 1]
+        if self._offsets[-1] != self.num_episodes:
+            raise ValueError(
+                f"dataset at {path} is corrupt: split {split!r} has {self._offsets[-1]} "
+                f"episodes in its files, {self.num_episodes} in {MARKER}"
+            )
+
+    def __len__(self) -> int:
+        return self.num_episodes
+
+    def __getitem__(self, i: int) -> dict:
+        if not isinstance(i, (int, np.integer)):
+            raise TypeError(f"episode index must be an int, got {type(i).__name__}")
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"episode {i} out of range for {len(self)} episodes")
+        i = int(i) % len(self)
+        shard = int(np.searchsorted(self._offsets, i, side="right")) - 1
+        file = self._files[shard]
+        try:
+            record = self._readers[shard].read([i - int(self._offsets[shard])])[0]
+        except RuntimeError as e:
+            raise ValueError(f"dataset file {file} is corrupt: {e}") from e
+        return self._decode(file, record)
+
+    def __iter__(self) -> Iterator[dict]:
+        """Every episode in split order, read from the files in chunks."""
+        for file, reader, count in zip(
+            self._files, self._readers, np.diff(self._offsets), strict=True
+        ):
+            for start in range(0, int(count), _READ_CHUNK):
+                try:
+                    chunk = reader.read(list(range(start, min(start + _READ_CHUNK, int(count)))))
+                except RuntimeError as e:
+                    raise ValueError(f"dataset file {file} is corrupt: {e}") from e
+                for record in chunk:
+                    yield self._decode(file, record)
+
+    def _decode(self, file: str, record: bytes) -> dict:
+        try:
+            return self._decode_unchecked(record)
+        except (DecodeError, KeyError, ValueError, TypeError, zlib.error) as e:
+            raise ValueError(f"dataset file {file} is corrupt: undecodable episode: {e}") from e
+
+    def _decode_unchecked(self, record: bytes) -> dict:
+        example = self._parser.parse_example(record)
+        steps, metadata = example["steps"], example["episode_metadata"]
+        length = int(metadata["num_steps"])
+        frames = steps["observation"]["image"]  # [T] zlib-compressed frames
+        if len(frames) != length:
+            raise ValueError(f"{len(frames)} images for num_steps={length}")
+        image = np.frombuffer(b"".join(map(zlib.decompress, frames)), np.uint8)
+        ep = {"image": image.reshape(length, *self.image_shape)}  # [T, H, W, 3]
+        for key, (path, dtype, shape) in _STEP_ARRAYS.items():
+            ep[key] = np.asarray(_get(steps, path), dtype=dtype).reshape(length, *shape)
+        ep["discount"] = np.asarray(steps["discount"], np.float32).reshape(length)
+        ep["is_first"] = np.asarray(steps["is_first"], np.bool_).reshape(length)
+        ep["is_last"] = np.asarray(steps["is_last"], np.bool_).reshape(length)
+        ep["instruction"] = [s.decode() for s in steps["instruction"]]
+        if len(ep["instruction"]) != length:
+            raise ValueError(f"{len(ep['instruction'])} instructions for num_steps={length}")
+        ep["goal"] = _text(metadata["goal"])
+        ep["task"] = _text(metadata["task"])
+        ep["seed"] = int(metadata["seed"])
+        ep["success"] = bool(metadata["success"])
+        ep["num_steps"] = length
+        return ep
+
+
+def _text(value) -> str:
+    return value.decode() if isinstance(value, bytes) else str(value)
+
+
+def open_dataset(path: str | os.PathLike, split: str = TRAIN_SPLIT) -> EpisodeReader:
+    """Opens one split of a dataset written by `write_dataset` for random episode access.
+
+    Raises FileNotFoundError if `path` does not exist, ValueError if it is incomplete or not a
+    dataset, if a record file is corrupt (naming the file), or if `split` is unknown.
+    """
+    return EpisodeReader(path, split)
+
+
+@dataclasses.dataclass(frozen=True)
+class FlatDataset:
+    """Every step of every episode of a split in contiguous arrays (N steps, E episodes).
+
+    Per-step arrays are indexed by a global step index in [0, N); episode e owns steps
+    episode_start[e] ... episode_start[e] + episode_length[e] - 1, in order.
+    """
+
+    image: np.ndarray  # uint8 [N, H, W, 3]
+    effector_translation: np.ndarray  # float32 [N, 2]
+    effector_target: np.ndarray  # float32 [N, 2]
+    block_poses: np.ndarray  # float32 [N, 8, 3]
+    action: np.ndarray  # float32 [N, 2]
+    reward: np.ndarray  # float32 [N]
+    segment_index: np.ndarray  # int32 [N]
+    steps_to_go_segment: np.ndarray  # int32 [N]
+    steps_to_go_episode: np.ndarray  # int32 [N]
+    is_terminal: np.ndarray  # bool [N]
+    instruction_id: np.ndarray  # int32 [N], into `instructions`
+    goal_id: np.ndarray  # int32 [N], into `goals`
+    episode_index: np.ndarray  # int32 [N]
+    step_index: np.ndarray  # int32 [N], position within the episode
+    segment_end: np.ndarray  # int64 [N], global index of the last step of this step's segment
+    episode_end: np.ndarray  # int64 [N], global index of the last step of this step's episode
+    episode_start: np.ndarray  # int64 [E]
+    episode_length: np.ndarray  # int32 [E]
+    seed: np.ndarray  # int64 [E]
+    success: np.ndarray  # bool [E]
+    task: tuple[str, ...]  # [E]
+    instructions: tuple[str, ...]  # unique instruction strings, in order of first appearance
+    goals: tuple[str, ...]  # unique goal strings, in order of first appearance
+
+    @property
+    def num_steps(self) -> int:
+        return int(self.image.shape[0])
+
+    @property
+    def num_episodes(self) -> int:
+        return int(self.episode_start.shape[0])
+
+    @property
+    def image_shape(self) -> tuple[int, int, int]:
+        return tuple(self.image.shape[1:])
+
+
+def load_flat(path: str | os.PathLike, split: str = TRAIN_SPLIT, *, progress: bool = True):
+    """Loads every step of a split into a `FlatDataset` (same errors as `open_dataset`)."""
+    reader = open_dataset(path, split)
+    num, num_eps = reader.num_steps, reader.num_episodes
+    arrays = {"image": np.empty((num, *reader.image_shape), np.uint8)}  # [N, H, W, 3]
+    for key, (_, dtype, shape) in _STEP_ARRAYS.items():
+        arrays[key] = np.empty((num, *shape), dtype)
+    instruction_id = np.empty(num, np.int32)  # [N]
+    episode_start = np.empty(num_eps, np.int64)  # [E]
+    episode_length = np.empty(num_eps, np.int32)  # [E]
+    goal_of_episode = np.empty(num_eps, np.int32)  # [E]
+    seed = np.empty(num_eps, np.int64)  # [E]
+    success = np.empty(num_eps, np.bool_)  # [E]
+    task: list[str] = []
+    instructions: dict[str, int] = {}
+    goals: dict[str, int] = {}
+    pos = 0
+    progress_bar = tqdm(reader, desc=f"loading {split}", total=num_eps, disable=not progress)
+    for e, ep in enumerate(progress_bar):
+        length = ep["num_steps"]
+        if pos + length > num:
+            raise ValueError(
+                f"dataset at {reader.path} is corrupt: more steps than {MARKER} records"
+            )
+        sl = slice(pos, pos + length)
+        for key, out in arrays.items():
+            out[sl] = ep[key]
+        instruction_id[sl] = [
+            instructions.setdefault(s, len(instructions)) for s in ep["instruction"]
+        ]
+        goal_of_episode[e] = goals.setdefault(ep["goal"], len(goals))
+        episode_start[e], episode_length[e] = pos, length
+        seed[e], success[e] = ep["seed"], ep["success"]
+        task.append(ep["task"])
+        pos += length
+    if pos != num:
+        raise ValueError(f"dataset at {reader.path} is corrupt: {pos} steps, {num} in {MARKER}")
+    episode_index = np.repeat(np.arange(num_eps, dtype=np.int32), episode_length)  # [N]
+    step_index = (np.arange(num) - episode_start[episode_index]).astype(np.int32)  # [N]
+    # A segment is a maximal run of one segment_index within one episode.
+    new_segment = np.ones(num, np.bool_)  # [N]
+    new_segment[1:] = (episode_index[1:] != episode_index[:-1]) | (
+        arrays["segment_index"][1:] != arrays["segment_index"][:-1]
+    )
+    segment_id = np.cumsum(new_segment) - 1  # [N]
+    segment_last = np.append(np.flatnonzero(new_segment)[1:], num) - 1  # [num_segments]
+    return FlatDataset(
+        **arrays,
+        instruction_id=instruction_id,
+        goal_id=goal_of_episode[episode_index],
+        episode_index=episode_index,
+        step_index=step_index,
+        segment_end=segment_last[segment_id].astype(np.int64),
+        episode_end=(episode_start + episode_length - 1)[episode_index],
+        episode_start=episode_start,
+        episode_length=episode_length,
+        seed=seed,
+        success=success,
+        task=tuple(task),
+        instructions=tuple(instructions),
+        goals=tuple(goals),
+    )
+
+
+def all_texts(ds: FlatDataset) -> list[str]:
+    """Every unique instruction and goal string, sorted (the tokenizer's vocabulary source)."""
+    return sorted(set(ds.instructions) | set(ds.goals))
+
+
+# ---------------------------------------------------------------------------------------------
+# Samplers. Each takes a FlatDataset and a np.random.Generator and returns a dict batch.
+
+
+def _check_sampler_args(ds: FlatDataset, rng, batch: int) -> None:
+    if not isinstance(ds, FlatDataset):
+        raise ValueError(f"expected a FlatDataset, got {type(ds).__name__}")
+    if not isinstance(rng, np.random.Generator):
+        raise ValueError(f"rng must be a np.random.Generator, got {type(rng).__name__}")
+    if not isinstance(batch, (int, np.integer)) or batch < 1:
+        raise ValueError(f"batch must be a positive int, got {batch!r}")
+    if ds.num_steps == 0:
+        raise ValueError("the dataset holds no steps")
+
+
+def _texts(ds: FlatDataset, idx: np.ndarray, text: str) -> list[str]:
+    if text == "instruction":
+        return [ds.instructions[i] for i in ds.instruction_id[idx]]
+    if text == "goal":
+        return [ds.goals[i] for i in ds.goal_id[idx]]
+    raise ValueError(f"text must be 'instruction' or 'goal', got {text!r}")
+
+
+def _any_step(ds: FlatDataset, rng: np.random.Generator, batch: int) -> np.ndarray:
+    return rng.integers(0, ds.num_steps, size=batch)  # [B]
+
+
+def _step_with_next(ds: FlatDataset, rng: np.random.Generator, batch: int) -> np.ndarray:
+    """[B] global indices, uniform over steps that have a next step in their episode."""
+    # Episode e's non-last steps are numbered episode_start[e] - e onwards among all non-last
+    # steps, so a uniform rank maps back to a step with one search over episodes.
+    first_rank = ds.episode_start - np.arange(ds.num_episodes)  # [E]
+    num_valid = ds.num_steps - ds.num_episodes
+    if num_valid == 0:
+        raise ValueError("every episode has one step; this sampler needs steps with a successor")
+    rank = rng.integers(0, num_valid, size=batch)  # [B]
+    episode = np.searchsorted(first_rank, rank, side="right") - 1  # [B]
+    # Episodes of length 1 share a rank start with their successor; `side="right"` skips them.
+    return rank + episode  # [B]
+
+
+def sample_video_clips(
+    ds: FlatDataset,
+    rng: np.random.Generator,
+    batch: int,
+    num_frames: int,
+    frame_stride: int,
+    text: str = "instruction",
+) -> dict:
+    """First frames, the `num_frames` (S) frames after each, and the text that conditions them.
+
+    The first frame is uniform over all steps; clip frame k (1..S) is step t + k * frame_stride,
+    clamped by repeating the last frame available. With text="instruction" the clip is clamped
+    at the end of the instruction segment the first frame lies in, so a clip never shows the
+    next instruction being carried out, and the model learns to hold still once an instruction
+    is done. With text="goal" (the UniPi baseline) it is clamped at the episode end.
+    Returns {"first_frame": uint8 [B, H, W, 3], "clip": uint8 [B, S, H, W, 3], "text": list[str],
+    "index": int64 [B, S + 1] (global step of every frame)}.
+    """
+    _check_sampler_args(ds, rng, batch)
+    if num_frames < 1 or frame_stride < 1:
+        raise ValueError(
+            f"num_frames and frame_stride must be >= 1, got {num_frames} and {frame_stride}"
+        )
+    start = _any_step(ds, rng, batch)  # [B]
+    texts = _texts(ds, start, text)
+    limit = ds.segment_end[start] if text == "instruction" else ds.episode_end[start]  # [B]
+    offsets = frame_stride * np.arange(num_frames + 1)  # [S + 1]
+    index = np.minimum(start[:, None] + offsets, limit[:, None])  # [B, S + 1]
+    return {
+        "first_frame": ds.image[index[:, 0]],  # [B, H, W, 3]
+        "clip": ds.image[index[:, 1:]],  # [B, S, H, W, 3]
+        "text": texts,
+        "index": index,
+    }
+
+
+def sample_vlm(ds: FlatDataset, rng: np.random.Generator, batch: int) -> dict:
+    """Examples for the VLM policy (image, goal -> instruction) and value (-> steps to go).
+
+    Returns {"image": uint8 [B, H, W, 3], "goal": list[str], "action_text": list[str] (the
+    instruction active at the step), "steps_to_go": int32 [B] (episode steps to go)}.
+    """
+    _check_sampler_args(ds, rng, batch)
+    idx = _any_step(ds, rng, batch)  # [B]
+    return {
+        "image": ds.image[idx],
+        "goal": _texts(ds, idx, "goal"),
+        "action_text": _texts(ds, idx, "instruction"),
+        "steps_to_go": ds.steps_to_go_episode[idx].astype(np.int32),
+    }
+
+
+def sample_goal_policy(
+    ds: FlatDataset, rng: np.random.Generator, batch: int, max_horizon: int
+) -> dict:
+    """Examples for the goal-conditioned policy: image t, goal image t + h, action at t.
+
+    t is uniform over steps with a successor; h is uniform in [1, min(max_horizon, steps left
+    in the episode)], so the goal frame is always a real later frame of the same episode.
+    Returns {"image", "goal_image": uint8 [B, H, W, 3], "action": float32 [B, 2],
+    "horizon": int32 [B]}.
+    """
+    _check_sampler_args(ds, rng, batch)
+    if max_horizon < 1:
+        raise ValueError(f"max_horizon must be >= 1, got {max_horizon}")
+    idx = _step_with_next(ds, rng, batch)  # [B]
+    left = ds.episode_end[idx] - idx  # [B], >= 1
+    horizon = 1 + rng.integers(0, np.minimum(left, max_horizon))  # [B]
+    return {
+        "image": ds.image[idx],
+        "goal_image": ds.image[idx + horizon],
+        "action": ds.action[idx],
+        "horizon": horizon.astype(np.int32),
+    }
+
+
+def sample_inverse(ds: FlatDataset, rng: np.random.Generator, batch: int) -> dict:
+    """Examples for an inverse-dynamics model: image t, image t + 1, the action taken at t.
+
+    Returns {"image", "next_image": uint8 [B, H, W, 3], "action": float32 [B, 2]}.
+    """
+    _check_sampler_args(ds, rng, batch)
+    idx = _step_with_next(ds, rng, batch)  # [B]
+    return {"image": ds.image[idx], "next_image": ds.image[idx + 1], "action": ds.action[idx]}
+
+
+def sample_language_policy(
+    ds: FlatDataset, rng: np.random.Generator, batch: int, text: str = "goal"
+) -> dict:
+    """Examples for a language-conditioned policy baseline: image, text -> action.
+
+    Returns {"image": uint8 [B, H, W, 3], "text": list[str], "action": float32 [B, 2]}.
+    """
+    _check_sampler_args(ds, rng, batch)
+    idx = _any_step(ds, rng, batch)  # [B]
+    return {"image": ds.image[idx], "text": _texts(ds, idx, text), "action": ds.action[idx]}

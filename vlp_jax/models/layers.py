@@ -222,3 +222,42 @@ class ImageEncoder(nn.Module):
         tokens = tokens + pos[None]
         pooled = nn.LayerNorm()(tokens.mean(axis=1))  # [B, D]
         return tokens, pooled
+
+
+def to_float_images(images) -> jnp.ndarray:
+    """uint8 images [..., H, W, 3] (environment/dataset side) -> float32 in [0, 1] (model side)."""
+    images = jnp.asarray(images)
+    if images.dtype != jnp.uint8:
+        raise ValueError(f"expected uint8 images, got dtype {images.dtype}")
+    return images.astype(jnp.float32) / 255.0
+
+
+def check_images(images, image_size: Sequence[int], name: str = "images") -> None:
+    """Raises ValueError unless `images` is float [B, H, W, 3] with (H, W) == image_size."""
+    shape, dtype = jnp.shape(images), jnp.result_type(images)
+    if dtype == jnp.uint8:
+        raise ValueError(
+            f"{name}: expected float32 images in [0, 1], got uint8; convert with to_float_images"
+        )
+    if not jnp.issubdtype(dtype, jnp.floating):
+        raise ValueError(f"{name}: expected float32 images in [0, 1], got dtype {dtype}")
+    h, w = image_size
+    if len(shape) != 4 or tuple(shape[1:]) != (h, w, 3):
+        raise ValueError(f"{name}: expected shape [B, {h}, {w}, 3], got {tuple(shape)}")
+
+
+def check_tokens(tokens, max_len: int, name: str = "tokens") -> None:
+    """Raises ValueError unless `tokens` is integer [B, L] with 1 <= L <= max_len."""
+    shape, dtype = jnp.shape(tokens), jnp.result_type(tokens)
+    if not jnp.issubdtype(dtype, jnp.integer):
+        raise ValueError(f"{name}: expected int32 tokens [B, L], got dtype {dtype}")
+    if len(shape) != 2 or not 1 <= shape[1] <= max_len:
+        raise ValueError(f"{name}: expected shape [B, L] with 1 <= L <= {max_len}, got {shape}")
+
+
+def check_batch(**arrays) -> int:
+    """Raises ValueError unless every array has the same leading (batch) size; returns it."""
+    sizes = {k: jnp.shape(v)[0] for k, v in arrays.items()}
+    if len(set(sizes.values())) != 1:
+        raise ValueError(f"batch sizes differ: {sizes}")
+    return next(iter(sizes.values()))

@@ -1,0 +1,378 @@
+"""The one training loop every learned model of vlp-jax goes through.
+
+A model entry point binds its model to three functions and calls `train_and_evaluate`:
+
+    init_fn(rng) -> params
+    loss_fn(params, batch, rng) -> (scalar loss, dict of scalar metrics)
+    batch_fn(np_rng, batch_size) -> dict of numpy arrays, leading axis batch_size
+
+The loop owns everything else: AdamW with linear warmup and cosine decay, global-norm clipping,
+an EMA of the params, one jitted update with the batch sharded over every device (params
+replicated, or FSDP-sharded with `config.fsdp`), logging (tqdm, TensorBoard events,
+`metrics.jsonl`), periodic Orbax checkpoints and exact resumption.
+
+Config keys (an `ml_collections.ConfigDict`; model keys may sit beside these):
+  num_steps         total optimiser steps; also the length of the LR schedule.
+  batch_size        global batch size (all hosts); a multiple of the device count.
+  lr                peak learning rate, reached after warmup.
+  warmup_steps      steps of linear warmup from 0 to `lr`; cosine decay to 0 follows.
+  weight_decay      AdamW decoupled weight decay.
+  grad_clip         maximum global gradient norm (clipped before AdamW).
+  ema_decay         per-step decay of the params' exponential moving average, in [0, 1).
+  log_every         steps between log lines (train metrics are means over those steps).
+  eval_every        steps between calls of `eval_fn` (also called after the last step).
+  ckpt_every        steps between checkpoints (one is also written after the last step).
+  keep_checkpoints  how many of the newest checkpoints to keep.
+  seed              seeds params, the per-step rng stream and the data stream.
+  fsdp (optional)   shard large params and optimiser moments over devices (default False).
+
+Workdir layout: `checkpoints/<step>/` (Orbax), `tensorboard/` (event files), `metrics.jsonl`
+(one JSON object per log or eval point) and `final_metrics.json`.
+
+Resumption is exact: the learner is one pytree (`TrainState`, with its rng) saved whole, and
+the batch for step s is drawn from a numpy generator seeded by (seed, s, process), so a run
+killed at any point and restarted produces the same params as one that never stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+from flax import struct
+from tensorboardX import SummaryWriter
+from tqdm import tqdm
+
+from vlp_jax import checkpoint, sharding
+
+PyTree = Any
+Batch = Mapping[str, Any]
+
+REQUIRED_KEYS = (
+    "num_steps", "batch_size", "lr", "warmup_steps", "weight_decay", "grad_clip",
+    "ema_decay", "log_every", "eval_every", "ckpt_every", "keep_checkpoints", "seed",
+)
+# Keys that change only logging and saving cadence; a run may resume with different values.
+# Every other key (model, optimiser, schedule length, seed, batch size) must match on resume.
+BOOKKEEPING_KEYS = ("log_every", "eval_every", "ckpt_every", "keep_checkpoints")
+
+
+class TrainState(struct.PyTreeNode):
+    """Everything the learner carries between steps, checkpointed as a unit."""
+
+    step: jax.Array  # [] int32: updates applied so far
+    params: PyTree
+    ema_params: PyTree
+    opt_state: optax.OptState
+    rng: jax.Array  # [2] uint32: source of the per-step rngs given to loss_fn
+
+
+def make_optimizer(config: ml_collections.ConfigDict) -> tuple[optax.GradientTransformation,
+                                                               optax.Schedule]:
+    """AdamW under a warmup + cosine LR schedule, after global-norm clipping; and the schedule."""
+    schedule = optax.warmup_cosine_decay_schedule(
+        init_value=0.0,
+        peak_value=config.lr,
+        warmup_steps=config.warmup_steps,
+        # The cosine phase needs at least one step, even when warmup covers the whole run.
+        decay_steps=max(config.num_steps, config.warmup_steps + 1),
+    )
+    tx = optax.chain(
+        optax.clip_by_global_norm(config.grad_clip),
+        optax.adamw(schedule, weight_decay=config.weight_decay),
+    )
+    return tx, schedule
+
+
+def create_train_state(
+    params: PyTree, tx: optax.GradientTransformation, rng: jax.Array
+) -> TrainState:
+    """A fresh learner: step 0, EMA equal to `params`, a new optimiser state."""
+    return TrainState(
+        step=jnp.zeros((), jnp.int32),
+        params=params,
+        ema_params=jax.tree.map(jnp.copy, params),
+        opt_state=tx.init(params),
+        rng=rng,
+    )
+
+
+def make_train_step(
+    loss_fn: Callable[[PyTree, Batch, jax.Array], tuple[jax.Array, dict]],
+    tx: optax.GradientTransformation,
+    schedule: optax.Schedule,
+    ema_decay: float,
+) -> Callable[[TrainState, Batch], tuple[TrainState, dict]]:
+    """The pure update `(state, batch) -> (state, metrics)`; jit and shard it as you like.
+
+    Metrics are the loss_fn's plus `loss`, `grad_norm` (before clipping) and `lr` (of this step).
+    """
+
+    def train_step(state: TrainState, batch: Batch) -> tuple[TrainState, dict]:
+        rng, step_rng = jax.random.split(state.rng)
+        (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+            state.params, batch, step_rng
+        )
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        ema_params = optax.incremental_update(params, state.ema_params, 1.0 - ema_decay)
+        metrics = {
+            **metrics,
+            "loss": loss,
+            # Spelled out: optax renamed its tree-norm helper across the versions we support.
+            "grad_norm": jnp.sqrt(sum(jnp.sum(jnp.square(g)) for g in jax.tree.leaves(grads))),
+            "lr": schedule(state.step),
+        }
+        new_state = state.replace(
+            step=state.step + 1, params=params, ema_params=ema_params, opt_state=opt_state,
+            rng=rng,
+        )
+        return new_state, metrics
+
+    return train_step
+
+
+def _check_config(config: ml_collections.ConfigDict) -> None:
+    missing = [k for k in REQUIRED_KEYS if k not in config]
+    if missing:
+        raise ValueError(f"training config lacks required keys {missing}")
+    for key in ("num_steps", "batch_size", "log_every", "eval_every", "ckpt_every",
+                "keep_checkpoints"):
+        if not isinstance(config[key], int) or config[key] < 1:
+            raise ValueError(f"config.{key} must be a positive int, got {config[key]!r}")
+    if not 0.0 <= config.ema_decay < 1.0:
+        raise ValueError(f"config.ema_decay must be in [0, 1), got {config.ema_decay}")
+    if config.batch_size % jax.process_count():
+        raise ValueError(
+            f"batch_size {config.batch_size} is not divisible by the "
+            f"{jax.process_count()} processes"
+        )
+
+
+def _state_items(state: TrainState) -> dict[str, PyTree]:
+    """The checkpoint items of a state; the bare step and rng arrays travel as one item."""
+    return {
+        "params": state.params,
+        "ema_params": state.ema_params,
+        "opt_state": state.opt_state,
+        "progress": {"step": state.step, "rng": state.rng},
+    }
+
+
+def _state_from_items(items: Mapping[str, PyTree]) -> TrainState:
+    return TrainState(
+        step=items["progress"]["step"],
+        params=items["params"],
+        ema_params=items["ema_params"],
+        opt_state=items["opt_state"],
+        rng=items["progress"]["rng"],
+    )
+
+
+class _MetricsLog:
+    """Writes metrics as JSON lines and TensorBoard scalars, on process 0 only."""
+
+    def __init__(self, workdir: str, start_step: int):
+        self.enabled = jax.process_index() == 0
+        if not self.enabled:
+            return
+        self.path = os.path.join(workdir, "metrics.jsonl")
+        # Records past the resumed step came from the run that died; they are recomputed.
+        if start_step and os.path.exists(self.path):
+            with open(self.path) as f:
+                kept = [line for line in f if json.loads(line)["step"] <= start_step]
+            with open(self.path, "w") as f:
+                f.writelines(kept)
+        self.writer = SummaryWriter(
+            os.path.join(workdir, "tensorboard"), purge_step=start_step or None
+        )
+
+    def write(self, step: int, metrics: Mapping[str, float]) -> None:
+        if not self.enabled:
+            return
+        with open(self.path, "a") as f:
+            f.write(json.dumps({"step": step, **metrics}) + "\n")
+        for name, value in metrics.items():
+            self.writer.add_scalar(name, value, step)
+        self.writer.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            self.writer.close()
+
+
+def _raise_if_nonfinite(window: list[dict], last_step: int, manager) -> None:
+    """Fail on the first non-finite loss among the steps in `window` (ending at `last_step`)."""
+    losses = np.asarray(jax.device_get([m["loss"] for m in window]), np.float64)  # [len(window)]
+    bad = np.flatnonzero(~np.isfinite(losses))
+    if bad.size:
+        step = last_step - len(window) + 1 + int(bad[0])
+        manager.wait_until_finished()  # the last good checkpoint is complete before we report it
+        raise FloatingPointError(
+            f"loss is {losses[bad[0]]} at step {step}; training stopped without saving, so the "
+            f"latest checkpoint in {manager.directory} (step {manager.latest_step()}) is intact"
+        )
+
+
+def _mean_metrics(window: list[dict]) -> dict[str, float]:
+    host = jax.device_get(window)
+    return {k: float(np.mean([m[k] for m in host])) for k in host[0]}
+
+
+def train_and_evaluate(
+    config: ml_collections.ConfigDict,
+    workdir: str | os.PathLike,
+    *,
+    init_fn: Callable[[jax.Array], PyTree],
+    loss_fn: Callable[[PyTree, Batch, jax.Array], tuple[jax.Array, dict]],
+    batch_fn: Callable[[np.random.Generator, int], Mapping[str, np.ndarray]],
+    eval_fn: Callable[[PyTree, PyTree, int], Mapping[str, float]] | None = None,
+    extras: Mapping | None = None,
+) -> dict[str, float]:
+    """Train (or resume training) in `workdir` up to `config.num_steps`; see the module doc.
+
+    `eval_fn(params, ema_params, step)` returns held-out metrics; `extras` (JSON) is stored in
+    every checkpoint beside the config. Raises `ConfigMismatchError` when `workdir` holds a
+    checkpoint of a run with different non-bookkeeping config, and `FloatingPointError` on a
+    non-finite loss (nothing is saved from that point on). Returns the final train metrics
+    (`train/...`, means over the last log window), eval metrics (`eval/...`), `step`,
+    `samples_per_s` (training only: compile, eval and checkpoint time excluded; absent when no
+    step ran, as when resuming a finished run), `compile_s` and `wall_s`; the same dict is
+    written to `workdir/final_metrics.json`.
+    """
+    wall_start = time.perf_counter()
+    _check_config(config)
+    workdir = os.path.abspath(workdir)
+    ckpt_dir = os.path.join(workdir, "checkpoints")
+    os.makedirs(workdir, exist_ok=True)
+    config_dict = config.to_dict()
+    num_steps = config.num_steps
+
+    mesh = sharding.make_mesh()
+    host_batch_size = config.batch_size // jax.process_count()
+
+    def get_batch(step: int) -> dict[str, jax.Array]:
+        np_rng = np.random.default_rng((config.seed, step, jax.process_index()))
+        batch = batch_fn(np_rng, host_batch_size)
+        if not isinstance(batch, Mapping):
+            raise TypeError(f"batch_fn must return a dict of arrays, got {type(batch).__name__}")
+        return sharding.shard_batch(batch, mesh)
+
+    tx, schedule = make_optimizer(config)
+    init_rng, train_rng = jax.random.split(jax.random.PRNGKey(config.seed))
+    create = lambda init_rng, train_rng: create_train_state(init_fn(init_rng), tx, train_rng)
+    abstract_state = jax.eval_shape(create, init_rng, train_rng)
+    state_shardings = sharding.param_shardings(
+        abstract_state, mesh, fsdp=bool(config.get("fsdp", False))
+    )
+
+    start_step = checkpoint.latest_step(ckpt_dir)
+    if start_step is None:
+        start_step = 0
+        state = jax.jit(create, out_shardings=state_shardings)(init_rng, train_rng)
+    else:
+        saved = checkpoint.restore_params(ckpt_dir, step=start_step, items=())
+        checkpoint.check_config_matches(
+            saved.config, config_dict, ignore=BOOKKEEPING_KEYS, where=ckpt_dir
+        )
+        target = jax.tree.map(
+            lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
+            abstract_state, state_shardings,
+        )
+        restored = checkpoint.restore(ckpt_dir, _state_items(target), step=start_step)
+        state = _state_from_items(restored.state)
+        if int(state.step) != start_step:
+            raise checkpoint.CorruptCheckpointError(
+                f"checkpoint at {ckpt_dir}/{start_step} is incomplete or corrupt: "
+                f"it holds step {int(state.step)}"
+            )
+
+    manager = checkpoint.make_manager(ckpt_dir, max_to_keep=config.keep_checkpoints)
+    log = _MetricsLog(workdir, start_step)
+    bar = tqdm(total=num_steps, initial=start_step, desc="train",
+               disable=jax.process_index() != 0)
+    train_metrics: dict[str, float] = {}
+    eval_metrics: dict[str, float] = {}
+    last_eval, last_save = None, start_step  # a resumed, finished run is evaluated again
+    compile_s = train_s = 0.0
+
+    def evaluate(state: TrainState, step: int) -> dict[str, float]:
+        metrics = {f"eval/{k}": float(v)
+                   for k, v in eval_fn(state.params, state.ema_params, step).items()}
+        log.write(step, metrics)
+        return metrics
+
+    def save(state: TrainState, step: int) -> None:
+        checkpoint.save(manager, step, _state_items(state), config=config_dict, extras=extras)
+
+    try:
+        if start_step < num_steps:
+            batch = get_batch(start_step)
+            compile_start = time.perf_counter()
+            train_step = jax.jit(
+                make_train_step(loss_fn, tx, schedule, config.ema_decay),
+                in_shardings=(state_shardings, sharding.batch_sharding(mesh)),
+                out_shardings=(state_shardings, sharding.replicated(mesh)),
+                donate_argnums=0,
+            ).lower(state, batch).compile()
+            compile_s = time.perf_counter() - compile_start
+
+        window: list[dict] = []  # device metrics of the steps since the last log line
+        window_start, window_paused = time.perf_counter(), 0.0
+        for step in range(start_step, num_steps):
+            if step > start_step:
+                batch = get_batch(step)
+            state, metrics = train_step(state, batch)
+            window.append(metrics)
+            done = step + 1
+            bar.update(1)
+
+            if done % config.log_every == 0 or done == num_steps:
+                _raise_if_nonfinite(window, done, manager)
+                train_metrics = {f"train/{k}": v for k, v in _mean_metrics(window).items()}
+                seconds = time.perf_counter() - window_start - window_paused
+                train_s += seconds
+                train_metrics["train/samples_per_s"] = len(window) * config.batch_size / seconds
+                log.write(done, train_metrics)
+                bar.set_postfix(loss=f"{train_metrics['train/loss']:.4g}")
+                window, window_start, window_paused = [], time.perf_counter(), 0.0
+
+            want_eval = eval_fn is not None and (done % config.eval_every == 0 or done == num_steps)
+            want_save = done % config.ckpt_every == 0 or done == num_steps
+            if want_eval or want_save:
+                if window:
+                    _raise_if_nonfinite(window, done, manager)
+                pause_start = time.perf_counter()
+                if want_eval:
+                    eval_metrics, last_eval = evaluate(state, done), done
+                if want_save:
+                    save(state, done)
+                    last_save = done
+                window_paused += time.perf_counter() - pause_start
+
+        if eval_fn is not None and last_eval != num_steps:
+            eval_metrics = evaluate(state, num_steps)
+        if last_save != num_steps:
+            save(state, num_steps)
+    finally:
+        bar.close()
+        manager.wait_until_finished()
+        manager.close()
+        log.close()
+
+    final = {"step": num_steps, **train_metrics, **eval_metrics, "compile_s": compile_s}
+    if train_s:
+        final["samples_per_s"] = (num_steps - start_step) * config.batch_size / train_s
+    final["wall_s"] = time.perf_counter() - wall_start
+    if jax.process_index() == 0:
+        with open(os.path.join(workdir, "final_metrics.json"), "w") as f:
+            json.dump(final, f, indent=2)
+    return final

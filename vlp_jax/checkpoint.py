@@ -1,0 +1,216 @@
+"""Orbax checkpoints of a learner: named pytrees plus a JSON config and JSON extras.
+
+A checkpoint directory holds one sub-directory per saved step. Each step holds one Orbax item
+per named pytree of the learner (for the shared trainer: `params`, `ema_params`, `opt_state`
+and `progress`, the step counter with the rng) and two JSON items: `config` (the run's config
+as a plain dict) and `extras` (anything else a loader needs, e.g. a tokenizer's vocabulary).
+Because pytrees are separate items, inference restores `params`/`ema_params` alone without
+knowing the optimiser.
+
+Saves are asynchronous; call `manager.wait_until_finished()` before reading what was written.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any, NamedTuple
+
+import jax
+import orbax.checkpoint as ocp
+
+PyTree = Any
+
+CONFIG_ITEM = "config"
+EXTRAS_ITEM = "extras"
+_JSON_ITEMS = (CONFIG_ITEM, EXTRAS_ITEM)
+INFERENCE_ITEMS = ("params", "ema_params")
+
+
+class CheckpointNotFoundError(FileNotFoundError):
+    """There is no checkpoint directory, or it holds no finished checkpoint."""
+
+
+class CorruptCheckpointError(RuntimeError):
+    """A checkpoint exists but cannot be read back."""
+
+
+class ConfigMismatchError(ValueError):
+    """A saved config differs from the current one in keys that must agree."""
+
+
+class Restored(NamedTuple):
+    step: int
+    state: dict[str, PyTree]  # item name -> pytree
+    config: dict
+    extras: dict
+
+
+def _as_json(value: Mapping, what: str) -> dict:
+    """`value` as JSON would give it back (tuples become lists), or a clear TypeError."""
+    try:
+        return json.loads(json.dumps(dict(value)))
+    except TypeError as e:
+        raise TypeError(f"checkpoint {what} must be JSON-serialisable: {e}") from e
+
+
+def make_manager(
+    directory: str | os.PathLike, *, max_to_keep: int | None = None
+) -> ocp.CheckpointManager:
+    """A writing manager for `directory` (created if absent) that keeps the last `max_to_keep`.
+
+    Leftovers of saves that were interrupted (a killed process) are removed on creation.
+    """
+    options = ocp.CheckpointManagerOptions(
+        max_to_keep=max_to_keep, create=True, cleanup_tmp_directories=True
+    )
+    return ocp.CheckpointManager(os.path.abspath(directory), options=options)
+
+
+def save(
+    manager: ocp.CheckpointManager,
+    step: int,
+    state: Mapping[str, PyTree],
+    *,
+    config: Mapping,
+    extras: Mapping | None = None,
+) -> None:
+    """Start an asynchronous save of `state` (item name -> pytree), `config` and `extras` at `step`.
+
+    Each item must be a container pytree (a dict, tuple, ...), not a bare array.
+    The config and extras must be JSON-serialisable dicts. The step becomes visible to readers
+    only once fully written, so a crash mid-save leaves the previous checkpoints intact.
+    """
+    reserved = set(state) & set(_JSON_ITEMS)
+    if reserved:
+        raise ValueError(f"state item names {sorted(reserved)} are reserved for JSON items")
+    args = {name: ocp.args.StandardSave(tree) for name, tree in state.items()}
+    args[CONFIG_ITEM] = ocp.args.JsonSave(_as_json(config, "config"))
+    args[EXTRAS_ITEM] = ocp.args.JsonSave(_as_json(extras or {}, "extras"))
+    manager.save(int(step), args=ocp.args.Composite(**args), force=True)
+
+
+def _reader(directory: str | os.PathLike, items: Iterable[str]) -> ocp.CheckpointManager:
+    path = os.path.abspath(directory)
+    if not os.path.isdir(path):
+        raise CheckpointNotFoundError(f"checkpoint directory {path} does not exist")
+    handlers = {name: ocp.StandardCheckpointHandler() for name in items}
+    handlers.update({name: ocp.JsonCheckpointHandler() for name in _JSON_ITEMS})
+    options = ocp.CheckpointManagerOptions(create=False)
+    return ocp.CheckpointManager(path, options=options, item_handlers=handlers)
+
+
+def latest_step(directory: str | os.PathLike) -> int | None:
+    """The newest finished step in `directory`, or None when it is absent or holds none."""
+    if not os.path.isdir(directory):
+        return None
+    with _reader(directory, ()) as manager:
+        return manager.latest_step()
+
+
+def _restore(
+    directory: str | os.PathLike, targets: Mapping[str, Any], step: int | None
+) -> Restored:
+    """Restore the items named in `targets` (name -> abstract pytree or None) plus the JSON ones."""
+    path = os.path.abspath(directory)
+    with _reader(path, targets) as manager:
+        steps = manager.all_steps()
+        if not steps:
+            raise CheckpointNotFoundError(f"no finished checkpoint in {path}")
+        if step is None:
+            step = max(steps)
+        elif step not in steps:
+            raise CheckpointNotFoundError(
+                f"no checkpoint for step {step} in {path} (have {sorted(steps)})"
+            )
+        args = {
+            name: ocp.args.StandardRestore(target) for name, target in targets.items()
+        }
+        args.update({name: ocp.args.JsonRestore() for name in _JSON_ITEMS})
+        try:
+            out = manager.restore(step, args=ocp.args.Composite(**args))
+            restored = {name: out[name] for name in (*targets, *_JSON_ITEMS)}
+        except Exception as e:  # Orbax/tensorstore raise many types for unreadable files.
+            raise CorruptCheckpointError(
+                f"checkpoint at {os.path.join(path, str(step))} is incomplete or corrupt "
+                f"(or does not match the expected structure): {type(e).__name__}: {e}"
+            ) from e
+    missing = [name for name, tree in restored.items() if tree is None]
+    if missing:
+        raise CorruptCheckpointError(
+            f"checkpoint at {os.path.join(path, str(step))} is incomplete or corrupt: "
+            f"items {missing} are missing"
+        )
+    state = {name: restored[name] for name in targets}
+    return Restored(int(step), state, restored[CONFIG_ITEM], restored[EXTRAS_ITEM])
+
+
+def restore(
+    directory: str | os.PathLike, target: Mapping[str, PyTree], *, step: int | None = None
+) -> Restored:
+    """Restore the latest (or given) step exactly, shaped and sharded like `target`.
+
+    `target` maps item names to pytrees of arrays or `jax.ShapeDtypeStruct`s (with shardings);
+    the restored pytrees have the same structure, dtypes and shardings. Use this to resume.
+    """
+    abstract = {
+        name: jax.tree.map(ocp.utils.to_shape_dtype_struct, tree) for name, tree in target.items()
+    }
+    return _restore(directory, abstract, step)
+
+
+def restore_params(
+    directory: str | os.PathLike,
+    *,
+    step: int | None = None,
+    items: Sequence[str] = INFERENCE_ITEMS,
+) -> Restored:
+    """Restore `items` (default params and ema_params) of the latest (or given) step for inference.
+
+    Needs neither the optimiser nor the model: pytrees come back as saved (nested dicts of
+    arrays on the default device), alongside the saved config and extras.
+    """
+    return _restore(directory, {name: None for name in items}, step)
+
+
+def _flatten(tree: Mapping, prefix: str = "") -> dict[str, Any]:
+    flat = {}
+    for key, value in tree.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            flat.update(_flatten(value, name + "."))
+        else:
+            flat[name] = value
+    return flat
+
+
+def config_diff(saved: Mapping, current: Mapping, *, ignore: Iterable[str] = ()) -> list[str]:
+    """Dotted names of the leaf keys whose values differ (or exist in only one), sorted.
+
+    Both configs are compared as JSON would store them (tuples equal lists). A key in `ignore`
+    (dotted, e.g. "log_every" or "model.dropout") and everything under it is skipped.
+    """
+    ignore = tuple(ignore)
+    a = _flatten(_as_json(saved, "config"))
+    b = _flatten(_as_json(current, "config"))
+    skipped = lambda k: any(k == i or k.startswith(i + ".") for i in ignore)
+    absent = object()
+    return sorted(
+        k for k in a.keys() | b.keys() if not skipped(k) and a.get(k, absent) != b.get(k, absent)
+    )
+
+
+def check_config_matches(
+    saved: Mapping, current: Mapping, *, ignore: Iterable[str] = (), where: str = ""
+) -> None:
+    """Raise `ConfigMismatchError` naming every differing key (see `config_diff`)."""
+    keys = config_diff(saved, current, ignore=ignore)
+    if keys:
+        a, b = _flatten(_as_json(saved, "config")), _flatten(_as_json(current, "config"))
+        details = ", ".join(f"{k}: saved {a.get(k, '<absent>')!r} != {b.get(k, '<absent>')!r}"
+                            for k in keys)
+        location = f" at {where}" if where else ""
+        raise ConfigMismatchError(
+            f"config differs from the checkpoint{location} in {keys} ({details})"
+        )

@@ -207,14 +207,20 @@ def test_incomplete_dataset(dataset, tmp_path):
         data.load_flat(copy)
 
 
-def test_truncated_record_file(dataset, tmp_path):
+@pytest.mark.parametrize("damage", ["truncate", "garble"])
+def test_corrupt_record_file(dataset, tmp_path, damage):
     copy = tmp_path / "copy"
     shutil.copytree(dataset, copy)
     shard = copy / "tabletop" / data.VERSION / "tabletop-train.array_record-00001-of-00002"
+    size = os.path.getsize(shard)
     with open(shard, "r+b") as f:
-        f.truncate(os.path.getsize(shard) // 2)
-    with pytest.raises(ValueError, match="00001-of-00002.*corrupt"):
-        data.load_flat(copy)
+        if damage == "truncate":
+            f.truncate(size // 2)
+        else:
+            f.seek(size // 2)
+            f.write(b"garbage!" * 64)
+    with pytest.raises(ValueError, match="00001-of-00002 is corrupt"):
+        data.load_flat(copy, progress=False)
 
 
 def test_unknown_split(dataset):

@@ -181,6 +181,9 @@ class _EpisodeBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
     """Writes the episodes handed to it; one builder per `write_dataset` call."""
 
     VERSION = tfds.core.Version(VERSION)
+    # Nothing is downloaded, so there are no checksums to look up; the lookup would walk this
+    # package's resources, which fails for some installs (e.g. editable namespace packages).
+    url_infos = None
 
     def __init__(self, *, name: str, image_shape, splits: Mapping[str, Iterable], **kwargs):
         self.name = name

@@ -13,7 +13,7 @@ Nothing here imports TensorFlow: tensorflow-datasets writes array_record files w
 reading parses the stored examples with tensorflow-datasets' NumPy example parser. The public
 decoding path (`as_data_source()`) decodes a `tfds.features.Dataset` one step at a time; parsing
 the record once and decoding whole columns keeps `load_flat` free of per-step Python work apart
-from one zlib call per image and one table lookup per instruction.
+from one zlib call per image and a decode and table lookup per instruction string.
 
 Splits. "train" is for training; "validation" (`EVAL_SPLIT`) holds the held-out episodes that
 evaluation and validation losses use. Write both in one `write_dataset` call.
@@ -493,7 +493,9 @@ class FlatDataset:
         return tuple(self.image.shape[1:])
 
 
-def load_flat(path: str | os.PathLike, split: str = TRAIN_SPLIT, *, progress: bool = True):
+def load_flat(
+    path: str | os.PathLike, split: str = TRAIN_SPLIT, *, progress: bool = True
+) -> FlatDataset:
     """Loads every step of a split into a `FlatDataset` (same errors as `open_dataset`)."""
     reader = open_dataset(path, split)
     num, num_eps = reader.num_steps, reader.num_episodes

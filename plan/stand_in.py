@@ -1,6 +1,6 @@
 """Deterministic stand-in models with known values, for tests and benchmarks.
 
-The line world: an image's (uniform) pixel intensity is a 1-D position p in [0, 1]. A goal
+The line world: an image's uniform pixel intensity is a 1-D position p in [0, 1]. A goal
 "push the block to k" asks for p = k / 10. Actions "move left|right j" move p by j * STEP; the video
 model interpolates from p to the moved position plus Gaussian noise drawn from its key; the value is
 -steps_to_go = -STEPS_PER_UNIT * |p - k / 10|. The policy samples (direction, j) with logits that
@@ -59,8 +59,9 @@ def render(position, image_shape=(24, 40)) -> jax.Array:
 
 
 def position_of(images) -> jax.Array:
-    """images [..., H, W, 3] -> positions [...] (mean intensity)."""
-    return jnp.mean(images, axis=(-3, -2, -1))
+    """images [..., H, W, 3] -> positions [...]. Read from one pixel (line-world images are uniform)
+    rather than a mean, so that values are bit-exact however the candidates are batched or sharded."""
+    return images[..., 0, 0, 0]
 
 
 def target_of(goal_tokens) -> jax.Array:

@@ -1,0 +1,167 @@
+"""The jitted planner (plan/search.py) against the plain reference and Algorithm 1's rules, on the
+line-world stand-in, whose values are known."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from plan import stand_in
+from plan.config import PlanConfig
+from plan.reference import plan_reference
+from plan.search import plan, select
+
+# Noisy rollouts and a tight clip so that the filter discards, forces and beams get replaced.
+BUNDLE = stand_in.line_bundle(clip_len=3, noise=0.1)
+CONFIG = PlanConfig(beams=2, text_branch=2, video_branch=2, horizon=6, replace_every=2, value_clip=12.0)
+GOALS = [stand_in.goal_text(8), stand_in.goal_text(1)]
+IMAGES = np.asarray(stand_in.render(np.array([0.2, 0.9])) * 255 + 0.5).astype(np.uint8)  # [2, 24, 40, 3]
+KEYS = jax.random.split(jax.random.key(0), 2)
+
+
+def assert_same_plan(p, q):
+    """Every field of two Plans equal; floats to a few ulp (fusion may differ, e.g. by an FMA)."""
+    for field in dataclasses.fields(p):
+        x, y = getattr(p, field.name), getattr(q, field.name)
+        if isinstance(x, list) or x is None:
+            assert x == y, field.name
+        elif x.dtype == np.float32:
+            np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-5, err_msg=field.name)
+        else:
+            np.testing.assert_array_equal(x, y, err_msg=field.name)
+
+
+@pytest.fixture(scope="module")
+def jitted():
+    return plan(BUNDLE, IMAGES, GOALS, CONFIG, KEYS)
+
+
+def test_jitted_equals_reference(jitted):
+    assert jitted.tree_discarded.any() and jitted.tree_forced.any() and jitted.replaced.any()
+    assert_same_plan(jitted, plan_reference(BUNDLE, IMAGES, GOALS, CONFIG, KEYS))
+
+
+def test_plan_shapes(jitted):
+    n, h, b, a, d, s = 2, CONFIG.horizon, CONFIG.beams, CONFIG.text_branch, CONFIG.video_branch, 3
+    assert jitted.video.shape == (n, 1 + h * s, 24, 40, 3) and jitted.video.dtype == np.uint8
+    assert jitted.tree_clips.shape == (n, h, b, a, d, s, 24, 40, 3)
+    assert jitted.tree_actions.shape == (n, h, b, a)
+    assert len(jitted.text) == n and all(len(t) == h for t in jitted.text)
+    np.testing.assert_array_equal(jitted.video[:, 0], IMAGES)
+
+
+def test_select_hand_set_values():
+    values = jnp.array([[-10.0, 30.0, -5.0, 100.0], [70.0, 90.0, 61.0, 80.0]])  # [2 beams, 4]
+    beam_value = jnp.array([-20.0, 0.0])
+    choice, kept, discarded, forced = select(values, beam_value, 50.0)
+    # Beam 0: jumps 10, 50, 15, 120 -> only 100 is discarded (50 is not > 50); best survivor 30.
+    # Beam 1: jumps 70, 90, 61, 80 -> all discarded; forced to the smallest jump (61).
+    np.testing.assert_array_equal(discarded, [[False, False, False, True], [True, True, True, True]])
+    np.testing.assert_array_equal(choice, [1, 2])
+    np.testing.assert_array_equal(forced, [False, True])
+    np.testing.assert_array_equal(kept, [[True, True, True, False], [False, False, True, False]])
+
+
+def test_filter_discards_exactly_large_jumps(jitted):
+    p = jitted
+    # The value each beam held when step t's candidates were made: after step t-1's replacement.
+    held = np.concatenate([np.repeat(p.initial_values[:, None, None], CONFIG.beams, 2), p.beam_values[:, :-1]], 1)
+    for t in range(1, CONFIG.horizon):
+        for n in range(2):
+            if p.replaced[n, t - 1].any():
+                held[n, t, p.replaced[n, t - 1]] = p.beam_values[n, t - 1].max()
+    jump = p.tree_values - held[..., None, None]  # [N, H, B, A, D]
+    np.testing.assert_array_equal(p.tree_discarded, jump > CONFIG.value_clip)
+    flat_values = p.tree_values.reshape(p.tree_values.shape[:3] + (-1,))
+    flat_jump = jump.reshape(flat_values.shape)
+    forced = p.tree_discarded.reshape(flat_values.shape).all(-1)
+    np.testing.assert_array_equal(p.tree_forced, forced)
+    best_kept = np.where(p.tree_discarded.reshape(flat_values.shape), -np.inf, flat_values).argmax(-1)
+    np.testing.assert_array_equal(p.beam_choice, np.where(forced, flat_jump.argmin(-1), best_kept))
+
+
+def test_replacement_on_schedule(jitted):
+    p = jitted
+    for t in range(CONFIG.horizon):
+        for n in range(2):
+            v = p.beam_values[n, t]
+            due = (t + 1) % CONFIG.replace_every == 0 and v.argmax() != v.argmin()
+            expected = np.zeros(CONFIG.beams, bool)
+            if due:
+                expected[v.argmin()] = True
+            np.testing.assert_array_equal(p.replaced[n, t], expected, err_msg=f"n={n} t={t}")
+
+
+def test_best_valued_beam_is_returned(jitted):
+    p = jitted
+    final = p.beam_values[:, -1]  # [N, B]
+    np.testing.assert_allclose(p.values[:, -1], final.max(-1))
+    goal_tokens = jnp.asarray(BUNDLE.tokenizer.encode(GOALS, BUNDLE.goal_len))
+    last_frame_value = stand_in.value_fn({}, jnp.asarray(p.video[:, -1], jnp.float32) / 255.0, goal_tokens)
+    np.testing.assert_allclose(last_frame_value, p.values[:, -1], atol=0.5)  # uint8 rounding
+    # The plan's text is the tree's actions along its path.
+    for n in range(2):
+        for t in range(CONFIG.horizon):
+            a = p.path_candidate[n, t] // CONFIG.video_branch
+            assert p.text[n][t] == p.tree_actions[n, t, p.path_beam[n, t], a]
+
+
+def test_batched_equals_single_plans(jitted):
+    for n in range(2):
+        single = plan(BUNDLE, IMAGES[n : n + 1], GOALS[n : n + 1], CONFIG, KEYS[n : n + 1])
+        assert single.text[0] == jitted.text[n]
+        np.testing.assert_array_equal(single.video[0], jitted.video[n])
+        np.testing.assert_array_equal(single.replaced[0], jitted.replaced[n])
+        np.testing.assert_allclose(single.tree_values[0], jitted.tree_values[n], rtol=1e-6)
+
+
+def test_sharded_equals_single_device(jitted):
+    assert jax.device_count() == 8
+    one_device = plan(BUNDLE, IMAGES, GOALS, CONFIG, KEYS, devices=jax.devices()[:1])
+    assert_same_plan(jitted, one_device)
+
+
+def test_chunked_video_calls_equal_one_call(jitted):
+    chunked = dataclasses.replace(CONFIG, max_candidates_per_call=3)  # 16 candidates -> 6 chunks, padded
+    assert_same_plan(jitted, plan(BUNDLE, IMAGES, GOALS, chunked, KEYS))
+
+
+def test_no_value_function():
+    bundle = dataclasses.replace(BUNDLE, value_fn=None)
+    config = dataclasses.replace(CONFIG, use_value=False, keep_tree_clips=False)
+    p = plan(bundle, IMAGES, GOALS, config, KEYS)
+    assert p.tree_clips is None and np.isnan(p.values).all() and not p.replaced.any()
+    assert (p.beam_choice < CONFIG.video_branch).all()  # always the first action, a = 0
+    assert p.text[0] == list(p.tree_actions[0, :, 0, 0])  # beam 0, never replaced, is returned
+    assert len(set(p.beam_choice.ravel().tolist())) > 1  # the clip is random
+    assert_same_plan(p, plan_reference(bundle, IMAGES, GOALS, config, KEYS))
+
+
+def test_smallest_budget():
+    config = PlanConfig(beams=1, text_branch=1, video_branch=1, horizon=3, replace_every=1)
+    p = plan(BUNDLE, IMAGES, GOALS, config, KEYS)
+    assert p.video.shape == (2, 1 + 3 * 3, 24, 40, 3) and not p.replaced.any()
+    assert_same_plan(p, plan_reference(BUNDLE, IMAGES, GOALS, config, KEYS))
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(goals=["", stand_in.goal_text(1)]), "goal 0 is empty"),
+        (dict(goals=GOALS[:1]), "1 goals for 2 images"),
+        (dict(images=IMAGES[:, :12]), r"images must be \[N, 24, 40, 3\]"),
+        (dict(images=IMAGES.astype(np.int32)), "uint8 or float32"),
+        (dict(images=IMAGES.astype(np.float32)), r"in \[0, 1\]"),
+        (dict(config=PlanConfig(text_branch=0)), "B\\*A\\*D=0"),
+        (dict(config=PlanConfig(horizon=0)), "horizon must be >= 1"),
+        (dict(bundle=dataclasses.replace(BUNDLE, video_fn=None)), r"no video model \(video_fn is None\)"),
+        (dict(bundle=dataclasses.replace(BUNDLE, value_fn=None)), r"no VLM value \(value_fn is None\)"),
+        (dict(rng=jax.random.split(jax.random.key(0), 3)), "one key or 2 keys"),
+    ],
+)
+def test_bad_inputs_raise_one_clear_error(kwargs, message):
+    args = dict(bundle=BUNDLE, images=IMAGES, goals=GOALS, config=CONFIG, rng=KEYS) | kwargs
+    with pytest.raises(ValueError, match=message):
+        plan(**args)

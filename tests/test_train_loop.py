@@ -179,10 +179,11 @@ def test_sharded_step_matches_single_device():
     state0 = loop.create_train_state(init_fn(jax.random.PRNGKey(0)), tx, jax.random.PRNGKey(1))
     host_batches = [batch_fn(np.random.default_rng(s), 16) for s in range(2)]
 
-    def two_steps(devices):
+    def two_steps(devices, fsdp=False):
         mesh = sharding.make_mesh(devices)
-        shardings = sharding.param_shardings(state0, mesh)
-        jitted = jax.jit(step_fn, in_shardings=(shardings, sharding.batch_sharding(mesh)))
+        shardings = sharding.param_shardings(state0, mesh, fsdp=fsdp, min_fsdp_size=64)
+        jitted = jax.jit(step_fn, in_shardings=(shardings, sharding.batch_sharding(mesh)),
+                         out_shardings=(shardings, sharding.replicated(mesh)))
         state = jax.device_put(state0, shardings)
         for host_batch in host_batches:
             batch = sharding.shard_batch(host_batch, mesh)
@@ -192,10 +193,14 @@ def test_sharded_step_matches_single_device():
     assert len(jax.devices()) == 8
     sharded, sharded_metrics, batch = two_steps(jax.devices())
     assert len(batch["x"].sharding.device_set) == 8
+    fsdp, fsdp_metrics, _ = two_steps(jax.devices(), fsdp=True)
+    assert fsdp.params["w1"].sharding.spec == jax.sharding.PartitionSpec(None, "data")  # [4, 32]
+    assert fsdp.opt_state[1][0].mu["w1"].sharding.spec == fsdp.params["w1"].sharding.spec
     single, single_metrics, _ = two_steps(jax.devices()[:1])
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6),
-                 (sharded.params, sharded.ema_params, sharded_metrics["loss"]),
-                 (single.params, single.ema_params, single_metrics["loss"]))
+    for other, other_metrics in ((sharded, sharded_metrics), (fsdp, fsdp_metrics)):
+        jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6),
+                     (other.params, other.ema_params, other_metrics["loss"]),
+                     (single.params, single.ema_params, single_metrics["loss"]))
     assert int(sharded.step) == 2
 
 

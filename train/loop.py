@@ -251,7 +251,7 @@ def train_and_evaluate(
     wall_start = time.perf_counter()
     _check_config(config)
     workdir = os.path.abspath(workdir)
-    ckpt_dir = os.path.join(workdir, "checkpoints")
+    ckpt_dir = checkpoint.checkpoint_dir(workdir)
     os.makedirs(workdir, exist_ok=True)
     config_dict = config.to_dict()
     num_steps = config.num_steps

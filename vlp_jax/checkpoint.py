@@ -26,6 +26,7 @@ CONFIG_ITEM = "config"
 EXTRAS_ITEM = "extras"
 _JSON_ITEMS = (CONFIG_ITEM, EXTRAS_ITEM)
 INFERENCE_ITEMS = ("params", "ema_params")
+CHECKPOINT_SUBDIR = "checkpoints"
 
 
 class CheckpointNotFoundError(FileNotFoundError):
@@ -45,6 +46,11 @@ class Restored(NamedTuple):
     state: dict[str, PyTree]  # item name -> pytree
     config: dict
     extras: dict
+
+
+def checkpoint_dir(workdir: str | os.PathLike) -> str:
+    """Where a training run in `workdir` keeps its checkpoints."""
+    return os.path.join(os.path.abspath(workdir), CHECKPOINT_SUBDIR)
 
 
 def _as_json(value: Mapping, what: str) -> dict:
@@ -169,7 +175,8 @@ def restore_params(
     """Restore `items` (default params and ema_params) of the latest (or given) step for inference.
 
     Needs neither the optimiser nor the model: pytrees come back as saved (nested dicts of
-    arrays on the default device), alongside the saved config and extras.
+    arrays on the default device), alongside the saved config and extras. `items=()` reads
+    only the config and extras.
     """
     return _restore(directory, {name: None for name in items}, step)
 

@@ -27,13 +27,12 @@ from collections.abc import Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding
+from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from plan.config import PlanConfig
 from vlp_jax.bundle import Bundle
-
-CANDIDATES = "candidates"  # name of the mesh axis the flat candidate axis is sharded over
+from vlp_jax.sharding import DATA_AXIS, make_mesh
 
 
 @dataclasses.dataclass
@@ -152,10 +151,10 @@ def _check_shape(name: str, array, expected: tuple):
 def _program(propose_fn, video_fn, value_fn, clip_len: int, config: PlanConfig, devices: tuple):
     """The whole search, jitted once per (models, config, devices); jax.jit caches per shape."""
     B, A, D, H, S = config.beams, config.text_branch, config.video_branch, config.horizon, clip_len
-    mesh = Mesh(np.asarray(devices), (CANDIDATES,))
+    mesh = make_mesh(devices)
 
-    def shard(x, chunked: bool = False):
-        spec = P(None, CANDIDATES) if chunked else P(CANDIDATES)
+    def shard(x, chunked: bool = False):  # the flat candidate axis over the mesh's one axis
+        spec = P(None, DATA_AXIS) if chunked else P(DATA_AXIS)
         return jax.lax.with_sharding_constraint(x, NamedSharding(mesh, spec))
 
     def propose_row(params, key, image, goal):  # image [h, w, 3], goal [Lg] -> [La]

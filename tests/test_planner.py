@@ -165,3 +165,19 @@ def test_bad_inputs_raise_one_clear_error(kwargs, message):
     args = dict(bundle=BUNDLE, images=IMAGES, goals=GOALS, config=CONFIG, rng=KEYS) | kwargs
     with pytest.raises(ValueError, match=message):
         plan(**args)
+
+
+def test_viz_writes_gif_and_tree(jitted, tmp_path):
+    from PIL import Image
+
+    from plan import viz
+
+    captions = viz.plan_captions(jitted, 1, GOALS[1])
+    assert len(captions) == jitted.video.shape[1] and captions[1].startswith(f"1/6 {jitted.text[1][0]}")
+    gif = Image.open(viz.write_plan_gif(str(tmp_path / "plan.gif"), jitted, 1, GOALS[1]))
+    assert gif.n_frames == jitted.video.shape[1]
+    tree = viz.tree_image(jitted, 1)
+    assert tree.dtype == np.uint8 and tree.shape[0] > CONFIG.horizon * CONFIG.beams * 24 * 3
+    assert (tree == (255, 200, 0)).all(-1).any()  # the returned plan's path is drawn
+    with pytest.raises(ValueError, match="keep_tree_clips=False"):
+        viz.tree_image(dataclasses.replace(jitted, tree_clips=None))

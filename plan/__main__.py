@@ -1,0 +1,121 @@
+"""Plan from one image and a goal; writes plan.gif, tree.png and plan.json to --out.
+
+  python -m plan --bundle DIR --image start.png --goal "put the blocks in a line" --out out/
+  python -m plan --bundle DIR --reset-seed 0 --goal "..." --out out/ --beams 2 --horizon 8
+  python -m plan --stand-in --reset-seed 0 --goal "push the block to 7" --out out/   (no models)
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+
+import jax
+import numpy as np
+from PIL import Image
+
+from plan import viz
+from plan.config import PlanConfig
+from plan.search import plan
+
+
+def _load_bundle(args):
+    if args.stand_in:
+        from plan import stand_in
+
+        return stand_in.line_bundle(clip_len=4)
+    from vlp_jax import bundle as bundle_module
+
+    if not hasattr(bundle_module, "load"):
+        sys.exit("vlp_jax.bundle.load is not available yet: cannot read a bundle directory "
+                 "(use --stand-in to plan with the stand-in models)")
+    return bundle_module.load(args.bundle)
+
+
+def _first_image(args, image_shape) -> np.ndarray:
+    """uint8 [h, w, 3] from --image (resized to the bundle's image_shape) or an environment reset."""
+    h, w = image_shape
+    if args.image:
+        image = Image.open(args.image).convert("RGB")
+        if image.size != (w, h):
+            print(f"resizing {args.image} from {image.size[0]}x{image.size[1]} to {w}x{h}")
+            image = image.resize((w, h), Image.BILINEAR)
+        return np.asarray(image, np.uint8)
+    if args.stand_in:
+        from plan import stand_in
+
+        position = np.random.default_rng(args.reset_seed).uniform(0.0, 1.0)
+        return np.asarray(stand_in.render(position, image_shape) * 255 + 0.5).astype(np.uint8)
+    try:
+        from envs.tabletop import TabletopEnv
+    except ImportError as error:
+        sys.exit(f"--reset-seed needs envs.tabletop.TabletopEnv, which is not importable ({error})")
+    state = TabletopEnv(image_shape=tuple(image_shape)).reset(jax.random.key(args.reset_seed))
+    return np.asarray(state.obs["image"], np.uint8)
+
+
+def _summary(p, goal: str, config: PlanConfig) -> dict:
+    return {
+        "goal": goal,
+        "config": dataclasses.asdict(config),
+        "text": p.text[0],
+        "values": [float(v) for v in p.values[0]],
+        "initial_value": float(p.initial_values[0]),
+        "best_beam": int(p.best_beam[0]),
+        "path_beam": p.path_beam[0].tolist(),
+        "path_candidate": p.path_candidate[0].tolist(),
+        "tree": {
+            "actions": p.tree_actions[0].tolist(),  # [H][B][A]
+            "values": np.where(np.isnan(p.tree_values[0]), None, p.tree_values[0]).tolist(),  # [H][B][A][D]
+            "discarded": p.tree_discarded[0].tolist(),
+            "forced": p.tree_forced[0].tolist(),
+            "beam_choice": p.beam_choice[0].tolist(),
+            "replaced": p.replaced[0].tolist(),
+        },
+    }
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m plan", description=__doc__.splitlines()[0])
+    models = parser.add_mutually_exclusive_group(required=True)
+    models.add_argument("--bundle", help="directory of a trained bundle (vlp_jax.bundle.load)")
+    models.add_argument("--stand-in", action="store_true", help="plan with the line-world stand-ins")
+    start = parser.add_mutually_exclusive_group(required=True)
+    start.add_argument("--image", help="PNG of the first frame")
+    start.add_argument("--reset-seed", type=int, help="take the first frame from an environment reset")
+    parser.add_argument("--goal", required=True, help="the long-horizon language goal")
+    parser.add_argument("--out", required=True, help="output directory")
+    defaults = PlanConfig()
+    parser.add_argument("--beams", type=int, default=defaults.beams)
+    parser.add_argument("--text-branch", type=int, default=defaults.text_branch)
+    parser.add_argument("--video-branch", type=int, default=defaults.video_branch)
+    parser.add_argument("--horizon", type=int, default=defaults.horizon)
+    parser.add_argument("--ddim-steps", type=int, default=defaults.ddim_steps)
+    parser.add_argument("--replace-every", type=int, default=defaults.replace_every)
+    parser.add_argument("--no-value", action="store_true", help="VLP without the value function")
+    parser.add_argument("--seed", type=int, default=0, help="planner rng seed")
+    args = parser.parse_args(argv)
+
+    config = PlanConfig(
+        beams=args.beams, text_branch=args.text_branch, video_branch=args.video_branch,
+        horizon=args.horizon, ddim_steps=args.ddim_steps, replace_every=args.replace_every,
+        use_value=not args.no_value,
+    )
+    bundle = _load_bundle(args)
+    image = _first_image(args, bundle.image_shape)  # [h, w, 3] uint8
+    p = plan(bundle, image[None], [args.goal], config, jax.random.key(args.seed))
+    os.makedirs(args.out, exist_ok=True)
+    print(viz.write_plan_gif(os.path.join(args.out, "plan.gif"), p, 0, args.goal))
+    print(viz.write_tree_png(os.path.join(args.out, "tree.png"), p, 0))
+    with open(os.path.join(args.out, "plan.json"), "w") as f:
+        json.dump(_summary(p, args.goal, config), f, indent=1)
+    print(os.path.join(args.out, "plan.json"))
+    for t, (action, value) in enumerate(zip(p.text[0], p.values[0], strict=True)):
+        print(f"{t + 1:3d}  {action:40s}  value {value:8.2f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -152,7 +152,8 @@ def init(config, rng) -> dict:
     images = jnp.zeros((1, h, w, 3), jnp.float32)  # [1, H, W, 3]
     goal = jnp.full((1, config.goal_len), BOS, jnp.int32)  # [1, Lg]
     action = jnp.full((1, config.action_len), BOS, jnp.int32)  # [1, La]
-    return VLM(config).init(rng, images, goal, action)["params"]
+    # One compiled program instead of hundreds of eagerly dispatched ops.
+    return jax.jit(lambda r: VLM(config).init(r, images, goal, action)["params"])(rng)
 
 
 def loss(params, config, batch, rng, train: bool = True):

@@ -1,0 +1,177 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from vlp_jax.models import layers, vlm
+from vlp_jax.text import BOS, EOS, PAD, Tokenizer
+
+GOALS = ["group the blocks by color", "put the blocks in a line", "move blocks to the top left"]
+ACTIONS = [
+    "push the red star left",
+    "move the blue cube up",
+    "push the green moon to the yellow star",
+    "slide the red cube down",
+]
+
+
+@pytest.fixture(scope="module")
+def tok():
+    return Tokenizer.build(GOALS + ACTIONS)
+
+
+@pytest.fixture(scope="module")
+def config(tok):
+    c = vlm.vlm_config("tiny")
+    c.vocab_size = tok.vocab_size
+    return c
+
+
+@pytest.fixture(scope="module")
+def batch(tok, config):
+    rng = np.random.default_rng(0)
+    b = 4
+    h, w = config.image_size
+    return {
+        "image": jnp.asarray(rng.random((b, h, w, 3)), jnp.float32),  # [B, H, W, 3]
+        "goal": jnp.asarray(tok.encode([GOALS[i % 3] for i in range(b)], config.goal_len)),
+        "action_text": jnp.asarray(tok.encode(ACTIONS, config.action_len)),  # [B, La]
+        "steps_to_go": jnp.asarray([5.0, 40.0, 80.0, 20.0]),
+    }
+
+
+@pytest.fixture(scope="module")
+def params(config):
+    return vlm.init(config, jax.random.key(0))
+
+
+@pytest.fixture(scope="module")
+def sampler(config):
+    return jax.jit(
+        lambda p, r, x, g, t: vlm.sample_actions(p, config, r, x, g, t, config.action_len)
+    )
+
+
+@pytest.fixture(scope="module")
+def value_fn(config):
+    return jax.jit(lambda p, x, g: vlm.predict_steps_to_go(p, config, x, g))
+
+
+def test_configs():
+    sizes = {}
+    for name in ("tiny", "small", "paper"):
+        c = vlm.vlm_config(name)
+        shapes = jax.eval_shape(lambda c=c: vlm.init(c, jax.random.key(0)))
+        sizes[name] = sum(np.prod(x.shape) for x in jax.tree.leaves(shapes))
+    assert sizes["tiny"] < 1e6 < sizes["small"] < sizes["paper"]
+    with pytest.raises(ValueError, match="tiny"):
+        vlm.vlm_config("huge")
+
+
+def test_text_encoder_masks_padding():
+    enc = layers.TextEncoder(vocab_size=20, width=16, depth=2, heads=2, max_len=10)
+    short = jnp.array([[BOS, 5, 6, EOS]], jnp.int32)
+    padded = jnp.array([[BOS, 5, 6, EOS, PAD, PAD]], jnp.int32)
+    p = jax.jit(enc.init)(jax.random.key(0), padded)
+    apply = jax.jit(enc.apply)
+    emb_short, _ = apply(p, short)
+    emb_padded, mask = apply(p, padded)
+    assert emb_padded.shape == (1, 6, 16)
+    np.testing.assert_array_equal(mask, [[True, True, True, True, False, False]])
+    # PAD keys are masked, so appending PAD leaves the real tokens' embeddings unchanged.
+    np.testing.assert_allclose(emb_padded[:, :4], emb_short, atol=1e-5)
+    with pytest.raises(ValueError, match="max_len"):
+        apply(p, jnp.ones((1, 11), jnp.int32))
+
+
+@pytest.mark.parametrize("size,stages,grid", [((24, 40), (8, 16), 60), ((48, 80), (8, 8, 16), 60)])
+def test_image_encoder_shapes(size, stages, grid):
+    enc = layers.ImageEncoder(width=16, stage_channels=stages)
+    x = jnp.zeros((2, *size, 3), jnp.float32)
+    tokens, pooled = jax.eval_shape(lambda: enc.apply(enc.init(jax.random.key(0), x), x))
+    assert tokens.shape == (2, grid, 16) and pooled.shape == (2, 16)
+    with pytest.raises(ValueError, match="float"):
+        jax.eval_shape(enc.init, jax.random.key(0), jnp.zeros((2, *size, 3), jnp.uint8))
+
+
+def test_loss_and_value_shapes(params, config, batch, value_fn):
+    value, metrics = jax.jit(lambda p: vlm.loss(p, config, batch, jax.random.key(1), False))(params)
+    assert value.shape == () and np.isfinite(value)
+    assert {"text_loss", "value_loss", "value_mae_steps"} <= set(metrics)
+    steps = value_fn(params, batch["image"], batch["goal"])
+    assert steps.shape == (4,) and steps.dtype == jnp.float32
+
+
+def test_sampler_layout_determinism_and_temperature(params, config, batch, sampler):
+    x, g = batch["image"], batch["goal"]
+    a = sampler(params, jax.random.key(1), x, g, 1.0)
+    assert a.shape == (4, config.action_len) and a.dtype == jnp.int32
+    a = np.asarray(a)
+    assert (a[:, 0] == BOS).all()
+    assert ((a == EOS).sum(axis=1) == 1).all()  # every row ends exactly once
+    after = np.cumsum(a == EOS, axis=1) - (a == EOS) > 0
+    words = a[:, 1:][~after[:, 1:] & (a[:, 1:] != EOS)]
+    assert (a[after] == PAD).all() and (words > 3).all()  # no PAD/BOS/UNK inside a sentence
+    np.testing.assert_array_equal(sampler(params, jax.random.key(1), x, g, 1.0), a)
+    assert not np.array_equal(sampler(params, jax.random.key(2), x, g, 1.0), a)
+    greedy = sampler(params, jax.random.key(1), x, g, 0.0)
+    np.testing.assert_array_equal(sampler(params, jax.random.key(2), x, g, 0.0), greedy)
+
+
+def test_overfit_tiny_batch(params, config, batch, sampler, value_fn):
+    opt = optax.adam(3e-3)
+
+    @jax.jit
+    def update(p, state, rng):
+        (_, m), grads = jax.value_and_grad(vlm.loss, has_aux=True)(p, config, batch, rng)
+        updates, state = opt.update(grads, state, p)
+        return optax.apply_updates(p, updates), state, m
+
+    p, state = params, opt.init(params)
+    first = None
+    for i in range(50):
+        p, state, m = update(p, state, jax.random.key(i))
+        first = m if first is None else first
+    assert m["text_loss"] < 0.25 * first["text_loss"]
+    assert m["value_loss"] < 0.25 * first["value_loss"]
+    greedy = sampler(p, jax.random.key(0), batch["image"], batch["goal"], 0.0)
+    assert vlm.token_accuracy(greedy, batch["action_text"]) > 0.9
+    steps = value_fn(p, batch["image"], batch["goal"])
+    assert vlm.value_mae(steps, batch["steps_to_go"]) < 10.0
+
+
+def test_metrics():
+    labels = np.array([[BOS, 5, 6, EOS, PAD], [BOS, 7, EOS, PAD, PAD]])
+    same_but_junk = np.array([[BOS, 5, 6, EOS, 9, 9], [BOS, 7, EOS, PAD, 4, 4]])
+    assert vlm.exact_match(same_but_junk, labels) == 1.0
+    one_wrong = np.array([[BOS, 5, 8, EOS], [BOS, 7, EOS, PAD]])
+    assert vlm.exact_match(one_wrong, labels) == 0.5
+    assert np.isclose(vlm.token_accuracy(one_wrong, labels), 4 / 5)
+    assert vlm.value_mae(jnp.array([1.0, 5.0]), jnp.array([2.0, 2.0])) == 2.0
+    with pytest.raises(ValueError):
+        vlm.exact_match(labels[:1], labels)
+
+
+def test_bad_inputs_raise(params, config, batch):
+    x, g = batch["image"], batch["goal"]
+    key = jax.random.key(0)
+    cases = [
+        (lambda: vlm.predict_steps_to_go(params, config, (x * 255).astype(jnp.uint8), g), "uint8"),
+        (lambda: vlm.predict_steps_to_go(params, config, x[0], g), "shape"),
+        (lambda: vlm.predict_steps_to_go(params, config, x[:, :12], g), "shape"),
+        (lambda: vlm.predict_steps_to_go(params, config, x, g.astype(jnp.float32)), "int32"),
+        (lambda: vlm.predict_steps_to_go(params, config, x[:2], g), "batch sizes"),
+        (lambda: vlm.predict_steps_to_go(params, config, x, jnp.ones((4, 40), jnp.int32)), "<="),
+        (lambda: vlm.sample_actions(params, config, key, x, g, 0.0, 99), "max_len"),
+        (lambda: vlm.loss(params, config, {"image": x, "goal": g}, key), "lacks"),
+    ]
+    for fn, message in cases:
+        with pytest.raises(ValueError, match=message):
+            fn()
+
+
+def test_flops_per_sample(config):
+    assert vlm.flops_per_sample(config, "value", batch_size=2) > 1e5
+    with pytest.raises(ValueError, match="mode"):
+        vlm.flops_per_sample(config, "decode")

@@ -1,0 +1,174 @@
+"""Low-level policies that turn plans into 2-D end-effector actions (metres).
+
+One module family, three kinds (`config.kind`):
+  * "goal": goal-conditioned policy pi_c(x_t, x_goal) -> u_t that executes each plan frame
+    (LAVA-like: a ResNet-style encoder for the observation, a second one for the goal image,
+    tokens fused by transformer layers, MLP head);
+  * "inverse": inverse dynamics (x_t, x_{t+1}) -> u_t, the same network with its own params;
+  * "language": language-conditioned behaviour cloning (x_t, text) -> u_t, for the LAVA-style
+    baseline (long-horizon goal) and the text-only-planner baseline (short-horizon instruction).
+
+Actions are regressed in units of `config.action_scale` metres with a tanh-bounded head, so the
+policy can never command more than `action_scale` per axis.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import ml_collections
+
+from vlp_jax.models.layers import (
+    ImageEncoder,
+    TextEncoder,
+    TransformerBlock,
+    check_batch,
+    check_images,
+    check_tokens,
+)
+from vlp_jax.text import BOS
+
+KINDS = ("goal", "inverse", "language")
+
+
+def policy_config(kind: str, name: str) -> ml_collections.ConfigDict:
+    """Config for a policy `kind` in {"goal", "inverse", "language"} at size tiny/small/paper.
+
+    For "language", `vocab_size` must be set from the tokenizer before `init`.
+    """
+    if kind not in KINDS:
+        raise ValueError(f"unknown policy kind {kind!r}; expected one of {KINDS}")
+    c = ml_collections.ConfigDict()
+    c.kind = kind
+    c.name = name
+    c.image_size = (24, 40)
+    c.action_dim = 2
+    c.action_scale = 0.1  # metres per unit of normalised action; also the per-axis bound
+    c.mlp_ratio = 4
+    c.dropout = 0.0
+    c.vocab_size = 128
+    c.text_len = 16
+    if name == "tiny":
+        c.width, c.heads, c.depth, c.text_depth = 32, 2, 1, 1
+        c.stage_channels, c.blocks_per_stage = (16, 32), 1
+    elif name == "small":
+        c.width, c.heads, c.depth, c.text_depth = 128, 4, 2, 2
+        c.stage_channels, c.blocks_per_stage = (32, 64, 128), 2
+    elif name == "paper":
+        c.width, c.heads, c.depth, c.text_depth = 256, 8, 4, 4
+        c.stage_channels, c.blocks_per_stage = (64, 128, 256), 3
+        c.dropout = 0.1
+    else:
+        raise ValueError(
+            f"unknown policy config {name!r}; expected one of 'tiny', 'small', 'paper'"
+        )
+    return c
+
+
+class Policy(nn.Module):
+    """(image, goal image or text tokens) -> normalised action in [-1, 1]^action_dim."""
+
+    config: ml_collections.ConfigDict
+
+    @nn.compact
+    def __call__(self, images, condition, train: bool = False):
+        c = self.config
+        obs, _ = ImageEncoder(
+            c.width, tuple(c.stage_channels), c.blocks_per_stage, name="obs_encoder"
+        )(images)  # [B, N, D]
+        if c.kind == "language":
+            cond, cond_mask = TextEncoder(
+                c.vocab_size,
+                c.width,
+                c.text_depth,
+                c.heads,
+                c.text_len,
+                c.mlp_ratio,
+                c.dropout,
+                name="text_encoder",
+            )(condition, train)  # [B, L, D], [B, L]
+        else:
+            cond, _ = ImageEncoder(
+                c.width, tuple(c.stage_channels), c.blocks_per_stage, name="goal_encoder"
+            )(condition)  # [B, N, D]
+            cond_mask = jnp.ones(cond.shape[:2], bool)
+        types = self.param("type_embedding", nn.initializers.normal(0.02), (2, c.width))
+        x = jnp.concatenate([obs + types[0], cond + types[1]], axis=1)  # [B, N + Nc, D]
+        mask = jnp.concatenate([jnp.ones(obs.shape[:2], bool), cond_mask], axis=1)
+        for _ in range(c.depth):
+            x = TransformerBlock(c.width, c.heads, c.mlp_ratio, c.dropout)(
+                x, key_mask=mask, train=train
+            )
+        w = mask[..., None].astype(x.dtype)
+        pooled = nn.LayerNorm()((x * w).sum(axis=1) / w.sum(axis=1))  # [B, D]
+        h = nn.gelu(nn.Dense(c.width * c.mlp_ratio)(pooled))
+        return jnp.tanh(nn.Dense(c.action_dim)(h))  # [B, action_dim]
+
+
+def _condition_key(config) -> str:
+    return "text" if config.kind == "language" else "goal_image"
+
+
+def _check_inputs(config, images, condition) -> int:
+    if config.kind not in KINDS:
+        raise ValueError(f"config.kind must be one of {KINDS}, got {config.kind!r}")
+    check_images(images, config.image_size, "image")
+    if config.kind == "language":
+        check_tokens(condition, config.text_len, "text")
+    else:
+        check_images(condition, config.image_size, "goal_image")
+    return check_batch(image=images, condition=condition)
+
+
+def init(config, rng) -> dict:
+    """Parameters of the policy for `config` (a pytree)."""
+    h, w = config.image_size
+    images = jnp.zeros((1, h, w, 3), jnp.float32)  # [1, H, W, 3]
+    if config.kind == "language":
+        condition = jnp.full((1, config.text_len), BOS, jnp.int32)  # [1, L]
+    else:
+        condition = images
+    _check_inputs(config, images, condition)
+    # One compiled program instead of hundreds of eagerly dispatched ops.
+    return jax.jit(lambda r: Policy(config).init(r, images, condition)["params"])(rng)
+
+
+def loss(params, config, batch, rng, train: bool = True):
+    """MSE on normalised actions (action / action_scale, clipped to [-1, 1]).
+
+    batch: image f32 [B, H, W, 3] in [0, 1]; goal_image f32 [B, H, W, 3] ("goal": the next plan
+    frame, "inverse": x_{t+1}) or text int32 [B, L] ("language"); action f32 [B, action_dim] in
+    metres. Returns (scalar, metrics).
+    """
+    cond_key = _condition_key(config)
+    missing = {"image", cond_key, "action"} - set(batch)
+    if missing:
+        raise ValueError(f"batch for a {config.kind!r} policy lacks {sorted(missing)}")
+    _check_inputs(config, batch["image"], batch[cond_key])
+    action = batch["action"]
+    if jnp.shape(action) != (jnp.shape(batch["image"])[0], config.action_dim):
+        raise ValueError(
+            f"action: expected [B, {config.action_dim}], got shape {jnp.shape(action)}"
+        )
+    pred = Policy(config).apply(
+        {"params": params},
+        batch["image"],
+        batch[cond_key],
+        train=train,
+        rngs={"dropout": rng} if train else {},
+    )  # [B, action_dim]
+    target = jnp.clip(action.astype(jnp.float32) / config.action_scale, -1.0, 1.0)
+    mse = jnp.mean((pred - target) ** 2)
+    metrics = {
+        "loss": mse,
+        "action_mae_m": jnp.mean(jnp.abs(pred - target)) * config.action_scale,
+    }
+    return mse, metrics
+
+
+def act(params, config, image, goal_image_or_tokens) -> jax.Array:
+    """Action f32 [M, action_dim] in metres for images [M, H, W, 3] f32 and goal images / tokens."""
+    _check_inputs(config, image, goal_image_or_tokens)
+    pred = Policy(config).apply({"params": params}, image, goal_image_or_tokens)
+    return pred * config.action_scale

@@ -1,0 +1,95 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from vlp_jax.models import policy
+from vlp_jax.text import Tokenizer
+
+TEXTS = ["push the red star left", "move the blue cube up", "group the blocks by color"]
+
+
+def make_batch(config, rng, b=4):
+    h, w = config.image_size
+    batch = {
+        "image": jnp.asarray(rng.random((b, h, w, 3)), jnp.float32),  # [B, H, W, 3]
+        # Metres; the last row exceeds action_scale and is clipped in the loss target.
+        "action": jnp.asarray([[0.05, -0.02], [-0.08, 0.03], [0.0, 0.06], [0.2, -0.04]]),
+    }
+    if config.kind == "language":
+        tok = Tokenizer.build(TEXTS)
+        config.vocab_size = tok.vocab_size
+        batch["text"] = jnp.asarray(tok.encode([TEXTS[i % 3] for i in range(b)], config.text_len))
+    else:
+        batch["goal_image"] = jnp.asarray(rng.random((b, h, w, 3)), jnp.float32)
+    return batch
+
+
+def test_configs():
+    for kind in policy.KINDS:
+        sizes = {}
+        for name in ("tiny", "small", "paper"):
+            c = policy.policy_config(kind, name)
+            shapes = jax.eval_shape(lambda c=c: policy.init(c, jax.random.key(0)))
+            sizes[name] = sum(np.prod(x.shape) for x in jax.tree.leaves(shapes))
+        assert sizes["tiny"] < 1e6 < sizes["small"] < sizes["paper"]
+    with pytest.raises(ValueError, match="kind"):
+        policy.policy_config("value", "tiny")
+    with pytest.raises(ValueError, match="tiny"):
+        policy.policy_config("goal", "huge")
+
+
+@pytest.mark.parametrize("kind", policy.KINDS)
+def test_overfit_and_act(kind):
+    config = policy.policy_config(kind, "tiny")
+    batch = make_batch(config, np.random.default_rng(0))
+    cond = batch["text" if kind == "language" else "goal_image"]
+    params = policy.init(config, jax.random.key(0))
+    opt = optax.adam(3e-3)
+
+    @jax.jit
+    def update(p, state, rng):
+        (_, m), grads = jax.value_and_grad(policy.loss, has_aux=True)(p, config, batch, rng)
+        updates, state = opt.update(grads, state, p)
+        return optax.apply_updates(p, updates), state, m
+
+    state = opt.init(params)
+    first = None
+    for i in range(40):
+        params, state, m = update(params, state, jax.random.key(i))
+        first = m if first is None else first
+    assert m["loss"] < 0.2 * first["loss"]
+
+    u = jax.jit(lambda p, x, c: policy.act(p, config, x, c))(params, batch["image"], cond)
+    assert u.shape == (4, 2) and u.dtype == jnp.float32
+    assert (jnp.abs(u) <= config.action_scale).all()  # tanh-bounded, in metres
+    target = jnp.clip(batch["action"], -config.action_scale, config.action_scale)
+    assert jnp.abs(u - target).max() < 0.03
+
+
+def test_bad_inputs_raise():
+    config = policy.policy_config("goal", "tiny")
+    batch = make_batch(config, np.random.default_rng(0))
+    x, goal = batch["image"], batch["goal_image"]
+    key = jax.random.key(0)
+    params = jax.eval_shape(lambda: policy.init(config, key))
+    cases = [
+        (lambda: policy.act(params, config, (x * 255).astype(jnp.uint8), goal), "uint8"),
+        (lambda: policy.act(params, config, x, goal[:, :, :20]), "goal_image"),
+        (lambda: policy.act(params, config, x[0], goal), "shape"),
+        (lambda: policy.act(params, config, x[:2], goal), "batch sizes"),
+        (
+            lambda: policy.loss(params, config, {"image": x, "action": batch["action"]}, key),
+            "lacks",
+        ),
+        (
+            lambda: policy.loss(params, config, {**batch, "action": batch["action"][:, :1]}, key),
+            "action",
+        ),
+    ]
+    lang = policy.policy_config("language", "tiny")
+    cases.append((lambda: policy.act(params, lang, x, goal), "int32"))
+    for fn, message in cases:
+        with pytest.raises(ValueError, match=message):
+            fn()

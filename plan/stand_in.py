@@ -149,12 +149,15 @@ def make_conv_video_fn(clip_len: int):
         frames = jnp.repeat(first_frames[:, None], clip_len, axis=1).reshape(m * clip_len, h, w, 3)
         cond = jnp.repeat(move, clip_len)[:, None, None, None] * jnp.ones((1, h, w, 1))  # [M*S, H, W, 1]
 
-        def denoise(x, c):  # x, frames [M*S, H, W, 3], c [M*S, H, W, 1] -> [M*S, H, W, 3]
-            hidden = jax.nn.relu(_conv(jnp.concatenate([x, frames, c], -1), p["k1"]) + p["b1"])
+        context = jnp.concatenate([frames, frames])  # [2*M*S, H, W, 3], conditional | unconditional
+        guide = jnp.concatenate([cond, jnp.zeros_like(cond)])  # [2*M*S, H, W, 1]
+
+        def denoise(x):  # x [2*M*S, H, W, 3] -> [2*M*S, H, W, 3]
+            hidden = jax.nn.relu(_conv(jnp.concatenate([x, context, guide], -1), p["k1"]) + p["b1"])
             return _conv(hidden, p["k2"])
 
         def body(i, x):
-            both = denoise(jnp.concatenate([x, x]), jnp.concatenate([cond, jnp.zeros_like(cond)]))
+            both = denoise(jnp.concatenate([x, x]))
             eps_cond, eps_uncond = jnp.split(both, 2)
             eps = eps_uncond + guidance * (eps_cond - eps_uncond)
             return x - eps / num_steps

@@ -181,3 +181,17 @@ def test_viz_writes_gif_and_tree(jitted, tmp_path):
     assert (tree == (255, 200, 0)).all(-1).any()  # the returned plan's path is drawn
     with pytest.raises(ValueError, match="keep_tree_clips=False"):
         viz.tree_image(dataclasses.replace(jitted, tree_clips=None))
+
+
+def test_bench_counts_every_denoising_step():
+    from plan.bench import matmul_flops
+    from plan.search import _program, prepare_inputs
+
+    bundle = stand_in.conv_bundle(width=4, clip_len=2, image_shape=(8, 8))
+    config = PlanConfig(beams=1, text_branch=2, video_branch=2, horizon=3, ddim_steps=5)
+    images = np.full((1, 8, 8, 3), 128, np.uint8)
+    f32_images, goal_tokens = prepare_inputs(bundle, images, GOALS[:1], config)
+    program = _program(bundle.propose_fn, bundle.video_fn, bundle.value_fn, 2, config, tuple(jax.devices()))
+    jaxpr = jax.make_jaxpr(program)(bundle.params, f32_images, goal_tokens, KEYS[:1]).jaxpr
+    clips = config.horizon * config.beams * config.text_branch * config.video_branch
+    assert matmul_flops(jaxpr) == clips * stand_in.conv_video_flops(4, 2, (8, 8), 5)

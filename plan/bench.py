@@ -1,0 +1,181 @@
+"""Planner benchmark: wall time, clips/s, model FLOPs, share of a measured bf16 matmul peak, and the
+speed-up of the jitted program over plan/reference.py, side by side in one run.
+
+  python -m plan.bench --out results/plan_bench.json            (paper setting + sweep; accelerator)
+  python -m plan.bench --quick --out /tmp/plan_bench.json       (CPU-sized: tiny horizon and steps)
+  python -m plan.bench --bundle DIR                             (real models instead of stand-ins)
+
+FLOPs: `xla_flops` is XLA's cost_analysis of the compiled plan, which counts a loop body once;
+`model_flops` counts every matmul and convolution in the program's jaxpr, multiplying scan bodies by
+their length (a while loop of unknown trip count is counted once). Fractions of peak use model_flops.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from plan import search, stand_in
+from plan.config import PlanConfig
+from plan.reference import plan_reference
+
+PAPER = PlanConfig()  # B=2, A=4, D=4, H=16, 64 DDIM steps
+SWEEP = ((1, 1, 1), (1, 4, 4), (2, 4, 4), (4, 4, 4), (2, 8, 8))
+QUICK_SWEEP = ((1, 1, 1), (2, 2, 2), (2, 4, 4))
+
+
+def _sub_jaxprs(value):
+    """The jaxprs inside an equation parameter (closed or open, alone or in a tuple)."""
+    if hasattr(value, "eqns"):
+        return [value]
+    if hasattr(value, "jaxpr") and hasattr(value.jaxpr, "eqns"):
+        return [value.jaxpr]
+    if isinstance(value, tuple | list):
+        return [j for v in value for j in _sub_jaxprs(v)]
+    return []
+
+
+def matmul_flops(jaxpr) -> float:
+    """FLOPs of every dot_general and conv_general_dilated in `jaxpr`, scans times their length,
+    conditionals at their most expensive branch."""
+    total = 0.0
+    for eqn in jaxpr.eqns:
+        name = eqn.primitive.name
+        out = eqn.outvars[0].aval.shape if eqn.outvars else ()
+        if name == "dot_general":
+            (contract, _), _ = eqn.params["dimension_numbers"]
+            lhs = eqn.invars[0].aval.shape
+            total += 2.0 * math.prod(out) * math.prod(lhs[i] for i in contract)
+        elif name == "conv_general_dilated":
+            rhs = eqn.invars[1].aval.shape
+            spec = eqn.params["dimension_numbers"].rhs_spec  # (out features, in features, *spatial)
+            total += 2.0 * math.prod(out) * rhs[spec[1]] * math.prod(rhs[i] for i in spec[2:])
+        inner = [matmul_flops(j) for v in eqn.params.values() for j in _sub_jaxprs(v)]
+        if name == "cond":
+            total += max(inner, default=0.0)
+        else:
+            total += sum(inner) * (eqn.params["length"] if name == "scan" else 1)
+    return total
+
+
+def matmul_peak(n: int, repeats: int = 5) -> float:
+    """Measured bf16 FLOP/s of an [n, n] @ [n, n] product on the default device (best of repeats)."""
+    a = jax.random.normal(jax.random.key(0), (n, n), jnp.bfloat16)
+    dot = jax.jit(lambda x, y: jnp.dot(x, y, preferred_element_type=jnp.float32))
+    dot(a, a).block_until_ready()
+    best = math.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        dot(a, a).block_until_ready()
+        best = min(best, time.perf_counter() - start)
+    return 2.0 * n**3 / best
+
+
+def _timed(fn, repeats: int) -> float:
+    best = math.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+def bench_config(bundle, config: PlanConfig, problems: int, repeats: int, peak: float,
+                 reference: bool) -> dict:
+    """One row of the table for `config` on `problems` problems."""
+    rng = np.random.default_rng(0)
+    images = np.asarray(stand_in.render(rng.uniform(0, 1, problems), bundle.image_shape) * 255)
+    images = images.astype(np.uint8)  # [N, h, w, 3]
+    goals = [stand_in.goal_text(int(k)) for k in rng.integers(0, 11, problems)]
+    keys = jax.random.split(jax.random.key(1), problems)
+    run = lambda: search.plan(bundle, images, goals, config, keys)
+    start = time.perf_counter()
+    run()  # compiles
+    compile_seconds = time.perf_counter() - start
+    plan_seconds = _timed(run, repeats)
+
+    f32_images, goal_tokens = search.prepare_inputs(bundle, images, goals, config)
+    program = search._program(bundle.propose_fn, bundle.video_fn, bundle.value_fn, bundle.clip_len,
+                              config, tuple(jax.devices()))
+    arguments = (bundle.params, jnp.asarray(f32_images), jnp.asarray(goal_tokens), keys)
+    cost = program.lower(*arguments).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, list | tuple) else cost
+    xla_flops = float(cost.get("flops", float("nan"))) if cost else float("nan")
+    model_flops = matmul_flops(jax.make_jaxpr(program)(*arguments).jaxpr)
+
+    clips = problems * config.horizon * config.beams * config.text_branch * config.video_branch
+    reference_seconds = float("nan")
+    if reference:
+        reference_seconds = _timed(lambda: plan_reference(bundle, images, goals, config, keys), 1)
+    return {
+        "config": dataclasses.asdict(config) | {"problems": problems},
+        "plan_seconds": plan_seconds,
+        "compile_seconds": compile_seconds,
+        "clips_per_second": clips / plan_seconds,
+        "model_flops": model_flops,
+        "xla_flops": xla_flops,
+        "matmul_peak_fraction": model_flops / plan_seconds / peak,
+        "reference_seconds": reference_seconds,
+        "speedup_vs_reference": reference_seconds / plan_seconds,
+    }
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m plan.bench", description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="CPU-sized run: tiny horizon and steps")
+    parser.add_argument("--bundle", help="trained bundle directory (default: conv stand-in models)")
+    parser.add_argument("--out", help="write the rows as JSON here")
+    parser.add_argument("--problems", type=int, default=1, help="N problems planned at once")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--width", type=int, default=64, help="channels of the stand-in video model")
+    parser.add_argument("--no-reference", action="store_true", help="skip the reference timings")
+    args = parser.parse_args(argv)
+
+    if args.bundle:
+        from vlp_jax import bundle as bundle_module
+
+        if not hasattr(bundle_module, "load"):
+            raise SystemExit("vlp_jax.bundle.load is not available yet: run without --bundle")
+        bundle = bundle_module.load(args.bundle)
+    else:
+        bundle = stand_in.conv_bundle(width=8 if args.quick else args.width,
+                                      clip_len=4 if args.quick else 16)
+    base = dataclasses.replace(PAPER, horizon=2, ddim_steps=4) if args.quick else PAPER
+    sweep = QUICK_SWEEP if args.quick else SWEEP
+    configs = [base] + [
+        dataclasses.replace(base, beams=b, text_branch=a, video_branch=d)
+        for b, a, d in sweep if (b, a, d) != (base.beams, base.text_branch, base.video_branch)
+    ]
+    device = f"{jax.device_count()} x {jax.devices()[0].device_kind} ({jax.default_backend()})"
+    peak = matmul_peak(1024 if args.quick or jax.default_backend() == "cpu" else 8192)
+    print(f"device: {device}; measured bf16 matmul peak {peak / 1e12:.2f} TFLOP/s")
+    header = (f"{'B':>2} {'A':>2} {'D':>2} {'H':>3} {'steps':>5} {'plan s':>8} {'compile s':>9} "
+              f"{'clips/s':>9} {'GFLOP/plan':>11} {'peak %':>7} {'ref s':>8} {'speed-up':>8}")
+    print(header)
+    rows = []
+    for config in configs:
+        row = {"device": device} | bench_config(bundle, config, args.problems, args.repeats, peak,
+                                                not args.no_reference)
+        rows.append(row)
+        print(f"{config.beams:>2} {config.text_branch:>2} {config.video_branch:>2} {config.horizon:>3} "
+              f"{config.ddim_steps:>5} {row['plan_seconds']:>8.3f} {row['compile_seconds']:>9.1f} "
+              f"{row['clips_per_second']:>9.1f} {row['model_flops'] / 1e9:>11.2f} "
+              f"{100 * row['matmul_peak_fraction']:>7.2f} {row['reference_seconds']:>8.2f} "
+              f"{row['speedup_vs_reference']:>8.1f}", flush=True)
+    if args.out:
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        with open(args.out, "w") as f:
+            json.dump(rows, f, indent=1)
+        print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

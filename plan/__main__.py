@@ -1,8 +1,8 @@
 """Plan from one image and a goal; writes plan.gif, tree.png and plan.json to --out.
 
-  python -m plan --bundle DIR --image start.png --goal "put the blocks in a line" --out out/
-  python -m plan --bundle DIR --reset-seed 0 --goal "..." --out out/ --beams 2 --horizon 8
-  python -m plan --stand-in --reset-seed 0 --goal "push the block to 7" --out out/   (no models)
+python -m plan --bundle DIR --image start.png --goal "put the blocks in a line" --out out/
+python -m plan --bundle DIR --reset-seed 0 --goal "..." --out out/ --beams 2 --horizon 8
+python -m plan --stand-in --reset-seed 0 --goal "push the block to 7" --out out/   (no models)
 """
 
 from __future__ import annotations
@@ -30,13 +30,15 @@ def _load_bundle(args):
     from vlp_jax import bundle as bundle_module
 
     if not hasattr(bundle_module, "load"):
-        sys.exit("vlp_jax.bundle.load is not available yet: cannot read a bundle directory "
-                 "(use --stand-in to plan with the stand-in models)")
+        sys.exit(
+            "vlp_jax.bundle.load is not available yet: cannot read a bundle directory "
+            "(use --stand-in to plan with the stand-in models)"
+        )
     return bundle_module.load(args.bundle)
 
 
 def _first_image(args, image_shape) -> np.ndarray:
-    """uint8 [h, w, 3] from --image (resized to the bundle's image_shape) or an environment reset."""
+    """uint8 [h, w, 3] from --image (resized to the bundle's image_shape) or a reset."""
     h, w = image_shape
     if args.image:
         image = Image.open(args.image).convert("RGB")
@@ -69,7 +71,9 @@ def _summary(p, goal: str, config: PlanConfig) -> dict:
         "path_candidate": p.path_candidate[0].tolist(),
         "tree": {
             "actions": p.tree_actions[0].tolist(),  # [H][B][A]
-            "values": np.where(np.isnan(p.tree_values[0]), None, p.tree_values[0]).tolist(),  # [H][B][A][D]
+            "values": np.where(
+                np.isnan(p.tree_values[0]), None, p.tree_values[0]
+            ).tolist(),  # [H][B][A][D]
             "discarded": p.tree_discarded[0].tolist(),
             "forced": p.tree_forced[0].tolist(),
             "beam_choice": p.beam_choice[0].tolist(),
@@ -82,10 +86,14 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="python -m plan", description=__doc__.splitlines()[0])
     models = parser.add_mutually_exclusive_group(required=True)
     models.add_argument("--bundle", help="directory of a trained bundle (vlp_jax.bundle.load)")
-    models.add_argument("--stand-in", action="store_true", help="plan with the line-world stand-ins")
+    models.add_argument(
+        "--stand-in", action="store_true", help="plan with the line-world stand-ins"
+    )
     start = parser.add_mutually_exclusive_group(required=True)
     start.add_argument("--image", help="PNG of the first frame")
-    start.add_argument("--reset-seed", type=int, help="take the first frame from an environment reset")
+    start.add_argument(
+        "--reset-seed", type=int, help="take the first frame from an environment reset"
+    )
     parser.add_argument("--goal", required=True, help="the long-horizon language goal")
     parser.add_argument("--out", required=True, help="output directory")
     defaults = PlanConfig()
@@ -100,8 +108,12 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
 
     config = PlanConfig(
-        beams=args.beams, text_branch=args.text_branch, video_branch=args.video_branch,
-        horizon=args.horizon, ddim_steps=args.ddim_steps, replace_every=args.replace_every,
+        beams=args.beams,
+        text_branch=args.text_branch,
+        video_branch=args.video_branch,
+        horizon=args.horizon,
+        ddim_steps=args.ddim_steps,
+        replace_every=args.replace_every,
         use_value=not args.no_value,
     )
     bundle = _load_bundle(args)

@@ -7,7 +7,8 @@ speed-up of the jitted program over plan/reference.py, side by side in one run.
 
 FLOPs: `xla_flops` is XLA's cost_analysis of the compiled plan, which counts a loop body once;
 `model_flops` counts every matmul and convolution in the program's jaxpr, multiplying scan bodies by
-their length (a while loop of unknown trip count is counted once). Fractions of peak use model_flops.
+their length (a while loop of unknown trip count is counted once). Peak fractions use
+model_flops.
 """
 
 from __future__ import annotations
@@ -67,7 +68,7 @@ def matmul_flops(jaxpr) -> float:
 
 
 def matmul_peak(n: int, repeats: int = 5) -> float:
-    """Measured bf16 FLOP/s of an [n, n] @ [n, n] product on the default device (best of repeats)."""
+    """Measured bf16 FLOP/s of an [n, n] @ [n, n] product on the default device (best time)."""
     a = jax.random.normal(jax.random.key(0), (n, n), jnp.bfloat16)
     dot = jax.jit(lambda x, y: jnp.dot(x, y, preferred_element_type=jnp.float32))
     dot(a, a).block_until_ready()
@@ -88,8 +89,9 @@ def _timed(fn, repeats: int) -> float:
     return best
 
 
-def bench_config(bundle, config: PlanConfig, problems: int, repeats: int, peak: float,
-                 reference: bool) -> dict:
+def bench_config(
+    bundle, config: PlanConfig, problems: int, repeats: int, peak: float, reference: bool
+) -> dict:
     """One row of the table for `config` on `problems` problems."""
     rng = np.random.default_rng(0)
     images = np.asarray(stand_in.render(rng.uniform(0, 1, problems), bundle.image_shape) * 255)
@@ -103,8 +105,14 @@ def bench_config(bundle, config: PlanConfig, problems: int, repeats: int, peak: 
     plan_seconds = _timed(run, repeats)
 
     f32_images, goal_tokens = search.prepare_inputs(bundle, images, goals, config)
-    program = search._program(bundle.propose_fn, bundle.video_fn, bundle.value_fn, bundle.clip_len,
-                              config, tuple(jax.devices()))
+    program = search._program(
+        bundle.propose_fn,
+        bundle.video_fn,
+        bundle.value_fn,
+        bundle.clip_len,
+        config,
+        tuple(jax.devices()),
+    )
     arguments = (bundle.params, jnp.asarray(f32_images), jnp.asarray(goal_tokens), keys)
     cost = program.lower(*arguments).compile().cost_analysis()
     cost = cost[0] if isinstance(cost, list | tuple) else cost
@@ -129,13 +137,19 @@ def bench_config(bundle, config: PlanConfig, problems: int, repeats: int, peak: 
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m plan.bench", description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="CPU-sized run: tiny horizon and steps")
+    parser = argparse.ArgumentParser(
+        prog="python -m plan.bench", description=__doc__.splitlines()[0]
+    )
+    parser.add_argument(
+        "--quick", action="store_true", help="CPU-sized run: tiny horizon and steps"
+    )
     parser.add_argument("--bundle", help="trained bundle directory (default: conv stand-in models)")
     parser.add_argument("--out", help="write the rows as JSON here")
     parser.add_argument("--problems", type=int, default=1, help="N problems planned at once")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--width", type=int, default=64, help="channels of the stand-in video model")
+    parser.add_argument(
+        "--width", type=int, default=64, help="channels of the stand-in video model"
+    )
     parser.add_argument("--no-reference", action="store_true", help="skip the reference timings")
     args = parser.parse_args(argv)
 
@@ -146,30 +160,39 @@ def main(argv=None) -> None:
             raise SystemExit("vlp_jax.bundle.load is not available yet: run without --bundle")
         bundle = bundle_module.load(args.bundle)
     else:
-        bundle = stand_in.conv_bundle(width=8 if args.quick else args.width,
-                                      clip_len=4 if args.quick else 16)
+        bundle = stand_in.conv_bundle(
+            width=8 if args.quick else args.width, clip_len=4 if args.quick else 16
+        )
     base = dataclasses.replace(PAPER, horizon=2, ddim_steps=4) if args.quick else PAPER
     sweep = QUICK_SWEEP if args.quick else SWEEP
     configs = [base] + [
         dataclasses.replace(base, beams=b, text_branch=a, video_branch=d)
-        for b, a, d in sweep if (b, a, d) != (base.beams, base.text_branch, base.video_branch)
+        for b, a, d in sweep
+        if (b, a, d) != (base.beams, base.text_branch, base.video_branch)
     ]
     device = f"{jax.device_count()} x {jax.devices()[0].device_kind} ({jax.default_backend()})"
     peak = matmul_peak(1024 if args.quick or jax.default_backend() == "cpu" else 8192)
     print(f"device: {device}; measured bf16 matmul peak {peak / 1e12:.2f} TFLOP/s")
-    header = (f"{'B':>2} {'A':>2} {'D':>2} {'H':>3} {'steps':>5} {'plan s':>8} {'compile s':>9} "
-              f"{'clips/s':>9} {'GFLOP/plan':>11} {'peak %':>7} {'ref s':>8} {'speed-up':>8}")
+    header = (
+        f"{'B':>2} {'A':>2} {'D':>2} {'H':>3} {'steps':>5} {'plan s':>8} {'compile s':>9} "
+        f"{'clips/s':>9} {'GFLOP/plan':>11} {'peak %':>7} {'ref s':>8} {'speed-up':>8}"
+    )
     print(header)
     rows = []
     for config in configs:
-        row = {"device": device} | bench_config(bundle, config, args.problems, args.repeats, peak,
-                                                not args.no_reference)
+        row = {"device": device} | bench_config(
+            bundle, config, args.problems, args.repeats, peak, not args.no_reference
+        )
         rows.append(row)
-        print(f"{config.beams:>2} {config.text_branch:>2} {config.video_branch:>2} {config.horizon:>3} "
-              f"{config.ddim_steps:>5} {row['plan_seconds']:>8.3f} {row['compile_seconds']:>9.1f} "
-              f"{row['clips_per_second']:>9.1f} {row['model_flops'] / 1e9:>11.2f} "
-              f"{100 * row['matmul_peak_fraction']:>7.2f} {row['reference_seconds']:>8.2f} "
-              f"{row['speedup_vs_reference']:>8.1f}", flush=True)
+        print(
+            f"{config.beams:>2} {config.text_branch:>2} {config.video_branch:>2} "
+            f"{config.horizon:>3} "
+            f"{config.ddim_steps:>5} {row['plan_seconds']:>8.3f} {row['compile_seconds']:>9.1f} "
+            f"{row['clips_per_second']:>9.1f} {row['model_flops'] / 1e9:>11.2f} "
+            f"{100 * row['matmul_peak_fraction']:>7.2f} {row['reference_seconds']:>8.2f} "
+            f"{row['speedup_vs_reference']:>8.1f}",
+            flush=True,
+        )
     if args.out:
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
         with open(args.out, "w") as f:

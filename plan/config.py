@@ -12,10 +12,10 @@ class PlanConfig:
     beams B, text_branch A (actions proposed per beam), video_branch D (clips per action), horizon H
     (planning steps; the plan has 1 + H * S frames). Every `replace_every` steps the worst beam is
     replaced by a copy of the best. A candidate whose value exceeds its beam's current value by more
-    than `value_clip` (in steps-to-go) is discarded, which stops the planner from exploiting the value
-    function. `use_value=False` is the paper's "VLP (No Value Function)": each beam takes the policy's
-    first action and a random one of its clips. `max_candidates_per_call` bounds how many clips one
-    video-model call generates (None: all N * B * A * D at once)."""
+    than `value_clip` (in steps-to-go) is discarded, which stops the planner from exploiting the
+    value function. `use_value=False` is the paper's "VLP (No Value Function)": each beam takes the
+    policy's first action and a random one of its clips. `max_candidates_per_call` bounds how many
+    clips one video-model call generates (None: all N * B * A * D at once)."""
 
     beams: int = 2
     text_branch: int = 4
@@ -36,7 +36,14 @@ class PlanConfig:
 
     def validate(self) -> PlanConfig:
         """Raises ValueError naming the first bad field; returns self."""
-        for name in ("beams", "text_branch", "video_branch", "horizon", "replace_every", "ddim_steps"):
+        for name in (
+            "beams",
+            "text_branch",
+            "video_branch",
+            "horizon",
+            "replace_every",
+            "ddim_steps",
+        ):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool):
                 raise ValueError(f"PlanConfig.{name} must be an int, got {value!r}")
@@ -61,5 +68,7 @@ class PlanConfig:
             raise ValueError(f"PlanConfig.temperature must be >= 0, got {self.temperature}")
         m = self.max_candidates_per_call
         if m is not None and (not isinstance(m, int) or isinstance(m, bool) or m < 1):
-            raise ValueError(f"PlanConfig.max_candidates_per_call must be None or an int >= 1, got {m!r}")
+            raise ValueError(
+                f"PlanConfig.max_candidates_per_call must be None or an int >= 1, got {m!r}"
+            )
         return self

@@ -15,7 +15,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from plan.config import PlanConfig
-from plan.search import Plan, assemble_plan, frames_to_uint8, prepare_inputs, problem_keys, step_keys
+from plan.search import (
+    Plan,
+    assemble_plan,
+    frames_to_uint8,
+    prepare_inputs,
+    problem_keys,
+    step_keys,
+)
 from vlp_jax.bundle import Bundle
 
 
@@ -40,24 +47,54 @@ def _plan_one(bundle: Bundle, image, goal, key, config: PlanConfig) -> dict:
 
     initial = value_of(image) if config.use_value else np.float32(np.nan)
     beams = [
-        dict(last=image, value=initial, frames=[], tokens=[], values=[], path_beam=[], path_candidate=[])
+        dict(
+            last=image,
+            value=initial,
+            frames=[],
+            tokens=[],
+            values=[],
+            path_beam=[],
+            path_candidate=[],
+        )
         for _ in range(B)
     ]
-    tree = {k: [] for k in ("actions", "values", "kept", "discarded", "forced", "choice",
-                            "beam_values", "replaced", "clips")}
+    tree = {
+        k: []
+        for k in (
+            "actions",
+            "values",
+            "kept",
+            "discarded",
+            "forced",
+            "choice",
+            "beam_values",
+            "replaced",
+            "clips",
+        )
+    }
     for t in range(H):
         k_propose, k_video, k_pick = step_keys(key, t, config)
         step = {k: [] for k in tree}
         for b, beam in enumerate(beams):
             actions = [
-                np.asarray(propose(params, k_propose[b, a], beam["last"][None], goal, config.temperature)[0])
+                np.asarray(
+                    propose(params, k_propose[b, a], beam["last"][None], goal, config.temperature)[
+                        0
+                    ]
+                )
                 for a in range(A)
             ]
             clips, values = [], []
             for a in range(A):
                 for d in range(D):
-                    clip = video(params, k_video[b, a, d], beam["last"][None], actions[a][None],
-                                 config.ddim_steps, config.guidance)[0]  # [S, h, w, 3]
+                    clip = video(
+                        params,
+                        k_video[b, a, d],
+                        beam["last"][None],
+                        actions[a][None],
+                        config.ddim_steps,
+                        config.guidance,
+                    )[0]  # [S, h, w, 3]
                     clips.append(clip)
                     values.append(value_of(clip[-1]) if config.use_value else np.float32(np.nan))
             discarded = [False] * (A * D)
@@ -96,7 +133,9 @@ def _plan_one(bundle: Bundle, image, goal, key, config: PlanConfig) -> dict:
             step["forced"].append(forced)
             step["choice"].append(choice)
             step["beam_values"].append(beam["value"])
-            step["clips"].append(np.asarray(frames_to_uint8(jnp.stack(clips))).reshape((A, D) + chosen.shape))
+            step["clips"].append(
+                np.asarray(frames_to_uint8(jnp.stack(clips))).reshape((A, D) + chosen.shape)
+            )
         replaced = [False] * B
         if config.use_value and (t + 1) % config.replace_every == 0:
             beam_values = [beam["value"] for beam in beams]
@@ -122,14 +161,14 @@ def _plan_one(bundle: Bundle, image, goal, key, config: PlanConfig) -> dict:
     )
 
 
-def plan_reference(
-    bundle: Bundle, images, goals: Sequence[str], config: PlanConfig, rng
-) -> Plan:
+def plan_reference(bundle: Bundle, images, goals: Sequence[str], config: PlanConfig, rng) -> Plan:
     """Same contract as plan.search.plan, computed one candidate at a time."""
     images, goal_tokens = prepare_inputs(bundle, images, goals, config)
     keys = problem_keys(rng, images.shape[0])
     per_problem = [
-        _plan_one(bundle, jnp.asarray(images[n]), jnp.asarray(goal_tokens[n : n + 1]), keys[n], config)
+        _plan_one(
+            bundle, jnp.asarray(images[n]), jnp.asarray(goal_tokens[n : n + 1]), keys[n], config
+        )
         for n in range(images.shape[0])
     ]
     raw = jax.tree.map(lambda *xs: np.stack(xs), *per_problem)

@@ -3,12 +3,12 @@
 Parallel hill climbing over B beams for H steps. Per step, for every problem n and beam b the VLM
 policy proposes A text actions from the beam's last frame; the video model rolls out D clips per
 action, all N * B * A * D clips in one batched call (chunked with `lax.map` only when
-`max_candidates_per_call` asks); the VLM value scores every clip's last frame; clips whose value jumps
-by more than `value_clip` over the beam's value are discarded (if all of a beam's clips are, the
-smallest jump is kept and the step is marked forced); each beam appends its best clip; every
+`max_candidates_per_call` asks); the VLM value scores every clip's last frame; clips whose value
+jumps by more than `value_clip` over the beam's value are discarded (if all of a beam's clips are,
+the smallest jump is kept and the step is marked forced); each beam appends its best clip; every
 `replace_every` steps the worst beam becomes a copy of the best. The best-valued beam is returned.
 
-Random keys (shared with plan/reference.py, which therefore returns the same plan for the same keys):
+Random keys (shared with plan/reference.py, which so returns the same plan for the same keys):
   problem n:            k_n = rng[n] if N keys are given, else split(rng, N)[n]
   step t:               k_nt = fold_in(k_n, t);  k_propose, k_video, k_pick = split(k_nt, 3)
   action (b, a):        split(k_propose, B * A)[b * A + a]
@@ -51,7 +51,9 @@ class Plan:
     tree_action_tokens: np.ndarray  # int32 [N, H, B, A, La]
     tree_actions: np.ndarray  # object [N, H, B, A], decoded action text
     tree_values: np.ndarray  # f32 [N, H, B, A, D] (NaN without values)
-    tree_kept: np.ndarray  # bool [N, H, B, A, D], eligible for selection (filter survivors, or forced)
+    tree_kept: (
+        np.ndarray
+    )  # bool [N, H, B, A, D], eligible for selection (filter survivors, or forced)
     tree_discarded: np.ndarray  # bool [N, H, B, A, D], removed by the value-jump filter
     tree_forced: np.ndarray  # bool [N, H, B], every candidate discarded; smallest jump taken
     beam_choice: np.ndarray  # int32 [N, H, B], candidate a * D + d appended to each beam
@@ -117,7 +119,9 @@ def prepare_inputs(bundle: Bundle, images, goals: Sequence[str], config: PlanCon
     images = np.asarray(images)
     h, w = bundle.image_shape
     if images.ndim != 4 or images.shape[1:] != (h, w, 3):
-        raise ValueError(f"images must be [N, {h}, {w}, 3] (the bundle's image_shape), got {images.shape}")
+        raise ValueError(
+            f"images must be [N, {h}, {w}, 3] (the bundle's image_shape), got {images.shape}"
+        )
     if images.dtype == np.uint8:
         images = images.astype(np.float32) / 255.0
     elif images.dtype in (np.float32, np.float64):
@@ -130,14 +134,17 @@ def prepare_inputs(bundle: Bundle, images, goals: Sequence[str], config: PlanCon
         raise ValueError(f"goals must be a list of strings, got {type(goals).__name__}")
     goals = list(goals)
     if len(goals) != images.shape[0]:
-        raise ValueError(f"got {len(goals)} goals for {images.shape[0]} images (one goal per image)")
+        raise ValueError(
+            f"got {len(goals)} goals for {images.shape[0]} images (one goal per image)"
+        )
     for i, g in enumerate(goals):
         if not g.strip():
             raise ValueError(f"goal {i} is empty; every problem needs a language goal")
     goal_tokens = np.asarray(bundle.tokenizer.encode(goals, bundle.goal_len), np.int32)
     if goal_tokens.shape != (len(goals), bundle.goal_len):
         raise ValueError(
-            f"tokenizer.encode gave shape {goal_tokens.shape}, expected {(len(goals), bundle.goal_len)}"
+            f"tokenizer.encode gave shape {goal_tokens.shape}, "
+            f"expected {(len(goals), bundle.goal_len)}"
         )
     return images, goal_tokens
 
@@ -180,7 +187,9 @@ def _program(propose_fn, video_fn, value_fn, clip_len: int, config: PlanConfig, 
         def chunked(x):
             return shard(x[pad].reshape((num_chunks, chunk) + x.shape[1:]), chunked=True)
 
-        out = jax.lax.map(lambda c: shard(rows(params, *c)), (chunked(keys), chunked(firsts), chunked(actions)))
+        out = jax.lax.map(
+            lambda c: shard(rows(params, *c)), (chunked(keys), chunked(firsts), chunked(actions))
+        )
         return out.reshape((num_chunks * chunk,) + out.shape[2:])[:m]
 
     def values_of(params, images, goals):  # images [M, h, w, 3], goals [M, Lg] -> [M]
@@ -198,7 +207,9 @@ def _program(propose_fn, video_fn, value_fn, clip_len: int, config: PlanConfig, 
         else:
             initial = jnp.full((n,), jnp.nan, jnp.float32)
         la = jax.eval_shape(
-            lambda: jax.vmap(propose_row, in_axes=(None, 0, 0, 0))(params, keys, images, goal_tokens)
+            lambda: jax.vmap(propose_row, in_axes=(None, 0, 0, 0))(
+                params, keys, images, goal_tokens
+            )
         ).shape[-1]
         carry = dict(
             last=jnp.broadcast_to(images[:, None], (n, B) + frame),  # [N, B, h, w, 3]
@@ -224,13 +235,18 @@ def _program(propose_fn, video_fn, value_fn, clip_len: int, config: PlanConfig, 
             firsts = jnp.broadcast_to(carry["last"][:, :, None, None], (n, B, A, D) + frame)
             actions_d = jnp.broadcast_to(actions[:, :, :, None], (n, B, A, D, la))
             clips = videos(
-                params, k_video.reshape(-1), firsts.reshape((-1,) + frame), actions_d.reshape(-1, la)
+                params,
+                k_video.reshape(-1),
+                firsts.reshape((-1,) + frame),
+                actions_d.reshape(-1, la),
             )  # [M = N*B*A*D, S, h, w, 3]
             if config.use_value:
                 goals_m = jnp.broadcast_to(goal_tokens[:, None, None, None], (n, B, A, D, lg))
                 cand_values = values_of(params, clips[:, -1], goals_m.reshape(-1, lg))
                 cand_values = cand_values.reshape(n, B, A * D)  # [N, B, A*D]
-                choice, kept, discarded, forced = select(cand_values, carry["value"], config.value_clip)
+                choice, kept, discarded, forced = select(
+                    cand_values, carry["value"], config.value_clip
+                )
             else:
                 cand_values = jnp.full((n, B, A * D), jnp.nan, jnp.float32)
                 pick = jax.vmap(jax.vmap(lambda k: jax.random.randint(k, (), 0, D)))(k_pick)
@@ -239,8 +255,12 @@ def _program(propose_fn, video_fn, value_fn, clip_len: int, config: PlanConfig, 
                 discarded = jnp.zeros((n, B, A * D), bool)
                 forced = jnp.zeros((n, B), bool)
             clips = clips.reshape((n, B, A * D, S) + frame)  # [N, B, A*D, S, h, w, 3]
-            chosen = jnp.take_along_axis(clips, choice[:, :, None, None, None, None, None], 2)[:, :, 0]
-            chosen_action = jnp.take_along_axis(actions, (choice // D)[:, :, None, None], 2)[:, :, 0]
+            chosen = jnp.take_along_axis(clips, choice[:, :, None, None, None, None, None], 2)[
+                :, :, 0
+            ]
+            chosen_action = jnp.take_along_axis(actions, (choice // D)[:, :, None, None], 2)[
+                :, :, 0
+            ]
             new_value = jnp.take_along_axis(cand_values, choice[:, :, None], 2)[:, :, 0]  # [N, B]
             beam_ids = jnp.broadcast_to(jnp.arange(B, dtype=jnp.int32), (n, B))
             carry = dict(

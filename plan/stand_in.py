@@ -55,17 +55,19 @@ def goal_text(target: int) -> str:
 def render(position, image_shape=(24, 40)) -> jax.Array:
     """positions [...] -> images f32 [..., H, W, 3] of uniform intensity."""
     position = jnp.asarray(position, jnp.float32)
-    return jnp.broadcast_to(position[..., None, None, None], position.shape + tuple(image_shape) + (3,))
+    return jnp.broadcast_to(
+        position[..., None, None, None], position.shape + tuple(image_shape) + (3,)
+    )
 
 
 def position_of(images) -> jax.Array:
     """images [..., H, W, 3] -> positions [...]. Read from one pixel (line-world images are uniform)
-    rather than a mean, so that values are bit-exact however the candidates are batched or sharded."""
+    rather than a mean, so that values are bit-exact however candidates are batched or sharded."""
     return images[..., 0, 0, 0]
 
 
 def target_of(goal_tokens) -> jax.Array:
-    """goal_tokens [M, Lg] -> target positions [M] (the last number in the goal, / 10; 0 if none)."""
+    """goal_tokens [M, Lg] -> target positions [M] (last number in the goal / 10; 0 if none)."""
     number = goal_tokens - _NUMBER0
     is_number = (number >= 0) & (number < len(NUMBERS))
     return jnp.max(jnp.where(is_number, number, 0), axis=-1).astype(jnp.float32) / 10.0
@@ -120,7 +122,9 @@ def value_fn(params, images, goal_tokens):
     return -STEPS_PER_UNIT * jnp.abs(position_of(images) - target_of(goal_tokens))
 
 
-def line_bundle(clip_len: int = 4, image_shape=(24, 40), noise: float = NOISE, goal_len: int = 8) -> Bundle:
+def line_bundle(
+    clip_len: int = 4, image_shape=(24, 40), noise: float = NOISE, goal_len: int = 8
+) -> Bundle:
     """The line world as a Bundle (no parameters)."""
     return Bundle(
         params={},
@@ -137,7 +141,9 @@ def line_bundle(clip_len: int = 4, image_shape=(24, 40), noise: float = NOISE, g
 
 def _conv(x, kernel):
     """x [M, H, W, Cin], kernel [3, 3, Cin, Cout] -> [M, H, W, Cout] (same padding)."""
-    return jax.lax.conv_general_dilated(x, kernel, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    return jax.lax.conv_general_dilated(
+        x, kernel, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC")
+    )
 
 
 def make_conv_video_fn(clip_len: int):
@@ -147,7 +153,9 @@ def make_conv_video_fn(clip_len: int):
         m, h, w, _ = first_frames.shape
         move = displacement_of(action_tokens)  # [M]
         frames = jnp.repeat(first_frames[:, None], clip_len, axis=1).reshape(m * clip_len, h, w, 3)
-        cond = jnp.repeat(move, clip_len)[:, None, None, None] * jnp.ones((1, h, w, 1))  # [M*S, H, W, 1]
+        cond = jnp.repeat(move, clip_len)[:, None, None, None] * jnp.ones(
+            (1, h, w, 1)
+        )  # [M*S, H, W, 1]
 
         context = jnp.concatenate([frames, frames])  # [2*M*S, H, W, 3], conditional | unconditional
         guide = jnp.concatenate([cond, jnp.zeros_like(cond)])  # [2*M*S, H, W, 1]

@@ -37,10 +37,13 @@ def plan_captions(plan: Plan, index: int = 0, goal: str | None = None) -> list[s
     return captions
 
 
-def write_plan_gif(path: str, plan: Plan, index: int = 0, goal: str | None = None, fps: float = 8.0,
-                   scale: int = 8) -> str:
-    """GIF of problem `index`'s video plan, each frame captioned with its text action. Returns path."""
-    return write_gif(path, plan.video[index], plan_captions(plan, index, goal), fps=fps, scale=scale)
+def write_plan_gif(
+    path: str, plan: Plan, index: int = 0, goal: str | None = None, fps: float = 8.0, scale: int = 8
+) -> str:
+    """GIF of problem `index`'s video plan, each frame captioned with its action. Returns path."""
+    return write_gif(
+        path, plan.video[index], plan_captions(plan, index, goal), fps=fps, scale=scale
+    )
 
 
 def tree_image(plan: Plan, index: int = 0, scale: int = 3) -> np.ndarray:
@@ -74,8 +77,17 @@ def tree_image(plan: Plan, index: int = 0, scale: int = 3) -> np.ndarray:
                 x = 90 + c * tile_w
                 chosen = plan.beam_choice[index, t, b] == c
                 on_path = plan.path_beam[index, t] == b and plan.path_candidate[index, t] == c
-                color = _PATH if on_path else (_FORCED if chosen and plan.tree_forced[index, t, b]
-                                               else _CHOSEN if chosen else (200, 200, 200))
+                color = (
+                    _PATH
+                    if on_path
+                    else (
+                        _FORCED
+                        if chosen and plan.tree_forced[index, t, b]
+                        else _CHOSEN
+                        if chosen
+                        else (200, 200, 200)
+                    )
+                )
                 draw.rectangle([x, y, x + w + 2 * border - 1, y + h + 2 * border - 1], fill=color)
                 frame = upscale(clips[t, b, a, d, -1], scale)
                 canvas.paste(Image.fromarray(frame), (x + border, y + border))

@@ -15,9 +15,13 @@ from plan.search import plan, select
 
 # Noisy rollouts and a tight clip so that the filter discards, forces and beams get replaced.
 BUNDLE = stand_in.line_bundle(clip_len=3, noise=0.1)
-CONFIG = PlanConfig(beams=2, text_branch=2, video_branch=2, horizon=6, replace_every=2, value_clip=12.0)
+CONFIG = PlanConfig(
+    beams=2, text_branch=2, video_branch=2, horizon=6, replace_every=2, value_clip=12.0
+)
 GOALS = [stand_in.goal_text(8), stand_in.goal_text(1)]
-IMAGES = np.asarray(stand_in.render(np.array([0.2, 0.9])) * 255 + 0.5).astype(np.uint8)  # [2, 24, 40, 3]
+IMAGES = np.asarray(stand_in.render(np.array([0.2, 0.9])) * 255 + 0.5).astype(
+    np.uint8
+)  # [2, 24, 40, 3]
 KEYS = jax.random.split(jax.random.key(0), 2)
 
 
@@ -58,7 +62,9 @@ def test_select_hand_set_values():
     choice, kept, discarded, forced = select(values, beam_value, 50.0)
     # Beam 0: jumps 10, 50, 15, 120 -> only 100 is discarded (50 is not > 50); best survivor 30.
     # Beam 1: jumps 70, 90, 61, 80 -> all discarded; forced to the smallest jump (61).
-    np.testing.assert_array_equal(discarded, [[False, False, False, True], [True, True, True, True]])
+    np.testing.assert_array_equal(
+        discarded, [[False, False, False, True], [True, True, True, True]]
+    )
     np.testing.assert_array_equal(choice, [1, 2])
     np.testing.assert_array_equal(forced, [False, True])
     np.testing.assert_array_equal(kept, [[True, True, True, False], [False, False, True, False]])
@@ -67,7 +73,9 @@ def test_select_hand_set_values():
 def test_filter_discards_exactly_large_jumps(jitted):
     p = jitted
     # The value each beam held when step t's candidates were made: after step t-1's replacement.
-    held = np.concatenate([np.repeat(p.initial_values[:, None, None], CONFIG.beams, 2), p.beam_values[:, :-1]], 1)
+    held = np.concatenate(
+        [np.repeat(p.initial_values[:, None, None], CONFIG.beams, 2), p.beam_values[:, :-1]], 1
+    )
     for t in range(1, CONFIG.horizon):
         for n in range(2):
             if p.replaced[n, t - 1].any():
@@ -78,7 +86,9 @@ def test_filter_discards_exactly_large_jumps(jitted):
     flat_jump = jump.reshape(flat_values.shape)
     forced = p.tree_discarded.reshape(flat_values.shape).all(-1)
     np.testing.assert_array_equal(p.tree_forced, forced)
-    best_kept = np.where(p.tree_discarded.reshape(flat_values.shape), -np.inf, flat_values).argmax(-1)
+    best_kept = np.where(p.tree_discarded.reshape(flat_values.shape), -np.inf, flat_values).argmax(
+        -1
+    )
     np.testing.assert_array_equal(p.beam_choice, np.where(forced, flat_jump.argmin(-1), best_kept))
 
 
@@ -99,7 +109,9 @@ def test_best_valued_beam_is_returned(jitted):
     final = p.beam_values[:, -1]  # [N, B]
     np.testing.assert_allclose(p.values[:, -1], final.max(-1))
     goal_tokens = jnp.asarray(BUNDLE.tokenizer.encode(GOALS, BUNDLE.goal_len))
-    last_frame_value = stand_in.value_fn({}, jnp.asarray(p.video[:, -1], jnp.float32) / 255.0, goal_tokens)
+    last_frame_value = stand_in.value_fn(
+        {}, jnp.asarray(p.video[:, -1], jnp.float32) / 255.0, goal_tokens
+    )
     np.testing.assert_allclose(last_frame_value, p.values[:, -1], atol=0.5)  # uint8 rounding
     # The plan's text is the tree's actions along its path.
     for n in range(2):
@@ -124,7 +136,9 @@ def test_sharded_equals_single_device(jitted):
 
 
 def test_chunked_video_calls_equal_one_call(jitted):
-    chunked = dataclasses.replace(CONFIG, max_candidates_per_call=3)  # 16 candidates -> 6 chunks, padded
+    chunked = dataclasses.replace(
+        CONFIG, max_candidates_per_call=3
+    )  # 16 candidates -> 6 chunks, padded
     assert_same_plan(jitted, plan(BUNDLE, IMAGES, GOALS, chunked, KEYS))
 
 
@@ -156,8 +170,14 @@ def test_smallest_budget():
         (dict(images=IMAGES.astype(np.float32)), r"in \[0, 1\]"),
         (dict(config=PlanConfig(text_branch=0)), "B\\*A\\*D=0"),
         (dict(config=PlanConfig(horizon=0)), "horizon must be >= 1"),
-        (dict(bundle=dataclasses.replace(BUNDLE, video_fn=None)), r"no video model \(video_fn is None\)"),
-        (dict(bundle=dataclasses.replace(BUNDLE, value_fn=None)), r"no VLM value \(value_fn is None\)"),
+        (
+            dict(bundle=dataclasses.replace(BUNDLE, video_fn=None)),
+            r"no video model \(video_fn is None\)",
+        ),
+        (
+            dict(bundle=dataclasses.replace(BUNDLE, value_fn=None)),
+            r"no VLM value \(value_fn is None\)",
+        ),
         (dict(rng=jax.random.split(jax.random.key(0), 3)), "one key or 2 keys"),
     ],
 )
@@ -173,7 +193,9 @@ def test_viz_writes_gif_and_tree(jitted, tmp_path):
     from plan import viz
 
     captions = viz.plan_captions(jitted, 1, GOALS[1])
-    assert len(captions) == jitted.video.shape[1] and captions[1].startswith(f"1/6 {jitted.text[1][0]}")
+    assert len(captions) == jitted.video.shape[1] and captions[1].startswith(
+        f"1/6 {jitted.text[1][0]}"
+    )
     gif = Image.open(viz.write_plan_gif(str(tmp_path / "plan.gif"), jitted, 1, GOALS[1]))
     assert gif.n_frames == jitted.video.shape[1]
     tree = viz.tree_image(jitted, 1)
@@ -191,7 +213,9 @@ def test_bench_counts_every_denoising_step():
     config = PlanConfig(beams=1, text_branch=2, video_branch=2, horizon=3, ddim_steps=5)
     images = np.full((1, 8, 8, 3), 128, np.uint8)
     f32_images, goal_tokens = prepare_inputs(bundle, images, GOALS[:1], config)
-    program = _program(bundle.propose_fn, bundle.video_fn, bundle.value_fn, 2, config, tuple(jax.devices()))
+    program = _program(
+        bundle.propose_fn, bundle.video_fn, bundle.value_fn, 2, config, tuple(jax.devices())
+    )
     jaxpr = jax.make_jaxpr(program)(bundle.params, f32_images, goal_tokens, KEYS[:1]).jaxpr
     clips = config.horizon * config.beams * config.text_branch * config.video_branch
     assert matmul_flops(jaxpr) == clips * stand_in.conv_video_flops(4, 2, (8, 8), 5)

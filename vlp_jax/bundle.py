@@ -59,7 +59,9 @@ class Bundle:
             raise ValueError(f"bundle.goal_len must be a positive int, got {self.goal_len!r}")
         shape = tuple(self.image_shape)
         if len(shape) != 2 or not all(isinstance(s, int) and s >= 1 for s in shape):
-            raise ValueError(f"bundle.image_shape must be (H, W) positive ints, got {self.image_shape!r}")
+            raise ValueError(
+                f"bundle.image_shape must be (H, W) positive ints, got {self.image_shape!r}"
+            )
         if not (isinstance(self.clip_len, int) and self.clip_len >= 1):
             raise ValueError(f"bundle.clip_len must be a positive int, got {self.clip_len!r}")
         return self

@@ -148,6 +148,24 @@ def test_restore_params_gives_params_config_and_extras(reference):
     assert restored.state["params"]["w1"].shape == (IN_DIM, 32)
     assert restored.config == toy_config().to_dict()
     assert restored.extras == EXTRAS
+    assert len(restored.state["params"]["w1"].sharding.device_set) == 1
+
+
+def test_restore_params_on_another_topology(reference):
+    # Saved from 8 devices, read by a process that sees one.
+    code = (
+        "import sys, numpy as np; from vlp_jax import checkpoint; "
+        "r = checkpoint.restore_params(sys.argv[1]); "
+        "print(r.step, float(np.asarray(r.state['params']['w1']).sum()))"
+    )
+    env = {**os.environ, "XLA_FLAGS": ""}
+    ckpt_dir = os.path.join(reference[0], "checkpoints")
+    proc = subprocess.run([sys.executable, "-c", code, ckpt_dir], env=env, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    w1 = checkpoint.restore_params(ckpt_dir).state["params"]["w1"]
+    step, total = proc.stdout.split()
+    assert int(step) == 12 and float(total) == pytest.approx(float(np.asarray(w1).sum()))
 
 
 def test_killed_run_resumes_to_identical_params(reference, tmp_path):

@@ -115,6 +115,22 @@ def latest_step(directory: str | os.PathLike) -> int | None:
         return manager.latest_step()
 
 
+def _local_target(manager: ocp.CheckpointManager, step: int, name: str) -> PyTree:
+    """Item `name` as saved, shapes and dtypes only, placed whole on this process's first device.
+
+    Restoring without a target would reuse the saving run's device layout, which fails on
+    any other topology (a checkpoint trained on 8 devices, loaded on 1).
+    """
+    metadata = manager.item_metadata(step)[name]
+    if metadata is None:
+        raise KeyError(f"item {name!r} is missing")
+    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    return jax.tree.map(
+        lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=device),
+        getattr(metadata, "tree", metadata),
+    )
+
+
 def _restore(
     directory: str | os.PathLike, targets: Mapping[str, Any], step: int | None
 ) -> Restored:
@@ -130,11 +146,15 @@ def _restore(
             raise CheckpointNotFoundError(
                 f"no checkpoint for step {step} in {path} (have {sorted(steps)})"
             )
-        args = {
-            name: ocp.args.StandardRestore(target) for name, target in targets.items()
-        }
-        args.update({name: ocp.args.JsonRestore() for name in _JSON_ITEMS})
         try:
+            targets = {
+                name: _local_target(manager, step, name) if target is None else target
+                for name, target in targets.items()
+            }
+            args = {
+                name: ocp.args.StandardRestore(target) for name, target in targets.items()
+            }
+            args.update({name: ocp.args.JsonRestore() for name in _JSON_ITEMS})
             out = manager.restore(step, args=ocp.args.Composite(**args))
             restored = {name: out[name] for name in (*targets, *_JSON_ITEMS)}
         except Exception as e:  # Orbax/tensorstore raise many types for unreadable files.

@@ -8,7 +8,7 @@ Y_MIN, Y_MAX = -0.3048, 0.3048
 BOARD_CENTER = np.array([(X_MIN + X_MAX) / 2, 0.0], np.float32)
 
 # Collision radii (all collision is planar circle-circle: spheres on planar joints).
-BLOCK_RADIUS = 0.025
+BLOCK_RADIUS = 0.03
 PUSHER_RADIUS = 0.012
 
 # Control.
@@ -16,6 +16,11 @@ CTRL_DT = 0.1  # 10 Hz control
 SIM_DT = 0.02  # physics step; CTRL_DT / SIM_DT substeps in a lax.scan
 N_SUBSTEPS = int(round(CTRL_DT / SIM_DT))
 ACTION_LIMIT = 0.1  # |delta x|, |delta y| of the pusher target per control step
+# The pusher may move over the board's rim (it passes above the walls, as Language Table's arm
+# does), so that it can get behind a block lying against a wall.
+PUSHER_REACH_MARGIN = 0.04
+PUSHER_X_RANGE = (X_MIN - PUSHER_REACH_MARGIN, X_MAX + PUSHER_REACH_MARGIN)
+PUSHER_Y_RANGE = (Y_MIN - PUSHER_REACH_MARGIN, Y_MAX + PUSHER_REACH_MARGIN)
 
 # The 8-block set: 4 colours x 2 shapes. Order is the block index everywhere (qpos, poses, labels).
 COLORS = ("red", "blue", "green", "yellow")
@@ -37,4 +42,4 @@ BORDER_RGB = (90, 90, 90)
 PUSHER_RGB = (255, 255, 255)
 
 # Minimum centre distance between blocks (and block-pusher) in a sampled layout.
-MIN_SEPARATION = 2 * BLOCK_RADIUS + 0.02
+MIN_SEPARATION = 2 * BLOCK_RADIUS + 0.005

@@ -11,7 +11,7 @@
   <default>
     <geom condim="3" friction="0.4 0.005 0.0001" solref="0.02 1" solimp="0.9 0.95 0.001"/>
     <default class="block">
-      <geom type="sphere" size="0.025" mass="0.1" contype="1" conaffinity="3"/>
+      <geom type="sphere" size="0.03" mass="0.1" contype="1" conaffinity="3"/>
       <joint damping="2.0" frictionloss="0.05" armature="0.001"/>
     </default>
     <default class="wall">
@@ -39,7 +39,7 @@
     <body name="block7" pos="0 0 0.02" childclass="block"><joint name="b7x" type="slide" axis="1 0 0"/><joint name="b7y" type="slide" axis="0 1 0"/><joint name="b7r" type="hinge" axis="0 0 1" damping="0.0005" frictionloss="0.00002"/><geom name="block7"/></body>
   </worldbody>
   <actuator>
-    <position name="pusher_x" joint="pusher_x" kp="400" kv="40" ctrlrange="0.15 0.60" ctrllimited="true"/>
-    <position name="pusher_y" joint="pusher_y" kp="400" kv="40" ctrlrange="-0.3048 0.3048" ctrllimited="true"/>
+    <position name="pusher_x" joint="pusher_x" kp="400" kv="40" ctrlrange="0.11 0.64" ctrllimited="true"/>
+    <position name="pusher_y" joint="pusher_y" kp="400" kv="40" ctrlrange="-0.3448 0.3448" ctrllimited="true"/>
   </actuator>
 </mujoco>

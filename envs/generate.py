@@ -1,0 +1,184 @@
+"""Dataset generation: batched expert rollouts written as an RLDS dataset (tensorflow-datasets).
+
+    python -m envs.generate --config tiny  --out data/tiny     # CPU, dozens of episodes, < 1 min
+    python -m envs.generate --config small --out data/small    # one GPU (MJX), thousands, minutes
+
+Only episodes the expert solved within the step budget are written (the value function regresses
+steps-to-go, which a failed episode does not define); the generation success rate is printed and
+saved in the dataset's `generation.json`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from collections.abc import Iterator
+
+import ml_collections
+import numpy as np
+from tqdm import tqdm
+
+from envs import tasks as T
+from envs.rollout import instruction_texts, rollout_expert, success_summary
+
+
+def get_config(name: str) -> ml_collections.ConfigDict:
+    """Dataset configs. `tiny`: CPU, tests and the CPU demo. `small`: one GPU. `paper`: the paper's
+    scale (~10k long-horizon episodes, ~400k short-horizon labelled steps)."""
+    presets = {
+        "tiny": dict(train_episodes=24, validation_episodes=8, batch_size=32, backend="cpu"),
+        "small": dict(train_episodes=2000, validation_episodes=100, batch_size=1024, backend="mjx"),
+        "paper": dict(
+            train_episodes=10000, validation_episodes=500, batch_size=2048, backend="mjx"
+        ),
+    }
+    if name not in presets:
+        raise ValueError(f"unknown data config {name!r}; known: {', '.join(presets)}")
+    c = ml_collections.ConfigDict(presets[name])
+    c.name = name
+    c.max_steps = 600  # expert step budget per episode (60 s at 10 Hz)
+    c.image_shape = (24, 40)
+    c.supersample = 2
+    c.seed = 0
+    c.task = ""  # "" = all three long-horizon tasks, uniformly; or one name from envs.tasks.TASKS
+    return c
+
+
+def episodes_from_rollout(traj: dict, seeds: np.ndarray) -> Iterator[dict]:
+    """Solved episodes of a batched rollout, in the dataset writer's episode layout."""
+    for i in np.flatnonzero(traj["first_success"] >= 0):
+        last = int(traj["first_success"][i])  # index of the first solved observation
+        steps = last + 1
+        action = np.zeros((steps, 2), np.float32)
+        action[:last] = traj["action"][i, :last]
+        primitive = np.concatenate(
+            [traj["primitive"][i, :last], traj["primitive"][i, last - 1 : last]]
+        )
+        segment = np.concatenate([traj["segment"][i, :last], traj["segment"][i, last - 1 : last]])
+        segment = (segment - segment[0]).astype(np.int32)
+        # Steps until the end of the segment each step belongs to, and until the episode's end.
+        seg_end = np.zeros(steps, np.int64)
+        boundaries = np.flatnonzero(np.diff(segment)) + 1
+        starts = np.concatenate([[0], boundaries])
+        ends = np.concatenate([boundaries - 1, [steps - 1]])
+        for s, e in zip(starts, ends, strict=True):
+            seg_end[s : e + 1] = e
+        reward = np.concatenate(
+            [traj["reward"][i, 1 : last + 1], traj["reward"][i, last : last + 1]]
+        )
+        goal = T.goal_from_ids(traj["task_id"][i], traj["argument"][i], traj["paraphrase"][i])
+        is_terminal = np.zeros(steps, bool)
+        is_terminal[-1] = True
+        yield {
+            "image": traj["image"][i, :steps],
+            "effector_translation": traj["effector_translation"][i, :steps].astype(np.float32),
+            "effector_target": traj["effector_target"][i, :steps].astype(np.float32),
+            "block_poses": traj["block_poses"][i, :steps].astype(np.float32),
+            "action": action,
+            "reward": reward.astype(np.float32),
+            "instruction": list(instruction_texts(primitive)),
+            "goal": goal.text,
+            "segment_index": segment,
+            "steps_to_go_segment": (seg_end - np.arange(steps)).astype(np.int32),
+            "steps_to_go_episode": (last - np.arange(steps)).astype(np.int32),
+            "is_terminal": is_terminal,
+            "task": goal.task,
+            "seed": int(seeds[i]),
+            "success": True,
+        }
+
+
+class _Split:
+    """Generates one split lazily, batch by batch, and keeps the generation statistics."""
+
+    def __init__(self, config, num_episodes: int, seed: int, progress: tqdm):
+        self.config, self.num_episodes, self.seed, self.progress = (
+            config,
+            num_episodes,
+            seed,
+            progress,
+        )
+        self.stats = {"attempted": 0, "solved": 0, "written": 0, "by_task": {}}
+
+    def __iter__(self):
+        c = self.config
+        written, batch_index = 0, 0
+        while written < self.num_episodes:
+            seed = self.seed * 1_000_003 + batch_index
+            traj = rollout_expert(
+                c.task or None,
+                c.batch_size,
+                c.max_steps,
+                seed,
+                backend=c.backend,
+                image_shape=tuple(c.image_shape),
+                supersample=c.supersample,
+            )
+            seeds = seed * c.batch_size + np.arange(c.batch_size)
+            self.stats["attempted"] += c.batch_size
+            self.stats["solved"] += int((traj["first_success"] >= 0).sum())
+            for name, s in success_summary(traj).items():
+                agg = self.stats["by_task"].setdefault(name, {"attempted": 0, "solved": 0})
+                agg["attempted"] += s["episodes"]
+                agg["solved"] += round(s["success"] * s["episodes"])
+            for episode in episodes_from_rollout(traj, seeds):
+                if written == self.num_episodes:
+                    break
+                self.stats["written"] += 1
+                written += 1
+                self.progress.update(1)
+                yield episode
+            batch_index += 1
+
+
+def generate(config: ml_collections.ConfigDict, out: str, overwrite: bool = False) -> dict:
+    """Generates and writes the dataset; returns the generation statistics."""
+    from vlp_jax.data import write_dataset
+
+    start = time.time()
+    total = config.train_episodes + config.validation_episodes
+    with tqdm(total=total, desc=f"expert episodes ({config.backend})", unit="ep") as progress:
+        splits = {
+            "train": _Split(config, config.train_episodes, config.seed * 2, progress),
+            "validation": _Split(config, config.validation_episodes, config.seed * 2 + 1, progress),
+        }
+        write_dataset(out, splits, image_shape=tuple(config.image_shape), overwrite=overwrite)
+    stats = {
+        "config": config.to_dict(),
+        "seconds": time.time() - start,
+        "splits": {name: split.stats for name, split in splits.items()},
+    }
+    with open(os.path.join(out, "generation.json"), "w") as f:
+        json.dump(stats, f, indent=2, default=str)
+    return stats
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--config", default="tiny")
+    parser.add_argument("--out", default=None, help="dataset directory (default: data/<config>)")
+    parser.add_argument("--episodes", type=int, default=None, help="override train episodes")
+    parser.add_argument("--backend", choices=("cpu", "mjx"), default=None)
+    parser.add_argument("--overwrite", action="store_true")
+    args = parser.parse_args(argv)
+    config = get_config(args.config)
+    if args.episodes is not None:
+        config.train_episodes = args.episodes
+    if args.backend is not None:
+        config.backend = args.backend
+    out = args.out or os.path.join("data", args.config)
+    stats = generate(config, out, overwrite=args.overwrite)
+    for split, s in stats["splits"].items():
+        print(
+            f"{split}: {s['written']} episodes written; the expert solved "
+            f"{s['solved']}/{s['attempted']} attempted"
+        )
+    print(f"dataset: {out}  ({stats['seconds']:.1f} s)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,231 @@
+"""The tabletop pushing world: brax `Env` on MJX, plus the same MJCF stepped by MuJoCo's C engine.
+
+`TabletopEnv` is pure and Brax-style (`reset(rng)`, `step(state, action)`, jit- and vmap-able; brax
+wrappers apply). The accelerator path (data generation, closed-loop evaluation on GPU) uses it.
+
+`CEngine` steps the same model with MuJoCo's C engine (`mujoco.rollout`, batched over worlds and
+threads); on a 2-core CPU it is ~200x faster than MJX, so tests, `tiny` data and the CPU demo use
+it. Both consume the same setpoints; `tests/test_envs.py` checks that they agree within tolerance.
+
+qpos layout: [pusher x, pusher y, (block x, block y, block yaw) x 8]. Slide-joint values equal world
+coordinates (bodies sit at the origin of the plane).
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from brax.envs.base import Env, State
+from mujoco import mjx
+
+from envs import tabletop_constants as C
+from envs import tasks as T
+from envs.render import render
+
+ASSET = os.path.join(os.path.dirname(__file__), "assets", "tabletop.xml")
+
+
+@functools.lru_cache(maxsize=1)
+def mj_model() -> mujoco.MjModel:
+    return mujoco.MjModel.from_xml_path(ASSET)
+
+
+# ---------------------------------------------------------------- layouts and state helpers
+
+
+def sample_layout(rng: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Random block poses [8, 3] and pusher position [2] with minimum separation, rejection-free.
+
+    A jittered grid: the inset board is cut into 4 x 5 cells, 9 distinct cells are drawn by a
+    random permutation (8 blocks + the pusher), and each point is jittered inside its cell by at
+    most half of (cell size - MIN_SEPARATION), so any two points are at least MIN_SEPARATION apart.
+    """
+    rows, cols = 4, 5
+    inset = C.BLOCK_RADIUS + 0.01
+    x0, x1 = C.X_MIN + inset, C.X_MAX - inset
+    y0, y1 = C.Y_MIN + inset, C.Y_MAX - inset
+    cell = np.array([(x1 - x0) / rows, (y1 - y0) / cols], np.float32)
+    jitter = np.maximum((cell - C.MIN_SEPARATION) / 2, 0.0)
+    k_cells, k_jit, k_yaw = jax.random.split(rng, 3)
+    cells = jax.random.permutation(k_cells, rows * cols)[: C.NUM_BLOCKS + 1]
+    centre = jnp.stack(
+        [x0 + (cells // cols + 0.5) * cell[0], y0 + (cells % cols + 0.5) * cell[1]], -1
+    )
+    xy = centre + jax.random.uniform(k_jit, centre.shape, minval=-1.0, maxval=1.0) * jitter
+    yaw = jax.random.uniform(k_yaw, (C.NUM_BLOCKS,), minval=-np.pi, maxval=np.pi)
+    poses = jnp.concatenate([xy[: C.NUM_BLOCKS], yaw[:, None]], axis=-1)
+    return poses.astype(jnp.float32), xy[C.NUM_BLOCKS].astype(jnp.float32)
+
+
+def qpos_from(poses: jax.Array, pusher_xy: jax.Array) -> jax.Array:
+    return jnp.concatenate([pusher_xy, poses.reshape(-1)])
+
+
+def poses_from_qpos(qpos) -> tuple:
+    """qpos [..., 26] -> (block poses [..., 8, 3], pusher xy [..., 2]). Works on numpy and jax."""
+    return qpos[..., 2:].reshape(qpos.shape[:-1] + (C.NUM_BLOCKS, 3)), qpos[..., :2]
+
+
+def clip_setpoint(setpoint, action):
+    """New pusher setpoint: the action is clipped to [-ACTION_LIMIT, ACTION_LIMIT] per axis and the
+    result to the pusher's reach (the board plus its rim)."""
+    xp = jnp if isinstance(setpoint, jax.Array) or isinstance(action, jax.Array) else np
+    action = xp.clip(action, -C.ACTION_LIMIT, C.ACTION_LIMIT)
+    lo = xp.asarray([C.PUSHER_X_RANGE[0], C.PUSHER_Y_RANGE[0]], dtype=xp.float32)
+    hi = xp.asarray([C.PUSHER_X_RANGE[1], C.PUSHER_Y_RANGE[1]], dtype=xp.float32)
+    return xp.clip(setpoint + action, lo, hi)
+
+
+def check_action(action) -> None:
+    """Clear errors for a wrong action shape or NaN; skipped for traced values inside jit."""
+    shape = getattr(action, "shape", None)
+    if shape is None or shape[-1:] != (2,):
+        raise ValueError(f"action must have shape [..., 2] (delta x, delta y), got {shape}")
+    if not isinstance(action, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(action))):
+        raise ValueError(f"action contains NaN or inf: {np.asarray(action)}")
+
+
+def observation(poses, pusher_xy, setpoint, image_shape, supersample):
+    h, w = image_shape
+    return {
+        "image": render(poses, pusher_xy, height=h, width=w, supersample=supersample),
+        "effector_translation": pusher_xy,
+        "effector_target": setpoint,
+        "block_poses": poses,
+    }
+
+
+# ---------------------------------------------------------------- the MJX environment
+
+
+class TabletopEnv(Env):
+    """Language-Table-like block pushing on MJX.
+
+    Args:
+      task: a name from envs.tasks.TASKS, or None to draw one uniformly at each reset.
+      image_shape: (H, W) of the rendered image (paper base: 24 x 40; 48 x 80 supported).
+      supersample: sub-pixel samples per axis in the renderer.
+    """
+
+    def __init__(self, task: str | None = None, image_shape=(24, 40), supersample: int = 2):
+        self.task_id = None if task is None else T.task_index(task)
+        self.image_shape = tuple(image_shape)
+        self.supersample = supersample
+        self.mj_model = mj_model()
+        self.sys = mjx.put_model(self.mj_model)
+
+    # brax Env properties
+    @property
+    def observation_size(self):
+        h, w = self.image_shape
+        return {
+            "image": (h, w, 3),
+            "effector_translation": (2,),
+            "effector_target": (2,),
+            "block_poses": (C.NUM_BLOCKS, 3),
+        }
+
+    @property
+    def action_size(self) -> int:
+        return 2
+
+    @property
+    def backend(self) -> str:
+        return "mjx"
+
+    def reset(self, rng: jax.Array) -> State:
+        rng, k_layout, k_task, k_goal = jax.random.split(rng, 4)
+        poses, pusher = sample_layout(k_layout)
+        if self.task_id is None:
+            task_id = jax.random.randint(k_task, (), 0, len(T.TASKS)).astype(jnp.int32)
+        else:
+            task_id = jnp.int32(self.task_id)
+        argument, paraphrase = T.sample_goal_ids(k_goal, task_id)
+        data = mjx.make_data(self.sys).replace(qpos=qpos_from(poses, pusher), ctrl=pusher)
+        data = mjx.forward(self.sys, data)
+        reward, success = T.score(task_id, argument, poses)
+        info = {
+            "rng": rng,
+            "step": jnp.int32(0),
+            "setpoint": pusher,
+            "task_id": task_id,
+            "argument": argument,
+            "paraphrase": paraphrase,
+        }
+        obs = observation(poses, pusher, pusher, self.image_shape, self.supersample)
+        metrics = {"success": success.astype(jnp.float32), "invalid_action": jnp.float32(0)}
+        return State(data, obs, reward, success.astype(jnp.float32), metrics, info)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        check_action(action)
+        if action.shape != (2,):
+            raise ValueError(
+                f"TabletopEnv.step takes one action [2] (vmap for batches), got {action.shape}"
+            )
+        finite = jnp.all(jnp.isfinite(action))
+        action = jnp.where(finite, action, 0.0)  # a NaN inside jit is zeroed and counted
+        setpoint = clip_setpoint(state.info["setpoint"], action)
+        data = physics_step(self.sys, state.pipeline_state, setpoint)
+        poses, pusher = poses_from_qpos(data.qpos)
+        reward, success = T.score(state.info["task_id"], state.info["argument"], poses)
+        info = dict(state.info, step=state.info["step"] + 1, setpoint=setpoint)
+        obs = observation(poses, pusher, setpoint, self.image_shape, self.supersample)
+        metrics = {
+            "success": success.astype(jnp.float32),
+            "invalid_action": 1.0 - finite.astype(jnp.float32),
+        }
+        return State(data, obs, reward, success.astype(jnp.float32), metrics, info)
+
+
+def physics_step(sys: mjx.Model, data: mjx.Data, setpoint: jax.Array) -> mjx.Data:
+    """One control step: CTRL_DT / SIM_DT physics substeps toward the setpoint, in a lax.scan."""
+    data = data.replace(ctrl=setpoint)
+
+    def substep(d, _):
+        return mjx.step(sys, d), None
+
+    data, _ = jax.lax.scan(substep, data, None, length=C.N_SUBSTEPS)
+    return data
+
+
+# ---------------------------------------------------------------- the C-engine route (CPU)
+
+
+class CEngine:
+    """Batched stepping of the same MJCF with MuJoCo's C engine (numpy in, numpy out)."""
+
+    def __init__(self, num_threads: int | None = None):
+        from mujoco import rollout
+
+        self._rollout = rollout
+        self.model = mj_model()
+        self.num_threads = num_threads or max(1, os.cpu_count() or 1)
+        self._datas = [mujoco.MjData(self.model) for _ in range(self.num_threads)]
+        self._nstate = mujoco.mj_stateSize(self.model, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        probe = mujoco.MjData(self.model)
+        probe.qpos[:] = np.arange(self.model.nq) + 1.0
+        probe.qvel[:] = -(np.arange(self.model.nv) + 1.0)
+        state = np.zeros(self._nstate)
+        mujoco.mj_getState(self.model, probe, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        self._qpos_idx = np.array([np.flatnonzero(state == v)[0] for v in probe.qpos])
+        self._qvel_idx = np.array([np.flatnonzero(state == v)[0] for v in probe.qvel])
+
+    def step(self, qpos: np.ndarray, qvel: np.ndarray, setpoint: np.ndarray):
+        """qpos [N, nq], qvel [N, nv], setpoint [N, 2] -> (qpos, qvel) after one control step."""
+        n = qpos.shape[0]
+        state = np.zeros((n, self._nstate))
+        state[:, self._qpos_idx] = qpos
+        state[:, self._qvel_idx] = qvel
+        ctrl = np.repeat(np.asarray(setpoint, np.float64)[:, None, :], C.N_SUBSTEPS, axis=1)
+        out, _ = self._rollout.rollout(
+            self.model, self._datas[: min(self.num_threads, n)], state, ctrl, nstep=C.N_SUBSTEPS
+        )
+        last = out[:, -1]
+        return last[:, self._qpos_idx].astype(np.float32), last[:, self._qvel_idx].astype(
+            np.float32
+        )

@@ -229,3 +229,75 @@ class CEngine:
         return last[:, self._qpos_idx].astype(np.float32), last[:, self._qvel_idx].astype(
             np.float32
         )
+
+
+# ---------------------------------------------------------------- a batched numpy-facing world
+
+
+class BatchEnv:
+    """N worlds of one task stepped together, numpy in and out, on either physics route.
+
+    The closed-loop evaluation and the demo use this. backend "cpu" steps MuJoCo's C engine;
+    "mjx" steps the jitted, vmapped TabletopEnv (the accelerator path). Observations are the
+    same renderer's images either way.
+
+        env = BatchEnv("group_by_color", num_envs=8, backend="cpu")
+        obs = env.reset(seed=0)            # obs["image"]: uint8 [N, H, W, 3]
+        obs, reward, success = env.step(actions)   # actions: [N, 2] deltas in metres
+    """
+
+    def __init__(
+        self,
+        task: str,
+        num_envs: int,
+        backend: str = "cpu",
+        image_shape=(24, 40),
+        supersample: int = 2,
+    ):
+        if backend not in ("cpu", "mjx"):
+            raise ValueError(f"backend must be 'cpu' or 'mjx', got {backend!r}")
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.task_id = T.task_index(task)
+        self.task, self.num_envs, self.backend = task, num_envs, backend
+        self.image_shape, self.supersample = tuple(image_shape), supersample
+        self._env = TabletopEnv(task, image_shape, supersample)
+        self._reset = jax.jit(jax.vmap(self._env.reset))
+        if backend == "mjx":
+            self._step = jax.jit(jax.vmap(self._env.step))
+        else:
+            self._engine = CEngine()
+            h, w = self.image_shape
+            self._observe = jax.jit(lambda p, e, s: observation(p, e, s, (h, w), supersample))
+            self._score = jax.jit(lambda a, p: T.score(self.task_id, a, p))
+
+    def reset(self, seed: int) -> dict:
+        state = self._reset(jax.random.split(jax.random.PRNGKey(seed), self.num_envs))
+        self.argument = np.asarray(state.info["argument"])
+        self.goals = [
+            T.Goal(self.task, int(a), int(p)).text
+            for a, p in zip(self.argument, np.asarray(state.info["paraphrase"]), strict=True)
+        ]
+        if self.backend == "mjx":
+            self._state = state
+        else:
+            self._qpos = np.asarray(state.pipeline_state.qpos, np.float32)
+            self._qvel = np.zeros_like(self._qpos)
+            self._setpoint = np.asarray(state.info["setpoint"], np.float32)
+        return jax.tree.map(np.asarray, state.obs)
+
+    def step(self, actions) -> tuple[dict, np.ndarray, np.ndarray]:
+        actions = np.asarray(actions, np.float32)
+        check_action(actions)
+        if actions.shape != (self.num_envs, 2):
+            raise ValueError(f"expected actions [{self.num_envs}, 2], got {actions.shape}")
+        if self.backend == "mjx":
+            self._state = self._step(self._state, jnp.asarray(actions))
+            s = self._state
+            return jax.tree.map(np.asarray, s.obs), np.asarray(s.reward), np.asarray(s.done) > 0
+        self._setpoint = np.asarray(clip_setpoint(self._setpoint, actions), np.float32)
+        self._qpos, self._qvel = self._engine.step(self._qpos, self._qvel, self._setpoint)
+        poses, pusher = poses_from_qpos(self._qpos)
+        obs = self._observe(jnp.asarray(poses), jnp.asarray(pusher), jnp.asarray(self._setpoint))
+        reward, success = self._score(jnp.asarray(self.argument), jnp.asarray(poses))
+        return jax.tree.map(np.asarray, obs), np.asarray(reward), np.asarray(success)

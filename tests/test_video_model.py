@@ -1,0 +1,160 @@
+"""Video diffusion model: configs, sampler contract, overfitting a batch, SR stage, input checks."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from vlp_jax.models import video
+
+N, L = 2, 6
+
+
+@pytest.fixture(scope="module")
+def config():
+    return video.video_config("tiny")
+
+
+@pytest.fixture(scope="module")
+def params(config):
+    return video.init(config, jax.random.key(0))
+
+
+def _perturbed(params, scale=0.05):
+    """Params with every leaf nudged: fresh params have zero-initialised output layers, so the
+    network would predict v = 0 whatever its inputs."""
+    leaves, tree = jax.tree.flatten(params)
+    keys = jax.random.split(jax.random.key(1), len(leaves))
+    noisy = [x + scale * jax.random.normal(k, x.shape) for k, x in zip(keys, leaves)]
+    return tree.unflatten(noisy)
+
+
+def _batch(config, batch=N):
+    k1, k2 = jax.random.split(jax.random.key(2))
+    h, w = config.height, config.width
+    return {
+        "first_frame": jax.random.uniform(k1, (batch, h, w, 3)),  # [B, H, W, 3]
+        "clip": jax.random.uniform(k2, (batch, config.frames, h, w, 3)),  # [B, S, H, W, 3]
+        "text": jnp.array([[1, 5, 6, 7, 2, 0], [1, 8, 9, 2, 0, 0]][:batch], jnp.int32),  # [B, L]
+    }
+
+
+def test_configs_and_size(config, params):
+    for name in video.CONFIG_NAMES:
+        assert video.video_config(name).frames in (4, 8, 16)
+        sr = video.superres_config(name)
+        assert (sr.height, sr.width) == (2 * sr.low_height, 2 * sr.low_width)
+    assert video.video_config("paper").frames == 16
+    with pytest.raises(ValueError, match="tiny"):
+        video.video_config("huge")
+    with pytest.raises(ValueError, match="tiny"):
+        video.superres_config("huge")
+    n_params = sum(x.size for x in jax.tree.leaves(params))
+    assert 1e5 < n_params < 1e6
+    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(params))
+
+
+def test_sample_shapes_determinism_and_guidance(config, params):
+    p = _perturbed(params)
+    b = _batch(config)
+    sample = jax.jit(
+        lambda key, guidance: video.sample(p, config, key, b["first_frame"], b["text"], 3, guidance)
+    )
+    a = sample(jax.random.key(3), 3.0)
+    assert a.shape == (N, config.frames, config.height, config.width, 3)
+    assert a.dtype == jnp.float32
+    assert float(a.min()) >= 0.0 and float(a.max()) <= 1.0
+    np.testing.assert_array_equal(a, sample(jax.random.key(3), 3.0))
+    assert float(jnp.abs(a - sample(jax.random.key(4), 3.0)).mean()) > 1e-3
+    assert float(jnp.abs(a - sample(jax.random.key(3), 1.5)).mean()) > 1e-4
+
+
+def test_adam_overfits_a_fixed_batch(config, params):
+    batch = _batch(config)
+    rng = jax.random.key(5)  # fixed t, noise and dropout: the objective is a function of params
+    opt = optax.adam(3e-3)
+
+    @jax.jit
+    def step(p, opt_state):
+        (value, _), grads = jax.value_and_grad(video.loss, has_aux=True)(p, config, batch, rng)
+        updates, opt_state = opt.update(grads, opt_state, p)
+        return optax.apply_updates(p, updates), opt_state, value
+
+    p, opt_state = params, opt.init(params)
+    losses = []
+    for _ in range(25):
+        p, opt_state, value = step(p, opt_state)
+        losses.append(float(value))
+    assert np.isfinite(losses).all()
+    assert losses[-1] < 0.5 * losses[0], losses
+
+
+def test_superres_shapes(config):
+    sr_config = video.superres_config("tiny")
+    sr_params = video.sr_init(sr_config, jax.random.key(6))
+    k1, k2 = jax.random.split(jax.random.key(7))
+    s, h, w = sr_config.frames, sr_config.low_height, sr_config.low_width
+    low = jax.random.uniform(k1, (1, s, h, w, 3))  # [1, S, h, w, 3]
+    high = jax.random.uniform(k2, (1, s, 2 * h, 2 * w, 3))  # [1, S, 2h, 2w, 3]
+    text = jnp.array([[1, 5, 2]], jnp.int32)
+    value, metrics = video.sr_loss(
+        sr_params, sr_config, {"low_clip": low, "clip": high, "text": text}, jax.random.key(8)
+    )
+    assert value.shape == () and np.isfinite(float(value)) and "v_mse" in metrics
+    out = jax.jit(lambda k: video.sr_sample(sr_params, sr_config, k, low, text, 2, 1.0))(
+        jax.random.key(9)
+    )
+    assert out.shape == (1, s, 2 * h, 2 * w, 3)
+    assert float(out.min()) >= 0.0 and float(out.max()) <= 1.0
+    with pytest.raises(ValueError, match="superres_config"):
+        video.sr_init(config, jax.random.key(0))
+
+
+def test_bad_inputs_raise(config, params):
+    b = _batch(config)
+    key = jax.random.key(0)
+    uint8_frames = (b["first_frame"] * 255).astype(jnp.uint8)
+    with pytest.raises(ValueError, match="uint8"):
+        video.sample(params, config, key, uint8_frames, b["text"], 2, 1.0)
+    with pytest.raises(ValueError, match="shape"):
+        video.sample(params, config, key, b["clip"], b["text"], 2, 1.0)  # rank 5, not 4
+    with pytest.raises(ValueError, match="does not match"):
+        video.sample(params, config, key, b["first_frame"], b["text"][:1], 2, 1.0)
+    with pytest.raises(ValueError, match="shape"):
+        video.sample(params, config, key, b["first_frame"][:, :12], b["text"], 2, 1.0)
+    with pytest.raises(ValueError, match="max_len"):
+        long_text = jnp.ones((N, config.text.max_len + 1), jnp.int32)
+        video.sample(params, config, key, b["first_frame"], long_text, 2, 1.0)
+    with pytest.raises(ValueError, match="int32"):
+        video.sample(params, config, key, b["first_frame"], b["text"].astype(jnp.float32), 2, 1.0)
+    with pytest.raises(ValueError, match="shape"):
+        video.loss(params, config, {**b, "clip": b["clip"][:, :2]}, key)  # too few frames
+    with pytest.raises(ValueError, match="shape"):
+        video.loss(params, config, {**b, "clip": b["clip"][:1]}, key)  # batch mismatch
+    with pytest.raises(ValueError, match="missing 'text'"):
+        video.loss(params, config, {"first_frame": b["first_frame"], "clip": b["clip"]}, key)
+    with pytest.raises(ValueError, match="video_config"):
+        video.init(video.superres_config("tiny"), key)
+
+
+def test_metrics():
+    a = jnp.full((2, 3, 16, 16, 3), 0.5)  # [N, S, H, W, 3]
+    np.testing.assert_allclose(video.psnr(a, a + 0.1), 20.0, rtol=1e-4)
+    assert video.psnr(a, a).shape == (2,)
+    noisy = jnp.clip(a + 0.2 * jax.random.normal(jax.random.key(0), a.shape), 0, 1)
+    s_same, s_noisy = video.ssim(a, a), video.ssim(a, noisy)
+    assert s_same.shape == (2,)
+    np.testing.assert_allclose(s_same, 1.0, atol=1e-5)
+    assert bool(jnp.all(s_noisy < 0.9))
+    with pytest.raises(ValueError, match="equal shapes"):
+        video.psnr(a, a[:1])
+    with pytest.raises(ValueError, match="float"):
+        video.ssim(a.astype(jnp.uint8), a.astype(jnp.uint8))
+
+
+def test_flops_per_sample(config):
+    flops = video.flops_per_sample(config)
+    # Lower bound: the first and last 3x3 convs alone, over every pixel of every frame.
+    pixels = config.frames * config.height * config.width
+    assert flops > 2 * pixels * 9 * (6 * config.base_width + config.base_width * 3)

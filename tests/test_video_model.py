@@ -59,7 +59,7 @@ def test_sample_shapes_determinism_and_guidance(config, params):
     p = _perturbed(params)
     b = _batch(config)
     sample = jax.jit(
-        lambda key, guidance: video.sample(p, config, key, b["first_frame"], b["text"], 3, guidance)
+        lambda key, guidance: video.sample(p, config, key, b["first_frame"], b["text"], 2, guidance)
     )
     a = sample(jax.random.key(3), 3.0)
     assert a.shape == (N, config.frames, config.height, config.width, 3)
@@ -98,8 +98,9 @@ def test_superres_shapes(config):
     low = jax.random.uniform(k1, (1, s, h, w, 3))  # [1, S, h, w, 3]
     high = jax.random.uniform(k2, (1, s, 2 * h, 2 * w, 3))  # [1, S, 2h, 2w, 3]
     text = jnp.array([[1, 5, 2]], jnp.int32)
-    value, metrics = video.sr_loss(
-        sr_params, sr_config, {"low_clip": low, "clip": high, "text": text}, jax.random.key(8)
+    batch = {"low_clip": low, "clip": high, "text": text}
+    value, metrics = jax.jit(lambda k: video.sr_loss(sr_params, sr_config, batch, k))(
+        jax.random.key(8)
     )
     assert value.shape == () and np.isfinite(float(value)) and "v_mse" in metrics
     out = jax.jit(lambda k: video.sr_sample(sr_params, sr_config, k, low, text, 2, 1.0))(

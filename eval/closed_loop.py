@@ -1,0 +1,177 @@
+"""Receding-horizon execution in N worlds of a BatchEnv at once (the paper's closed loop).
+
+A method is a replanner: given the worlds' current observations it returns a `Chunk`, a number of
+control steps and an action function for them (for the video planners: the goal-conditioned policy
+toward each of the first K plan frames for `calls_per_frame` steps each; the paper uses every frame
+of the first 16, 4 calls per frame). The loop runs the chunk, asks for the next one, and stops at
+success or at the step budget (paper: 1500). A world that succeeds stops acting: its actions are
+zero from then on and its reward and success are frozen at that step.
+
+`video_chunk` turns a video plan into a chunk with one of three action extractions:
+  every_frame       policy toward plan frame k for calls_per_frame steps, k = 1..K (default);
+  last_frame        policy toward plan frame K for all K * calls_per_frame steps;
+  inverse_dynamics  inverse model on consecutive plan frames (k-1, k), that action repeated
+                    calls_per_frame times (the model is trained on consecutive control steps;
+                    plan frames are `calls_per_frame` control steps apart).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import jax
+import numpy as np
+
+from envs import tasks as T
+from envs.tabletop import BatchEnv
+
+EXTRACTIONS = ("every_frame", "last_frame", "inverse_dynamics")
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopConfig:
+    """Closed-loop settings. Defaults are the paper's Language Table settings."""
+
+    max_steps: int = 1500  # control-step budget per episode
+    frames_per_plan: int = 16  # K: plan frames executed before replanning
+    calls_per_frame: int = 4  # policy calls (control steps) per plan frame
+    extraction: str = "every_frame"
+    text_steps: int = 16  # text-only planner: control steps per sampled text action
+
+    def validate(self) -> LoopConfig:
+        for name in ("max_steps", "frames_per_plan", "calls_per_frame", "text_steps"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"LoopConfig.{name} must be an int >= 1, got {value!r}")
+        if self.extraction not in EXTRACTIONS:
+            raise ValueError(
+                f"unknown action extraction {self.extraction!r}; known: {', '.join(EXTRACTIONS)}"
+            )
+        return self
+
+
+@dataclasses.dataclass
+class Chunk:
+    """What a method executes until it is asked again.
+
+    act(i, obs) -> actions float32 [N, 2] for step i (0-based) of the chunk, given the current
+    observations (BatchEnv's obs dict). `video` uint8 [N, T, h, w, 3] is the plan the chunk follows
+    (None for methods without one) and `frame_of_step` int [num_steps] the plan frame each step
+    aims at (for visualisation); `text` is the text (sub-)plan per world."""
+
+    num_steps: int
+    act: Callable[[int, dict], np.ndarray]
+    video: np.ndarray | None = None
+    frame_of_step: np.ndarray | None = None
+    text: list[list[str]] | None = None
+
+
+Replanner = Callable[[BatchEnv, dict, jax.Array], Chunk]
+
+
+@dataclasses.dataclass
+class Episodes:
+    """Per-world results of one closed-loop run (N worlds).
+
+    reward f32 [N] (0-100, at the end: the step of success, or the budget), success bool [N],
+    steps int32 [N] (control steps acted), replans (chunks requested). `record` (when asked) holds
+    world 0's executed frames uint8 [T + 1, H, W, 3], the plan frame each step aimed at (same shape;
+    the current frame where a method has no plan) and the text of each step's chunk."""
+
+    reward: np.ndarray
+    success: np.ndarray
+    steps: np.ndarray
+    replans: int
+    record: dict | None = None
+
+
+def video_chunk(video, goal_policy, inverse, config: LoopConfig, text=None) -> Chunk:
+    """A chunk executing the first K frames of a video plan uint8 [N, 1 + T, h, w, 3] (frame 0 is
+    the current image), with `config.extraction` (see the module docstring)."""
+    video = np.asarray(video)
+    if video.ndim != 5 or video.shape[1] < 2 or video.shape[-1] != 3:
+        raise ValueError(f"video plan must be [N, 1 + T, h, w, 3] with T >= 1, got {video.shape}")
+    k = min(config.frames_per_plan, video.shape[1] - 1)
+    c = config.calls_per_frame
+    steps = np.arange(k * c)
+    if config.extraction == "every_frame":
+        frame_of_step = 1 + steps // c
+        act = lambda i, obs: goal_policy.act_images(obs["image"], video[:, frame_of_step[i]])
+    elif config.extraction == "last_frame":
+        frame_of_step = np.full(k * c, k)
+        act = lambda i, obs: goal_policy.act_images(obs["image"], video[:, k])
+    else:
+        frame_of_step = 1 + steps // c
+        n = video.shape[0]
+        flat = lambda x: x.reshape((n * k,) + x.shape[2:])
+        per_frame = inverse.act_images(flat(video[:, :k]), flat(video[:, 1 : k + 1]))
+        per_frame = per_frame.reshape(n, k, -1)  # [N, K, 2]
+        act = lambda i, obs: per_frame[:, frame_of_step[i] - 1]
+    return Chunk(k * c, act, video=video, frame_of_step=frame_of_step, text=text)
+
+
+def check_env_images(env: BatchEnv, image_shape, what: str) -> None:
+    """Clear error when a model's image size differs from the environment's."""
+    if tuple(image_shape) != tuple(env.image_shape):
+        raise ValueError(
+            f"{what} works on {tuple(image_shape)} images but the environment renders "
+            f"{tuple(env.image_shape)}; build the BatchEnv with image_shape={tuple(image_shape)}"
+        )
+
+
+def run_episodes(
+    env: BatchEnv,
+    seed: int,
+    replan: Replanner,
+    config: LoopConfig,
+    rng: jax.Array,
+    record: bool = False,
+) -> Episodes:
+    """Resets `env` with `seed` and runs `replan`'s chunks until every world succeeded or
+    `config.max_steps` control steps passed. `rng` seeds the method (folded with the chunk index)."""
+    config.validate()
+    obs = env.reset(seed)
+    n = env.num_envs
+    reward, success = (
+        np.asarray(x)
+        for x in T.score(env.task_id, np.asarray(env.argument), np.asarray(obs["block_poses"]))
+    )
+    reward, success = reward.astype(np.float32), success.astype(bool)
+    steps = np.zeros(n, np.int32)
+    frames, targets, texts = [obs["image"][0]], [], []
+    t, replans = 0, 0
+    while t < config.max_steps and not success.all():
+        chunk = replan(env, obs, jax.random.fold_in(rng, replans))
+        replans += 1
+        if chunk.num_steps < 1:
+            raise ValueError(f"a method returned a chunk of {chunk.num_steps} steps")
+        for i in range(min(chunk.num_steps, config.max_steps - t)):
+            if record:
+                plan_frame = (
+                    obs["image"][0]
+                    if chunk.video is None
+                    else chunk.video[0, chunk.frame_of_step[i]]
+                )
+                targets.append(plan_frame)
+                texts.append(" | ".join(chunk.text[0]) if chunk.text else "")
+            actions = np.asarray(chunk.act(i, obs), np.float32)
+            if actions.shape != (n, 2):
+                raise ValueError(f"a method returned actions of shape {actions.shape}, not {(n, 2)}")
+            active = ~success
+            actions = np.where(active[:, None], actions, 0.0).astype(np.float32)
+            obs, r, s = env.step(actions)
+            reward = np.where(active, r, reward).astype(np.float32)
+            success = success | (active & np.asarray(s, bool))
+            steps += active
+            t += 1
+            if record:
+                frames.append(obs["image"][0])
+            if success.all():
+                break
+    rec = None
+    if record:
+        targets.append(targets[-1] if targets else frames[-1])
+        texts.append(texts[-1] if texts else "")
+        rec = {"executed": np.stack(frames), "plan_frame": np.stack(targets), "text": texts}
+    return Episodes(reward, success, steps, replans, rec)

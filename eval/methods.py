@@ -1,0 +1,176 @@
+"""The evaluated methods, one function each, all run through `closed_loop.run_episodes`.
+
+Each `<method>(models, loop, plan_config) -> Replanner`; `replanner(name, ...)` dispatches by name.
+
+  vlp           Algorithm 1 with the VLM value, then the chosen extraction over the first K frames.
+  vlp_no_value  the same with PlanConfig(use_value=False) (the paper's "No Value Function").
+  unipi         the goal-conditioned video model (text = the long-horizon goal) rolled out for
+                `horizon` clips by chaining last frames, then the same extraction.
+  lava_bc       the language policy on the long-horizon goal text, every step, no planning.
+  text_planner  the VLM policy's sampled text action, executed for `loop.text_steps` steps by the
+                language policy trained on short instructions, then a new text action.
+  expert        the scripted expert on ground-truth poses (the upper bound).
+
+`plan_video(name, ...)` gives the video plan of a video method without executing it (Table 1).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import expert as E
+from eval.closed_loop import Chunk, LoopConfig, Replanner, check_env_images, video_chunk
+from eval.models import EvalModels
+from plan.config import PlanConfig
+from plan.search import frames_to_uint8
+from plan.search import plan as vlp_plan
+
+METHODS = ("expert", "unipi", "lava_bc", "text_planner", "vlp_no_value", "vlp")
+VIDEO_METHODS = ("unipi", "vlp_no_value", "vlp")
+
+
+def check_method(name: str, allowed=METHODS) -> str:
+    if name not in allowed:
+        raise ValueError(f"unknown method {name!r}; known methods: {', '.join(allowed)}")
+    return name
+
+
+def unipi_video(models: EvalModels, images, goals, plan_config: PlanConfig, rng) -> np.ndarray:
+    """UniPi's plan: the goal-conditioned video model rolled out `plan_config.horizon` clips, each
+    from the last frame of the one before. images uint8 [N, h, w, 3] -> uint8 [N, 1 + H * S, ...]."""
+    models.need("unipi", "tokenizer")
+    part = models.unipi
+    tokens = jnp.asarray(models.tokenizer.encode(list(goals), part.config.text.max_len))
+    first = jnp.asarray(np.asarray(images), jnp.float32) / 255.0  # [N, h, w, 3]
+    clips = []
+    for h in range(plan_config.horizon):
+        clip = part.sample_video(
+            jax.random.fold_in(rng, h), first, tokens, plan_config.ddim_steps, plan_config.guidance
+        )  # [N, S, h, w, 3]
+        clips.append(frames_to_uint8(clip))
+        first = clip[:, -1]
+    return np.concatenate([np.asarray(images)[:, None]] + [np.asarray(c) for c in clips], axis=1)
+
+
+def plan_video(name: str, models: EvalModels, images, goals, plan_config: PlanConfig, rng):
+    """(video uint8 [N, 1 + H * S, h, w, 3], text plan or None) of a video method."""
+    check_method(name, VIDEO_METHODS)
+    if name == "unipi":
+        return unipi_video(models, images, goals, plan_config, rng), None
+    models.need("bundle")
+    if name == "vlp_no_value":
+        plan_config = dataclasses.replace(plan_config, use_value=False)
+    p = vlp_plan(models.bundle, images, list(goals), plan_config, rng)
+    return p.video, p.text
+
+
+def _video_method(name: str):
+    def method(models: EvalModels, loop: LoopConfig, plan_config: PlanConfig) -> Replanner:
+        policy = "inverse" if loop.extraction == "inverse_dynamics" else "goal_policy"
+        models.need(policy, "unipi" if name == "unipi" else "bundle")
+        model_shape = (
+            (models.unipi.config.height, models.unipi.config.width)
+            if name == "unipi"
+            else models.bundle.image_shape
+        )
+
+        def replan(env, obs, rng) -> Chunk:
+            check_env_images(env, model_shape, f"the {name} video model")
+            config = dataclasses.replace(plan_config, keep_tree_clips=False)
+            video, text = plan_video(name, models, obs["image"], env.goals, config, rng)
+            return video_chunk(video, models.goal_policy, models.inverse, loop, text)
+
+        return replan
+
+    method.__name__ = name
+    method.__doc__ = f"The {name} replanner (see the module docstring)."
+    return method
+
+
+vlp = _video_method("vlp")
+vlp_no_value = _video_method("vlp_no_value")
+unipi = _video_method("unipi")
+
+
+def lava_bc(models: EvalModels, loop: LoopConfig, plan_config: PlanConfig) -> Replanner:
+    """The language policy on the long-horizon goal, every step."""
+    models.need("lava", "tokenizer")
+
+    def replan(env, obs, rng) -> Chunk:
+        check_env_images(env, models.lava.config.image_size, "the LAVA-style policy")
+        goals = list(env.goals)
+        act = lambda i, o: models.lava.act_text(models.tokenizer, o["image"], goals)
+        return Chunk(loop.max_steps, act, text=[[g] for g in goals])
+
+    return replan
+
+
+def text_planner(models: EvalModels, loop: LoopConfig, plan_config: PlanConfig) -> Replanner:
+    """The VLM's sampled text action, executed by the short-instruction language policy."""
+    models.need("bundle", "instruction_policy", "tokenizer")
+    bundle = models.bundle
+    propose = jax.jit(bundle.propose_fn)
+
+    def replan(env, obs, rng) -> Chunk:
+        check_env_images(env, models.instruction_policy.config.image_size, "the language policy")
+        images = jnp.asarray(obs["image"], jnp.float32) / 255.0
+        goal_tokens = jnp.asarray(bundle.tokenizer.encode(list(env.goals), bundle.goal_len))
+        tokens = propose(bundle.params, rng, images, goal_tokens, plan_config.temperature)
+        # An empty sample (EOS at once) cannot be encoded; the goal text stands in for it.
+        texts = [t or g for t, g in zip(bundle.tokenizer.decode(np.asarray(tokens)), env.goals)]
+        policy = models.instruction_policy
+        act = lambda i, o: policy.act_text(models.tokenizer, o["image"], texts)
+        return Chunk(loop.text_steps, act, text=[[t] for t in texts])
+
+    return replan
+
+
+_expert_act = jax.jit(jax.vmap(E.act, in_axes=(None, 0, 0, 0, 0, 0, 0)))
+
+
+def expert(models: EvalModels, loop: LoopConfig, plan_config: PlanConfig) -> Replanner:
+    """The scripted expert on ground-truth poses for the whole budget."""
+
+    def replan(env, obs, rng) -> Chunk:
+        k_init, k_act = jax.random.split(rng)
+        state = {"expert": jax.vmap(E.init_state)(jax.random.split(k_init, env.num_envs))}
+        argument = jnp.asarray(env.argument)
+
+        def act(i, o):
+            keys = jax.random.split(jax.random.fold_in(k_act, i), env.num_envs)
+            action, state["expert"], _, _ = _expert_act(
+                env.task_id,
+                argument,
+                state["expert"],
+                jnp.asarray(o["block_poses"]),
+                jnp.asarray(o["effector_translation"]),
+                jnp.asarray(o["effector_target"]),
+                keys,
+            )
+            return np.asarray(action)
+
+        return Chunk(loop.max_steps, act)
+
+    return replan
+
+
+_REGISTRY = {
+    "expert": expert,
+    "unipi": unipi,
+    "lava_bc": lava_bc,
+    "text_planner": text_planner,
+    "vlp_no_value": vlp_no_value,
+    "vlp": vlp,
+}
+
+
+def replanner(name: str, models: EvalModels, loop: LoopConfig, plan_config: PlanConfig):
+    """The replanner of method `name` (one of METHODS)."""
+    check_method(name)
+    loop.validate()
+    plan_config.validate()
+    return _REGISTRY[name](models, loop, plan_config)

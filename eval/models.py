@@ -1,0 +1,153 @@
+"""Every model the evaluation runs, in one object, with batched numpy-facing action functions.
+
+`EvalModels` holds the planner's Bundle (VLM policy, video model, VLM value), the low-level
+policies (goal-conditioned, inverse dynamics, language-conditioned on long-horizon goals for the
+LAVA-style baseline, language-conditioned on short instructions for the text-only planner) and the
+UniPi video model (conditioned on the long-horizon goal). A method only needs the parts it uses;
+a missing part raises a clear error when that method runs.
+
+`random_models` builds every part with randomly initialised tiny networks (tests, smoke runs);
+`load_models(workdir)` reads the trained ones.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from envs import tasks as T
+from vlp_jax.bundle import Bundle
+from vlp_jax.models import policy as policy_model
+from vlp_jax.models import video as video_model
+from vlp_jax.models import vlm as vlm_model
+from vlp_jax.text import Tokenizer
+
+
+@dataclasses.dataclass(frozen=True)
+class Part:
+    """Params and config of one trained network."""
+
+    params: Any
+    config: ml_collections.ConfigDict
+
+    @functools.cached_property
+    def _act(self):
+        config = self.config
+        return jax.jit(lambda params, image, condition: policy_model.act(params, config, image, condition))
+
+    def act_images(self, images, goal_images) -> np.ndarray:
+        """A goal or inverse policy: images, goal (or next) images [N, H, W, 3] -> actions [N, 2]."""
+        return np.asarray(self._act(self.params, _float_images(images), _float_images(goal_images)))
+
+    @functools.cached_property
+    def _sample(self):
+        config = self.config
+        return jax.jit(
+            lambda params, key, first, text, num_steps, guidance: video_model.sample(
+                params, config, key, first, text, num_steps, guidance
+            ),
+            static_argnums=4,
+        )
+
+    def sample_video(self, key, first_frames, text_tokens, num_steps: int, guidance: float):
+        """A video model: first frames f32 [N, H, W, 3], tokens [N, L] -> clips f32 [N, S, H, W, 3]."""
+        return self._sample(self.params, key, first_frames, text_tokens, num_steps, guidance)
+
+    def act_text(self, tokenizer, images, texts) -> np.ndarray:
+        """A language policy: images [N, H, W, 3] and N texts -> actions [N, 2] in metres."""
+        tokens = np.asarray(tokenizer.encode(list(texts), self.config.text_len), np.int32)
+        return np.asarray(self._act(self.params, _float_images(images), jnp.asarray(tokens)))
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalModels:
+    """The planner bundle, low-level policies and baselines (any may be None; see module doc)."""
+
+    bundle: Bundle | None = None
+    goal_policy: Part | None = None  # pi_c(x, x_goal) -> u
+    inverse: Part | None = None  # (x_t, x_{t+1}) -> u
+    lava: Part | None = None  # (x, long-horizon goal text) -> u
+    instruction_policy: Part | None = None  # (x, short instruction text) -> u
+    unipi: Part | None = None  # video model with text = long-horizon goal
+    tokenizer: Tokenizer | None = None  # tokenizer of the policies and the UniPi model
+
+    def need(self, *names: str) -> None:
+        """Raises ValueError naming the parts a method needs that are missing."""
+        missing = [n for n in names if getattr(self, n) is None]
+        if missing:
+            raise ValueError(f"this method needs model parts {missing}, which were not loaded")
+
+
+def _float_images(images) -> jax.Array:
+    images = np.asarray(images)
+    if images.dtype == np.uint8:
+        return jnp.asarray(images, jnp.float32) / 255.0
+    return jnp.asarray(images, jnp.float32)
+
+
+def vlm_bundle(vlm: Part, video: Part, tokenizer: Tokenizer) -> Bundle:
+    """The planner's Bundle from a VLM (policy + value) and a text-action video model."""
+    vc, mc = video.config, vlm.config
+
+    def propose_fn(params, rng, images, goal_tokens, temperature):
+        return vlm_model.sample_actions(
+            params["vlm"], mc, rng, images, goal_tokens, temperature, mc.action_len
+        )
+
+    def video_fn(params, rng, first_frames, action_tokens, num_steps, guidance):
+        return video_model.sample(
+            params["video"], vc, rng, first_frames, action_tokens, num_steps, guidance
+        )
+
+    def value_fn(params, images, goal_tokens):
+        return -vlm_model.predict_steps_to_go(params["vlm"], mc, images, goal_tokens)
+
+    return Bundle(
+        params={"vlm": vlm.params, "video": video.params},
+        propose_fn=propose_fn,
+        video_fn=video_fn,
+        value_fn=value_fn,
+        tokenizer=tokenizer,
+        goal_len=mc.goal_len,
+        image_shape=tuple(mc.image_size),
+        clip_len=vc.frames,
+        configs={"vlm": mc, "video": vc},
+    ).validate()
+
+
+def random_models(seed: int = 0, size: str = "tiny") -> EvalModels:
+    """Every part, randomly initialised at `size`, with a tokenizer over the task texts.
+
+    Untrained, so their actions are noise: for testing the evaluation machinery, not for results.
+    Parts of one architecture share one init (goal policy and inverse dynamics; the two language
+    policies; the planner's video model and UniPi's), which halves the start-up time."""
+    tokenizer = Tokenizer.build(T.all_goal_texts() + T.all_instruction_texts())
+    k_vlm, k_video, k_goal, k_text = jax.random.split(jax.random.PRNGKey(seed), 4)
+
+    def policy(kind, key):
+        c = policy_model.policy_config(kind, size)
+        c.vocab_size = tokenizer.vocab_size
+        return Part(policy_model.init(c, key), c)
+
+    vc = video_model.video_config(size)
+    vc.text.vocab_size = tokenizer.vocab_size
+    video = Part(video_model.init(vc, k_video), vc)
+    mc = vlm_model.vlm_config(size)
+    mc.vocab_size = tokenizer.vocab_size
+    vlm = Part(vlm_model.init(mc, k_vlm), mc)
+    goal, language = policy("goal", k_goal), policy("language", k_text)
+    return EvalModels(
+        bundle=vlm_bundle(vlm, video, tokenizer),
+        goal_policy=goal,
+        inverse=goal,
+        lava=language,
+        instruction_policy=language,
+        unipi=video,
+        tokenizer=tokenizer,
+    )

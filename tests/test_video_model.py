@@ -26,7 +26,7 @@ def _perturbed(params, scale=0.05):
     network would predict v = 0 whatever its inputs."""
     leaves, tree = jax.tree.flatten(params)
     keys = jax.random.split(jax.random.key(1), len(leaves))
-    noisy = [x + scale * jax.random.normal(k, x.shape) for k, x in zip(keys, leaves)]
+    noisy = [x + scale * jax.random.normal(k, x.shape) for k, x in zip(keys, leaves, strict=True)]
     return tree.unflatten(noisy)
 
 

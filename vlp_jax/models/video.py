@@ -175,9 +175,9 @@ class FiLMResBlock(nn.Module):
         film = nn.Dense(2 * self.channels, dtype=self.dtype)(nn.swish(cond))  # [N, 2C]
         scale, shift = jnp.split(film[:, None, None, :], 2, axis=-1)  # [N, 1, 1, C] each
         h = nn.GroupNorm(num_groups=self.groups, dtype=self.dtype)(h) * (1.0 + scale) + shift
-        h = nn.Conv(
-            self.channels, (3, 3), dtype=self.dtype, kernel_init=nn.initializers.zeros
-        )(nn.swish(h))
+        h = nn.Conv(self.channels, (3, 3), dtype=self.dtype, kernel_init=nn.initializers.zeros)(
+            nn.swish(h)
+        )
         if x.shape[-1] != self.channels:
             x = nn.Conv(self.channels, (1, 1), dtype=self.dtype)(x)
         return x + h
@@ -345,7 +345,9 @@ def _check_float_images(name: str, x, shape: tuple[int | None, ...]) -> None:
         raise ValueError(
             f"{name} must be float in [0, 1] (convert uint8 with x / 255), got dtype {x.dtype}"
         )
-    if x.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, x.shape)):
+    if x.ndim != len(shape) or any(
+        s is not None and s != d for s, d in zip(shape, x.shape, strict=True)
+    ):
         want = "[" + ", ".join("?" if s is None else str(s) for s in shape) + "]"
         raise ValueError(f"{name} must have shape {want}, got {tuple(x.shape)}")
 

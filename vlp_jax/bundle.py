@@ -17,8 +17,16 @@ The planner depends only on this contract, so models can be swapped or replaced 
 from __future__ import annotations
 
 import dataclasses
+import os
 from collections.abc import Callable
 from typing import Any
+
+import jax
+import ml_collections
+
+from vlp_jax import checkpoint
+from vlp_jax.models import policy, video, vlm
+from vlp_jax.text import Tokenizer
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,3 +73,232 @@ class Bundle:
         if not (isinstance(self.clip_len, int) and self.clip_len >= 1):
             raise ValueError(f"bundle.clip_len must be a positive int, got {self.clip_len!r}")
         return self
+
+
+# ---------------------------------------------------------------------------------------------
+# Loading trained models from a training workdir (`python -m train ... --workdir WORKDIR`).
+
+# Every trainable model, by the name of its sub-directory of a training workdir.
+MODEL_NAMES = (
+    "video", "vlm", "goal_policy", "inverse", "unipi", "lang_policy", "lang_policy_short",
+)
+PLANNER_MODELS = ("vlm", "video")
+POLICY_MODELS = ("goal_policy", "inverse", "lang_policy", "lang_policy_short")
+_POLICY_KIND = {
+    "goal_policy": "goal",
+    "inverse": "inverse",
+    "lang_policy": "language",
+    "lang_policy_short": "language",
+}
+_MAKE_TARGET = {
+    "video": "train-video",
+    "vlm": "train-vlm",
+    "goal_policy": "train-policy",
+    "inverse": "train-policy",
+    "unipi": "train-baselines",
+    "lang_policy": "train-baselines",
+    "lang_policy_short": "train-baselines",
+}
+# Which of the learner's param copies inference uses: the EMA, for every model.
+INFERENCE_PARAMS = "ema_params"
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainedModel:
+    """One trained model as saved by its entry point: name, model config, params, tokenizer."""
+
+    name: str  # one of MODEL_NAMES
+    config: Any  # ml_collections.ConfigDict of the model (as `video_config(...)` etc. give it)
+    params: Any  # the EMA params pytree
+    tokenizer: Any  # vlp_jax.text.Tokenizer the model's text inputs were encoded with
+    step: int  # training steps of the checkpoint
+
+
+def _code_model_config(name: str, size: str):
+    """The model config the code builds today for model `name` at size `size`."""
+    if name in ("video", "unipi"):
+        return video.video_config(size)
+    if name == "vlm":
+        return vlm.vlm_config(size)
+    return policy.policy_config(_POLICY_KIND[name], size)
+
+
+def _flat_keys(tree, prefix: str = "") -> set[str]:
+    keys = set()
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            keys |= _flat_keys(value, f"{prefix}{key}.")
+        else:
+            keys.add(f"{prefix}{key}")
+    return keys
+
+
+def _as_config(tree):
+    """A saved (JSON) model config -> ConfigDict, lists back to tuples as the code writes them."""
+    def convert(value):
+        if isinstance(value, dict):
+            return ml_collections.ConfigDict({k: convert(v) for k, v in value.items()})
+        if isinstance(value, list):
+            return tuple(convert(v) for v in value)
+        return value
+
+    return convert(tree)
+
+
+def _init_fn(name: str):
+    if name in ("video", "unipi"):
+        return video.init
+    return vlm.init if name == "vlm" else policy.init
+
+
+def _check_params(name: str, config, params, where: str) -> None:
+    """Raises ConfigMismatchError naming the param paths whose shapes differ from the code's."""
+    init = _init_fn(name)
+    expected = jax.eval_shape(lambda: init(config, jax.random.key(0)))
+    shape = lambda tree: {
+        jax.tree_util.keystr(path): tuple(leaf.shape)
+        for path, leaf in jax.tree_util.tree_leaves_with_path(tree)
+    }
+    want, got = shape(expected), shape(params)
+    bad = sorted(k for k in want.keys() | got.keys() if want.get(k) != got.get(k))
+    if bad:
+        details = ", ".join(f"{k}: saved {got.get(k)} != code {want.get(k)}" for k in bad[:8])
+        raise checkpoint.ConfigMismatchError(
+            f"the {name} checkpoint at {where} does not fit the model the code builds from its "
+            f"saved config ({len(bad)} params differ: {details}); retrain with "
+            f"`make {_MAKE_TARGET[name]}`"
+        )
+
+
+def load_model(workdir, name: str) -> TrainedModel:
+    """Restores model `name` (one of MODEL_NAMES) from `workdir/<name>/`: EMA params, config,
+    tokenizer.
+
+    Raises FileNotFoundError for a missing workdir, `CheckpointNotFoundError` when the model was
+    never trained there (naming the make target that trains it), and `ConfigMismatchError` when
+    the saved config or params do not match what the code expects (naming the keys).
+    """
+    if name not in MODEL_NAMES:
+        raise ValueError(f"unknown model {name!r}; expected one of {', '.join(MODEL_NAMES)}")
+    workdir = os.path.abspath(os.fspath(workdir))
+    if not os.path.isdir(workdir):
+        raise FileNotFoundError(
+            f"no training workdir at {workdir}: train the models first (`make train`)"
+        )
+    model_dir = os.path.join(workdir, name)
+    ckpt_dir = checkpoint.checkpoint_dir(model_dir)
+    if checkpoint.latest_step(ckpt_dir) is None:
+        raise checkpoint.CheckpointNotFoundError(
+            f"no trained {name} model at {model_dir}: run `make {_MAKE_TARGET[name]}`"
+        )
+    restored = checkpoint.restore_params(ckpt_dir, items=(INFERENCE_PARAMS,))
+    saved, where = restored.config, ckpt_dir
+    if saved.get("model_name") != name:
+        raise checkpoint.ConfigMismatchError(
+            f"checkpoint at {where} holds model_name {saved.get('model_name')!r}, expected {name!r}"
+        )
+    if not isinstance(saved.get("model"), dict) or "name" not in saved["model"]:
+        raise checkpoint.ConfigMismatchError(
+            f"checkpoint at {where} has no model config (config key 'model' with a 'name')"
+        )
+    try:
+        code = _code_model_config(name, saved["model"]["name"]).to_dict()
+    except ValueError as e:
+        raise checkpoint.ConfigMismatchError(f"checkpoint at {where}: {e}") from e
+    missing = sorted(_flat_keys(code) - _flat_keys(saved["model"]))
+    unknown = sorted(_flat_keys(saved["model"]) - _flat_keys(code))
+    if missing or unknown:
+        raise checkpoint.ConfigMismatchError(
+            f"model config saved at {where} does not match the code's: keys missing "
+            f"{['model.' + k for k in missing]}, unknown {['model.' + k for k in unknown]}; "
+            f"retrain with `make {_MAKE_TARGET[name]}`"
+        )
+    if "tokenizer" not in restored.extras:
+        raise checkpoint.ConfigMismatchError(
+            f"checkpoint at {where} has no tokenizer in its extras"
+        )
+    config = _as_config(saved["model"])
+    params = restored.state[INFERENCE_PARAMS]
+    _check_params(name, config, params, where)
+    return TrainedModel(
+        name, config, params, Tokenizer.from_dict(restored.extras["tokenizer"]), restored.step
+    )
+
+
+def load(workdir) -> Bundle:
+    """The planner's Bundle from the trained VLM (policy + value) and video model in `workdir`.
+
+    propose_fn decodes `vlm.action_len` tokens at the planner's temperature; video_fn samples the
+    video model's `frames` frames after the first; value_fn is -(predicted steps to go). The
+    bundle's configs hold both model configs ("vlm", "video"). Errors as `load_model`, plus a
+    ValueError when the two models were trained with different tokenizers or image sizes.
+    """
+    vlm_model, video_model = (load_model(workdir, name) for name in PLANNER_MODELS)
+    if vlm_model.tokenizer != video_model.tokenizer:
+        raise ValueError(
+            f"the VLM and video model in {workdir} were trained with different tokenizers "
+            f"({vlm_model.tokenizer} vs {video_model.tokenizer}); train both on one dataset"
+        )
+    vlm_config, video_config = vlm_model.config, video_model.config
+    image_shape = tuple(int(s) for s in vlm_config.image_size)
+    if image_shape != (video_config.height, video_config.width):
+        raise ValueError(
+            f"the VLM sees {image_shape} images, the video model makes "
+            f"{(video_config.height, video_config.width)} frames; train both at one size"
+        )
+    if vlm_config.action_len > video_config.text.max_len:
+        raise ValueError(
+            f"VLM actions have {vlm_config.action_len} tokens, more than the video model's "
+            f"text.max_len {video_config.text.max_len}"
+        )
+
+    def propose_fn(params, rng, images, goal_tokens, temperature):
+        return vlm.sample_actions(
+            params["vlm"], vlm_config, rng, images, goal_tokens, temperature,
+            vlm_config.action_len,
+        )
+
+    def video_fn(params, rng, first_frames, action_tokens, num_steps, guidance):
+        return video.sample(
+            params["video"], video_config, rng, first_frames, action_tokens, num_steps, guidance
+        )
+
+    def value_fn(params, images, goal_tokens):
+        return -vlm.predict_steps_to_go(params["vlm"], vlm_config, images, goal_tokens)
+
+    return Bundle(
+        params={"vlm": vlm_model.params, "video": video_model.params},
+        propose_fn=propose_fn,
+        video_fn=video_fn,
+        value_fn=value_fn,
+        tokenizer=vlm_model.tokenizer,
+        goal_len=int(vlm_config.goal_len),
+        image_shape=image_shape,
+        clip_len=int(video_config.frames),
+        configs={"vlm": vlm_config, "video": video_config},
+    ).validate()
+
+
+def load_policies(workdir, names=POLICY_MODELS + ("unipi",)) -> dict[str, TrainedModel]:
+    """The low-level policies and baselines among `names` that were trained in `workdir`.
+
+    Models never trained there are left out; a model whose checkpoint is broken or does not
+    match the code raises as in `load_model`. Raises CheckpointNotFoundError if none is there.
+    """
+    if not os.path.isdir(workdir):
+        raise FileNotFoundError(
+            f"no training workdir at {os.path.abspath(workdir)}: train the models first "
+            f"(`make train`)"
+        )
+    found = {
+        name: load_model(workdir, name)
+        for name in names
+        if checkpoint.latest_step(checkpoint.checkpoint_dir(os.path.join(workdir, name)))
+        is not None
+    }
+    if not found:
+        raise checkpoint.CheckpointNotFoundError(
+            f"none of {list(names)} is trained in {os.path.abspath(workdir)}: run "
+            f"`make train-policy` and `make train-baselines`"
+        )
+    return found

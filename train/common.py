@@ -1,0 +1,100 @@
+"""Glue every model entry point shares: the dataset, the tokenizer, batches and held-out sets.
+
+Batches leave `batch_fn` as numpy arrays with images still uint8 (a quarter of the float32 bytes
+to move to the devices); loss and eval functions turn them into float32 in [0, 1] on device with
+`vlp_jax.models.layers.to_float_images`. Strings become int32 tokens on the host.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Mapping
+
+import jax
+import ml_collections
+import numpy as np
+
+from envs import generate as envs_generate
+from envs import tasks
+from vlp_jax import data
+from vlp_jax.models.layers import to_float_images
+from vlp_jax.text import Tokenizer
+
+
+def ensure_dataset(path: str, name: str) -> str:
+    """`path` if it holds a dataset; else generates dataset config `name` there first.
+
+    A path that exists but holds no finished dataset is an error, not overwritten.
+    """
+    path = os.path.abspath(path)
+    if not os.path.exists(path):
+        print(f"no dataset at {path}: generating the {name!r} dataset there")
+        envs_generate.generate(envs_generate.get_config(name), path)
+    return path
+
+
+def load_splits(config: ml_collections.ConfigDict) -> tuple[data.FlatDataset, data.FlatDataset]:
+    """(train, validation) FlatDatasets of `config.data.path`, generated when absent."""
+    path = ensure_dataset(config.data.path, config.data.name)
+    return data.load_flat(path, data.TRAIN_SPLIT), data.load_flat(path, data.EVAL_SPLIT)
+
+
+def build_tokenizer(*splits: data.FlatDataset) -> Tokenizer:
+    """Vocabulary of every text in `splits` plus every instruction and goal the world can
+    produce, so that no label a task or the planner uses maps to UNK."""
+    texts = set(tasks.all_instruction_texts()) | set(tasks.all_goal_texts())
+    for split in splits:
+        texts |= set(data.all_texts(split))
+    return Tokenizer.build(sorted(texts))
+
+
+def prepare(config: ml_collections.ConfigDict):
+    """Loads both splits and the tokenizer; returns (config with vocab size set, train, val,
+    tokenizer). The input config is not changed."""
+    train, val = load_splits(config)
+    if train.image_shape[:2] != tuple(_image_size(config.model)):
+        raise ValueError(
+            f"dataset {config.data.path} has {train.image_shape[:2]} images, the model config "
+            f"expects {tuple(_image_size(config.model))}"
+        )
+    tokenizer = build_tokenizer(train, val)
+    config = config.copy_and_resolve_references()
+    if "text" in config.model:  # video models keep text settings in a sub-config
+        config.model.text.vocab_size = tokenizer.vocab_size
+    else:
+        config.model.vocab_size = tokenizer.vocab_size
+    return config, train, val, tokenizer
+
+
+def _image_size(model: ml_collections.ConfigDict) -> tuple[int, int]:
+    if "image_size" in model:
+        return tuple(model.image_size)
+    return (model.height, model.width)
+
+
+def extras(tokenizer: Tokenizer) -> dict:
+    """What a checkpoint carries beside params and config so a loader can rebuild the model."""
+    return {"tokenizer": tokenizer.to_dict()}
+
+
+def to_float(batch: Mapping, keys) -> dict:
+    """`batch` with the uint8 images under `keys` as float32 in [0, 1] (inside jit)."""
+    return {k: to_float_images(v) if k in keys else v for k, v in batch.items()}
+
+
+def held_out(sample: Callable[[np.random.Generator, int], dict], count: int, seed: int) -> dict:
+    """A fixed set of `count` validation examples: the same ones at every evaluation."""
+    return sample(np.random.default_rng((seed, 1)), count)
+
+
+def chunks(batch: Mapping, size: int):
+    """Yields consecutive slices of every array in `batch` of at most `size` rows."""
+    n = len(next(iter(batch.values())))
+    for start in range(0, n, size):
+        yield {k: v[start : start + size] for k, v in batch.items()}
+
+
+def device_description() -> str:
+    """E.g. '1x NVIDIA H100 80GB HBM3' or '8x cpu'."""
+    devices = jax.devices()
+    return f"{len(devices)}x {devices[0].device_kind}"

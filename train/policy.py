@@ -1,0 +1,96 @@
+"""Trains the low-level policies that turn plans and texts into end-effector actions.
+
+    python -m train --model policy --config small --workdir workdirs/small   # goal + inverse
+
+  goal_policy        pi_c(x_t, x_{t+h}) -> u_t, h uniform in [1, data.max_horizon]: executes
+                     each frame of a video plan;
+  inverse            (x_t, x_{t+1}) -> u_t, inverse dynamics;
+  lang_policy        (x_t, goal text) -> u_t, the LAVA-style baseline (see train.baselines);
+  lang_policy_short  (x_t, instruction text) -> u_t, for the text-only planner baseline.
+
+Held-out metrics on a fixed set of `eval.num_examples` validation steps with the EMA params:
+the action MSE in normalised units (action / action_scale, the training loss) and the mean
+absolute action error in metres.
+"""
+
+from __future__ import annotations
+
+import jax
+import ml_collections
+import numpy as np
+
+from train import common, loop
+from vlp_jax import data
+from vlp_jax.models import policy
+
+MODEL_NAMES = ("goal_policy", "inverse", "lang_policy", "lang_policy_short")
+
+
+def _sampler(config: ml_collections.ConfigDict, tokenizer):
+    """(ds, rng, batch_size) -> batch for the policy kind: image, condition, action."""
+    kind = config.model.kind
+    if kind == "goal":
+        def sample(ds, rng, batch_size):
+            b = data.sample_goal_policy(ds, rng, batch_size, config.data.max_horizon)
+            return {"image": b["image"], "goal_image": b["goal_image"], "action": b["action"]}
+    elif kind == "inverse":
+        def sample(ds, rng, batch_size):
+            b = data.sample_inverse(ds, rng, batch_size)
+            return {"image": b["image"], "goal_image": b["next_image"], "action": b["action"]}
+    elif kind == "language":
+        if config.data.text not in ("instruction", "goal"):
+            raise ValueError(
+                f"data.text must be 'instruction' or 'goal', got {config.data.text!r}"
+            )
+
+        def sample(ds, rng, batch_size):
+            b = data.sample_language_policy(ds, rng, batch_size, config.data.text)
+            text = tokenizer.encode(b["text"], config.model.text_len)  # int32 [B, L]
+            return {"image": b["image"], "text": text, "action": b["action"]}
+    else:
+        raise ValueError(f"config.model.kind must be one of {policy.KINDS}, got {kind!r}")
+    return sample
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
+    """Trains config.model_name (one of MODEL_NAMES) in `workdir`; returns the final metrics."""
+    if config.model_name not in MODEL_NAMES:
+        raise ValueError(
+            f"train.policy trains {MODEL_NAMES}, got model_name {config.model_name!r}"
+        )
+    config, train, val, tokenizer = common.prepare(config)
+    model_config = config.model
+    sample = _sampler(config, tokenizer)
+    image_keys = ("image",) if model_config.kind == "language" else ("image", "goal_image")
+    condition = "text" if model_config.kind == "language" else "goal_image"
+
+    def loss_fn(params, batch, rng):
+        return policy.loss(params, model_config, common.to_float(batch, image_keys), rng)
+
+    @jax.jit
+    def act(params, batch):
+        batch = common.to_float(batch, image_keys)
+        return policy.act(params, model_config, batch["image"], batch[condition])  # [b, 2] m
+
+    held = common.held_out(lambda r, n: sample(val, r, n), config.eval.num_examples, config.seed)
+
+    def eval_fn(params, ema_params, step):
+        del params, step
+        chunks = common.chunks({k: held[k] for k in ("image", condition)}, config.eval.batch_size)
+        pred = np.concatenate([np.asarray(act(ema_params, c)) for c in chunks])  # [N, 2] m
+        scale = model_config.action_scale
+        target = np.clip(held["action"] / scale, -1.0, 1.0)  # the normalised training target
+        return {
+            "action_mse": float(np.mean((pred / scale - target) ** 2)),
+            "action_mae_m": float(np.mean(np.abs(pred - target * scale))),
+        }
+
+    return loop.train_and_evaluate(
+        config,
+        workdir,
+        init_fn=lambda rng: policy.init(model_config, rng),
+        loss_fn=loss_fn,
+        batch_fn=lambda rng, batch_size: sample(train, rng, batch_size),
+        eval_fn=eval_fn,
+        extras=common.extras(tokenizer),
+    )

@@ -39,7 +39,7 @@
     <body name="block7" pos="0 0 0.02" childclass="block"><joint name="b7x" type="slide" axis="1 0 0"/><joint name="b7y" type="slide" axis="0 1 0"/><joint name="b7r" type="hinge" axis="0 0 1" damping="0.0005" frictionloss="0.00002"/><geom name="block7"/></body>
   </worldbody>
   <actuator>
-    <position name="pusher_x" joint="pusher_x" kp="400" kv="40" ctrlrange="0.11 0.64" ctrllimited="true"/>
-    <position name="pusher_y" joint="pusher_y" kp="400" kv="40" ctrlrange="-0.3448 0.3448" ctrllimited="true"/>
+    <position name="pusher_x" joint="pusher_x" kp="400" kv="40" ctrlrange="0.11 0.64" ctrllimited="true" forcerange="-3 3" forcelimited="true"/>
+    <position name="pusher_y" joint="pusher_y" kp="400" kv="40" ctrlrange="-0.3448 0.3448" ctrllimited="true" forcerange="-3 3" forcelimited="true"/>
   </actuator>
 </mujoco>

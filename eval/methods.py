@@ -42,9 +42,9 @@ def check_method(name: str, allowed=METHODS) -> str:
 def unipi_video(models: EvalModels, images, goals, plan_config: PlanConfig, rng) -> np.ndarray:
     """UniPi's plan: the goal-conditioned video model rolled out `plan_config.horizon` clips, each
     from the last frame of the one before. images uint8 [N, h, w, 3] -> uint8 [N, 1 + H * S, ...]."""
-    models.need("unipi", "tokenizer")
+    models.need("unipi")
     part = models.unipi
-    tokens = jnp.asarray(models.tokenizer.encode(list(goals), part.config.text.max_len))
+    tokens = jnp.asarray(part.tokenizer.encode(list(goals), part.config.text.max_len))
     first = jnp.asarray(np.asarray(images), jnp.float32) / 255.0  # [N, h, w, 3]
     clips = []
     for h in range(plan_config.horizon):
@@ -98,12 +98,12 @@ unipi = _video_method("unipi")
 
 def lava_bc(models: EvalModels, loop: LoopConfig, plan_config: PlanConfig) -> Replanner:
     """The language policy on the long-horizon goal, every step."""
-    models.need("lava", "tokenizer")
+    models.need("lava")
 
     def replan(env, obs, rng) -> Chunk:
         check_env_images(env, models.lava.config.image_size, "the LAVA-style policy")
         goals = list(env.goals)
-        act = lambda i, o: models.lava.act_text(models.tokenizer, o["image"], goals)
+        act = lambda i, o: models.lava.act_text(o["image"], goals)
         return Chunk(loop.max_steps, act, text=[[g] for g in goals])
 
     return replan
@@ -111,7 +111,7 @@ def lava_bc(models: EvalModels, loop: LoopConfig, plan_config: PlanConfig) -> Re
 
 def text_planner(models: EvalModels, loop: LoopConfig, plan_config: PlanConfig) -> Replanner:
     """The VLM's sampled text action, executed by the short-instruction language policy."""
-    models.need("bundle", "instruction_policy", "tokenizer")
+    models.need("bundle", "instruction_policy")
     bundle = models.bundle
     propose = jax.jit(bundle.propose_fn)
 
@@ -123,7 +123,7 @@ def text_planner(models: EvalModels, loop: LoopConfig, plan_config: PlanConfig) 
         # An empty sample (EOS at once) cannot be encoded; the goal text stands in for it.
         texts = [t or g for t, g in zip(bundle.tokenizer.decode(np.asarray(tokens)), env.goals)]
         policy = models.instruction_policy
-        act = lambda i, o: policy.act_text(models.tokenizer, o["image"], texts)
+        act = lambda i, o: policy.act_text(o["image"], texts)
         return Chunk(loop.text_steps, act, text=[[t] for t in texts])
 
     return replan

@@ -7,7 +7,7 @@ UniPi video model (conditioned on the long-horizon goal). A method only needs th
 a missing part raises a clear error when that method runs.
 
 `random_models` builds every part with randomly initialised tiny networks (tests, smoke runs);
-`load_models(workdir)` reads the trained ones.
+`load_models(workdir)` reads the trained ones (`vlp_jax.bundle.load`, `load_policies`).
 """
 
 from __future__ import annotations
@@ -35,6 +35,7 @@ class Part:
 
     params: Any
     config: ml_collections.ConfigDict
+    tokenizer: Tokenizer | None = None  # the tokenizer its text inputs are encoded with
 
     @functools.cached_property
     def _act(self):
@@ -59,9 +60,9 @@ class Part:
         """A video model: first frames f32 [N, H, W, 3], tokens [N, L] -> clips f32 [N, S, H, W, 3]."""
         return self._sample(self.params, key, first_frames, text_tokens, num_steps, guidance)
 
-    def act_text(self, tokenizer, images, texts) -> np.ndarray:
+    def act_text(self, images, texts) -> np.ndarray:
         """A language policy: images [N, H, W, 3] and N texts -> actions [N, 2] in metres."""
-        tokens = np.asarray(tokenizer.encode(list(texts), self.config.text_len), np.int32)
+        tokens = np.asarray(self.tokenizer.encode(list(texts), self.config.text_len), np.int32)
         return np.asarray(self._act(self.params, _float_images(images), jnp.asarray(tokens)))
 
 
@@ -75,7 +76,6 @@ class EvalModels:
     lava: Part | None = None  # (x, long-horizon goal text) -> u
     instruction_policy: Part | None = None  # (x, short instruction text) -> u
     unipi: Part | None = None  # video model with text = long-horizon goal
-    tokenizer: Tokenizer | None = None  # tokenizer of the policies and the UniPi model
 
     def need(self, *names: str) -> None:
         """Raises ValueError naming the parts a method needs that are missing."""
@@ -133,11 +133,11 @@ def random_models(seed: int = 0, size: str = "tiny") -> EvalModels:
     def policy(kind, key):
         c = policy_model.policy_config(kind, size)
         c.vocab_size = tokenizer.vocab_size
-        return Part(policy_model.init(c, key), c)
+        return Part(policy_model.init(c, key), c, tokenizer)
 
     vc = video_model.video_config(size)
     vc.text.vocab_size = tokenizer.vocab_size
-    video = Part(video_model.init(vc, k_video), vc)
+    video = Part(video_model.init(vc, k_video), vc, tokenizer)
     mc = vlm_model.vlm_config(size)
     mc.vocab_size = tokenizer.vocab_size
     vlm = Part(vlm_model.init(mc, k_vlm), mc)
@@ -149,5 +149,35 @@ def random_models(seed: int = 0, size: str = "tiny") -> EvalModels:
         lava=language,
         instruction_policy=language,
         unipi=video,
-        tokenizer=tokenizer,
+    )
+
+
+def load_models(workdir: str) -> EvalModels:
+    """The trained planner bundle and every trained low-level policy and baseline in `workdir`
+    (parts never trained there are None; the methods needing them say so when run)."""
+    from vlp_jax import bundle as bundle_module
+    from vlp_jax.checkpoint import CheckpointNotFoundError
+
+    try:
+        planner = bundle_module.load(workdir)
+    except CheckpointNotFoundError as error:
+        print(f"no planner bundle ({error}); vlp, vlp_no_value and text_planner will not run")
+        planner = None
+    try:
+        trained = bundle_module.load_policies(workdir)
+    except CheckpointNotFoundError as error:
+        print(f"no low-level policies ({error})")
+        trained = {}
+    part = lambda name: (
+        Part(trained[name].params, trained[name].config, trained[name].tokenizer)
+        if name in trained
+        else None
+    )
+    return EvalModels(
+        bundle=planner,
+        goal_policy=part("goal_policy"),
+        inverse=part("inverse"),
+        lava=part("lang_policy"),
+        instruction_policy=part("lang_policy_short"),
+        unipi=part("unipi"),
     )

@@ -1,0 +1,191 @@
+"""Closed-loop evaluation, methods, judge, tables and the resumable CLI, on CPU with tiny models."""
+
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from envs import tasks as T
+from envs.tabletop import BatchEnv
+from eval import judge as J
+from eval import tables as TB
+from eval.__main__ import main as eval_main
+from eval.closed_loop import EXTRACTIONS, Chunk, LoopConfig, run_episodes
+from eval.methods import METHODS, replanner
+from eval.models import EvalModels, Part
+from plan import stand_in
+from plan.config import PlanConfig
+from vlp_jax.models import policy as P
+from vlp_jax.models import video as V
+from vlp_jax.text import Tokenizer
+
+PLAN = PlanConfig(beams=1, text_branch=1, video_branch=1, horizon=1, ddim_steps=1, guidance=1.0)
+
+
+@pytest.fixture(scope="module")
+def models():
+    """Stand-in planner (fast, known behaviour) and tiny random policies and UniPi video model."""
+    tok = Tokenizer.build(T.all_goal_texts() + T.all_instruction_texts())
+    gc = P.policy_config("goal", "tiny")
+    lc = P.policy_config("language", "tiny")
+    lc.vocab_size = tok.vocab_size
+    vc = V.video_config("tiny")
+    vc.frames = 2
+    vc.text.vocab_size = tok.vocab_size
+    goal = Part(P.init(gc, jax.random.PRNGKey(0)), gc)
+    language = Part(P.init(lc, jax.random.PRNGKey(1)), lc, tok)
+    unipi = Part(V.init(vc, jax.random.PRNGKey(2)), vc, tok)
+    return EvalModels(stand_in.line_bundle(clip_len=2), goal, goal, language, language, unipi)
+
+
+@pytest.fixture(scope="module")
+def probe():
+    return J.train_probe(jax.random.PRNGKey(0), steps=150, batch=32, width=16)
+
+
+def test_ci_known_values():
+    lo, hi = TB.wilson(5, 10)
+    assert lo == pytest.approx(0.2366, abs=1e-4) and hi == pytest.approx(0.7634, abs=1e-4)
+    assert TB.wilson(0, 10) == (0.0, pytest.approx(0.2775, abs=1e-4))
+    assert TB.wilson(10, 10)[1] == pytest.approx(1.0) and TB.wilson(0, 0) == (0.0, 1.0)
+    mean, lo, hi = TB.mean_ci([1.0, 2.0, 3.0])
+    assert mean == 2.0 and hi - mean == pytest.approx(1.959964 / np.sqrt(3), rel=1e-5)
+    assert TB.mean_ci([4.0])[1:] == (4.0, 4.0)
+    with pytest.raises(ValueError):
+        TB.wilson(3, 2)
+    s = TB.summarize_execution([{"reward": 100.0, "success": True}, {"reward": 50.0, "success": False}])
+    assert s["completion"] == 0.5 and s["episodes"] == 2 and s["reward"] == 75.0
+
+
+def test_bad_inputs_give_clear_errors(models):
+    with pytest.raises(ValueError, match="unknown method 'nope'"):
+        replanner("nope", models, LoopConfig(), PLAN)
+    with pytest.raises(ValueError, match="unknown task"):
+        eval_main(["--random-models", "--tasks", "stack_blocks"], models=models)
+    with pytest.raises(ValueError, match="unknown method"):
+        eval_main(["--random-models", "--methods", "vlp", "rt2"], models=models)
+    with pytest.raises(ValueError, match="extraction"):
+        LoopConfig(extraction="middle_frame").validate()
+    with pytest.raises(ValueError, match="needs model parts"):
+        replanner("unipi", EvalModels(), LoopConfig(), PLAN)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_closed_loop_runs_every_method(models, method):
+    env = BatchEnv("make_line", 2)
+    loop = LoopConfig(max_steps=5, frames_per_plan=2, calls_per_frame=2, text_steps=3)
+    res = run_episodes(env, 0, replanner(method, models, loop, PLAN), loop, jax.random.PRNGKey(0),
+                       record=True)
+    assert res.reward.shape == (2,) and res.success.dtype == bool and np.all(res.steps == 5)
+    assert np.all((res.reward >= 0) & (res.reward <= 100))
+    assert res.record["executed"].shape == (6, 24, 40, 3)
+    expected_chunks = {"vlp": 2, "vlp_no_value": 2, "unipi": 2, "text_planner": 2}
+    assert res.replans == expected_chunks.get(method, 1)
+
+
+@pytest.mark.parametrize("extraction", EXTRACTIONS)
+def test_extractions_aim_at_the_right_frames(models, extraction):
+    env = BatchEnv("make_line", 2)
+    loop = LoopConfig(max_steps=4, frames_per_plan=2, calls_per_frame=2, extraction=extraction)
+    res = run_episodes(env, 1, replanner("vlp", models, loop, PLAN), loop, jax.random.PRNGKey(1),
+                       record=True)
+    assert res.replans == 1 and np.all(res.steps == 4)
+
+
+class _FakeEnv:
+    """Two worlds; world 0 succeeds at its second step. Records the actions it is given."""
+
+    task, task_id, num_envs, image_shape = "make_line", T.task_index("make_line"), 2, (24, 40)
+    goals = ["make a line in the center of the board"] * 2
+
+    def _obs(self):
+        return {"image": np.zeros((2, 24, 40, 3), np.uint8),
+                "block_poses": np.zeros((2, 8, 3), np.float32)}
+
+    def reset(self, seed):
+        self.argument, self.t, self.actions = np.zeros(2, np.int32), 0, []
+        return self._obs()
+
+    def step(self, actions):
+        self.t += 1
+        self.actions.append(np.array(actions))
+        success = np.array([self.t >= 2, False])
+        return self._obs(), np.where(success, 100.0, 10.0 * self.t), success
+
+
+def test_succeeded_worlds_stop_acting():
+    env = _FakeEnv()
+    replan = lambda e, obs, rng: Chunk(10, lambda i, o: np.ones((2, 2), np.float32))
+    res = run_episodes(env, 0, replan, LoopConfig(max_steps=5), jax.random.PRNGKey(0))
+    assert res.success.tolist() == [True, False] and res.steps.tolist() == [2, 5]
+    assert res.reward.tolist() == [100.0, 50.0]
+    actions = np.stack(env.actions)  # [5, 2, 2]
+    assert np.all(actions[2:, 0] == 0) and np.all(actions[:2, 0] == 1) and np.all(actions[:, 1] == 1)
+
+
+def test_judge_with_oracle_probe_matches_ground_truth():
+    images, poses, task_id, argument = jax.device_get(J.sample_frames(jax.random.PRNGKey(3), 64))
+    table = {img.tobytes(): p[:, :2] for img, p in zip(images, poses)}
+
+    class Oracle:
+        def predict(self, frames):
+            return np.stack([table[f.tobytes()] for f in frames])
+
+    for task in range(len(T.TASKS)):
+        videos = images.reshape(16, 4, 24, 40, 3)
+        args = argument.reshape(16, 4)[:, 0] if task == 0 else 0
+        _, truth = T.score(task, np.broadcast_to(np.asarray(args)[..., None], (16, 4)),
+                           poses.reshape(16, 4, 8, 3))
+        judged = J.judge_plan(Oracle(), videos, task, args)
+        assert judged.tolist() == np.asarray(truth).any(axis=1).tolist()
+    assert np.asarray(T.score(task_id, argument, poses)[1]).any()  # solved frames are present
+    assert J.judge_plan(Oracle(), images[:1], "make_line", 0) in (True, False)
+    with pytest.raises(ValueError, match="unknown task"):
+        J.judge_plan(Oracle(), images[:1], "stack", 0)
+
+
+def test_short_trained_probe_learns_and_round_trips(probe, tmp_path):
+    metrics = J.validate(probe, jax.random.PRNGKey(9), 256)
+    images, poses, _, _ = jax.device_get(J.sample_frames(jax.random.PRNGKey(9), 256))
+    centre_error = np.linalg.norm(poses[..., :2] - np.asarray([0.375, 0.0]), axis=-1).mean()
+    assert metrics["position_error_m"] < 0.9 * centre_error
+    assert 0.0 <= metrics["success_agreement"] <= 1.0
+    loaded = J.StateProbe.load(probe.save(str(tmp_path / "probe.npz")))
+    np.testing.assert_allclose(loaded.predict(images[:4]), probe.predict(images[:4]), atol=1e-6)
+    with pytest.raises(ValueError, match="frames"):
+        probe.predict(images[:, :12])
+
+
+def test_tables_written_and_resume_does_not_recount(models, probe, tmp_path):
+    out = str(tmp_path / "results")
+    probe_path = probe.save(str(tmp_path / "probe.npz"))
+    common = ["--random-models", "--out", out, "--probe", probe_path, "--num-envs", "2",
+              "--max-steps", "3", "--frames-per-plan", "1", "--calls-per-frame", "1",
+              "--text-steps", "2", "--beams", "1", "--text-branch", "1", "--video-branch", "1",
+              "--horizon", "1", "--ddim-steps", "1", "--tasks", "make_line", "--gifs", "1",
+              "--budgets", "1x1x1", "1x2x1"]
+    methods = ["--methods", "expert", "lava_bc", "vlp"]
+    eval_main(common + methods + ["--episodes", "1"], models=models)
+    path = os.path.join(out, "episodes.jsonl")
+    first = [json.loads(line) for line in open(path)]
+    eval_main(common + methods + ["--episodes", "3"], models=models)
+    lines = [json.loads(line) for line in open(path)]
+    assert lines[: len(first)] == first
+    keys = [r["key"] for r in lines]
+    assert len(keys) == len(set(keys))
+    data = json.load(open(os.path.join(out, "execution.json")))
+    assert set(data) == {"expert", "lava_bc", "vlp"}
+    cell = data["vlp"]["make_line"]
+    assert set(cell) == {"reward", "completion", "episodes", "ci95"} and cell["episodes"] == 3
+    assert 0 <= cell["completion"] <= 1
+    for stem in ("video_accuracy", "execution", "budget", "extraction"):
+        md = open(os.path.join(out, f"{stem}.md")).read()
+        assert "n=3" in md and "Setting:" in md
+    assert set(json.load(open(os.path.join(out, "extraction.json")))) == set(EXTRACTIONS)
+    assert os.path.exists(os.path.join(out, "budget.png"))
+    assert any(f.endswith(".gif") for f in os.listdir(os.path.join(out, "gifs")))
+    # A third run with the same settings adds nothing.
+    eval_main(common + methods + ["--episodes", "3"], models=models)
+    assert len(open(path).readlines()) == len(lines)

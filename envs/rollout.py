@@ -107,9 +107,11 @@ def rollout_expert(
     backend: str = "cpu",
     image_shape=(24, 40),
     supersample: int = 2,
+    render_images: bool = True,
 ) -> dict:
     """Expert trajectories, numpy, leading axes [N, T(+1)]:
-    image [N, T+1, H, W, 3] uint8 (zeros after an episode's first success), block_poses [N, T+1, 8, 3], effector_translation [N, T+1, 2],
+    image [N, T+1, H, W, 3] uint8 (zeros after an episode's first success; absent when
+    render_images is False), block_poses [N, T+1, 8, 3], effector_translation [N, T+1, 2],
     effector_target [N, T+1, 2], reward [N, T+1], success [N, T+1], action [N, T, 2],
     primitive [N, T] (envs.tasks ids), segment [N, T], plus first_success [N], task_id [N],
     argument [N], paraphrase [N]."""
@@ -124,6 +126,8 @@ def rollout_expert(
     run = _rollout_mjx if backend == "mjx" else _rollout_cpu
     traj = run(task_id, poses, pusher, argument, expert_state, k_run, max_steps=max_steps)
     traj = _finalise({k: np.asarray(v) for k, v in traj.items()}, task_id, argument, paraphrase)
+    if not render_images:
+        return traj
     # Frames after an episode's first success are never used: render up to it only (zeros after).
     end = np.where(traj["first_success"] >= 0, traj["first_success"], max_steps)
     needed = np.arange(max_steps + 1)[None, :] <= end[:, None]  # [N, T+1]

@@ -8,10 +8,15 @@
           ls_iterations="8" gravity="0 0 0">
     <flag gravity="disable"/>
   </option>
+  <asset>
+    <!-- MuJoCo's own viewers and mjx.ray read materials; the project's renderer is envs.render. -->
+    <material name="block" rgba="0.8 0.8 0.8 1"/>
+    <material name="pusher" rgba="1 1 1 1"/>
+  </asset>
   <default>
     <geom condim="3" friction="0.4 0.005 0.0001" solref="0.02 1" solimp="0.9 0.95 0.001"/>
     <default class="block">
-      <geom type="sphere" size="0.03" mass="0.1" contype="1" conaffinity="3"/>
+      <geom type="sphere" size="0.03" mass="0.1" material="block" contype="1" conaffinity="3"/>
       <joint damping="2.0" frictionloss="0.05" armature="0.001"/>
     </default>
     <default class="wall">
@@ -27,7 +32,7 @@
     <body name="pusher" pos="0 0 0.02">
       <joint name="pusher_x" type="slide" axis="1 0 0" damping="0" armature="0.01"/>
       <joint name="pusher_y" type="slide" axis="0 1 0" damping="0" armature="0.01"/>
-      <geom name="pusher" type="sphere" size="0.012" mass="1.0" contype="1" conaffinity="1"/>
+      <geom name="pusher" type="sphere" size="0.012" mass="1.0" material="pusher" contype="1" conaffinity="1"/>
     </body>
     <body name="block0" pos="0 0 0.02" childclass="block"><joint name="b0x" type="slide" axis="1 0 0"/><joint name="b0y" type="slide" axis="0 1 0"/><joint name="b0r" type="hinge" axis="0 0 1" damping="0.0005" frictionloss="0.00002"/><geom name="block0"/></body>
     <body name="block1" pos="0 0 0.02" childclass="block"><joint name="b1x" type="slide" axis="1 0 0"/><joint name="b1y" type="slide" axis="0 1 0"/><joint name="b1r" type="hinge" axis="0 0 1" damping="0.0005" frictionloss="0.00002"/><geom name="block1"/></body>

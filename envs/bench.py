@@ -1,0 +1,162 @@
+"""Environment throughput: world steps/s and rendered frames/s per batch size, side by side.
+
+    python -m envs.bench                       # CPU: C engine, MJX, renderer, mjx.ray
+    python -m envs.bench --batches 1,256,4096 --steps 20 --out results/bench_env_gpu.json
+
+Rows (all measured in this one run, after compilation):
+* `mujoco loop`  — plain single-world MuJoCo (`mj_step` in a Python loop), the reference;
+* `C engine`     — `envs.tabletop.CEngine` (mujoco.rollout over threads), physics only;
+* `MJX step`     — jitted, vmapped `TabletopEnv.step` (physics + renderer + score);
+* `render`       — the analytic JAX renderer alone (frames/s);
+* `mjx.ray`      — one ray per pixel against the model's geoms (what a library route costs).
+A world step is one 10 Hz control step (5 physics substeps). Ratios are against `mujoco loop`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from envs import tabletop_constants as C
+from envs.render import pixel_centres, render
+from envs.tabletop import CEngine, TabletopEnv, mj_model, sample_layout
+
+
+def _timeit(fn, repeats):
+    fn()  # compile / warm up
+    start = time.perf_counter()
+    for _ in range(repeats):
+        fn()
+    return (time.perf_counter() - start) / repeats
+
+
+def bench_mujoco_loop(steps):
+    m = mj_model()
+    d = mujoco.MjData(m)
+    poses, pusher = (np.asarray(x) for x in sample_layout(jax.random.PRNGKey(0)))
+    d.qpos[:] = np.concatenate([pusher, poses.reshape(-1)])
+
+    def run():
+        for _ in range(steps):
+            d.ctrl[:] = d.qpos[:2] + 0.02
+            for _ in range(C.N_SUBSTEPS):
+                mujoco.mj_step(m, d)
+
+    return steps / _timeit(run, 2)
+
+
+def _layouts(n):
+    poses, pusher = jax.vmap(sample_layout)(jax.random.split(jax.random.PRNGKey(1), n))
+    return poses, pusher
+
+
+def bench_c_engine(n, steps):
+    engine = CEngine()
+    poses, pusher = (np.asarray(x) for x in _layouts(n))
+    qpos = np.concatenate([pusher, poses.reshape(n, -1)], axis=1)
+    qvel = np.zeros_like(qpos)
+
+    def run():
+        q, v = qpos, qvel
+        for _ in range(steps):
+            q, v = engine.step(q, v, q[:, :2] + 0.02)
+
+    return n * steps / _timeit(run, 2)
+
+
+def bench_mjx(n, steps):
+    env = TabletopEnv("group_by_color")
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), n))
+
+    @jax.jit
+    def run(state):
+        def body(s, _):
+            return jax.vmap(env.step)(s, jnp.full((n, 2), 0.02)), None
+
+        return jax.lax.scan(body, state, None, length=steps)[0]
+
+    return n * steps / _timeit(lambda: jax.block_until_ready(run(state)), 2)
+
+
+def bench_render(n, shape):
+    poses, pusher = _layouts(n)
+    fn = lambda: jax.block_until_ready(render(poses, pusher, height=shape[0], width=shape[1]))
+    return n / _timeit(fn, 3)
+
+
+def bench_ray(n, shape):
+    """One vertical ray per pixel centre against every geom, via mjx.ray (vmapped)."""
+    from mujoco import mjx
+
+    m = mj_model()
+    sys = mjx.put_model(m)
+    poses, pusher = _layouts(n)
+    pts = pixel_centres(shape[0], shape[1], 1).reshape(-1, 2)
+    origins = jnp.concatenate([jnp.asarray(pts), jnp.full((pts.shape[0], 1), 0.5)], axis=1)
+    down = jnp.array([0.0, 0.0, -1.0])
+
+    @jax.jit
+    def run(poses, pusher):
+        def one(p, e):
+            d = mjx.make_data(sys).replace(qpos=jnp.concatenate([e, p.reshape(-1)]))
+            d = mjx.kinematics(sys, d)
+            dist, geom = jax.vmap(lambda o: mjx.ray(sys, d, o, down))(origins)
+            return geom
+
+        return jax.vmap(one)(poses, pusher)
+
+    return n / _timeit(lambda: jax.block_until_ready(run(poses, pusher)), 2)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--batches", default="1,16,64,256")
+    parser.add_argument("--steps", type=int, default=10, help="control steps per timed MJX/C call")
+    parser.add_argument(
+        "--no-mjx", action="store_true", help="skip MJX rows (slow to compile on CPU)"
+    )
+    parser.add_argument("--out", default=None)
+    args = parser.parse_args(argv)
+    batches = [int(b) for b in args.batches.split(",")]
+    device = jax.devices()[0]
+    device_name = f"{device.platform}:{getattr(device, 'device_kind', '')}"
+    rows = []
+    base = bench_mujoco_loop(50)
+    rows.append({"row": "mujoco loop", "batch": 1, "per_s": base})
+    for n in batches:
+        rows.append({"row": "C engine", "batch": n, "per_s": bench_c_engine(n, args.steps)})
+        if not args.no_mjx:
+            rows.append({"row": "MJX step", "batch": n, "per_s": bench_mjx(n, args.steps)})
+        for shape in ((24, 40), (48, 80)):
+            rows.append(
+                {
+                    "row": f"render {shape[0]}x{shape[1]}",
+                    "batch": n,
+                    "per_s": bench_render(n, shape),
+                }
+            )
+        rows.append({"row": "mjx.ray 24x40", "batch": n, "per_s": bench_ray(n, (24, 40))})
+    print(f"device: {device_name}")
+    print(f"{'row':16s} {'batch':>6s} {'per second':>12s} {'vs mujoco loop':>15s}")
+    for r in rows:
+        unit = "frames" if r["row"].startswith(("render", "mjx.ray")) else "world steps"
+        ratio = r["per_s"] / base if unit == "world steps" else float("nan")
+        r["unit"], r["ratio_vs_mujoco_loop"] = unit, ratio
+        print(f"{r['row']:16s} {r['batch']:6d} {r['per_s']:12.0f} {ratio:15.2f}  {unit}/s")
+    if args.out:
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        with open(args.out, "w") as f:
+            json.dump({"device": device_name, "rows": rows}, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,72 @@
+"""Measures the scripted expert's success per long-horizon task and writes results/expert.json.
+
+    python -m envs.measure_expert --episodes 200 --backend cpu --out results/expert.json
+
+Each task runs `--episodes` seeded episodes (seed = --seed + task index) within the step budget of
+the dataset config (600 control steps = 60 s at 10 Hz). JSON layout:
+task -> {"success": fraction 0-1, "episodes": n, "mean_steps": mean steps of solved episodes},
+plus "_meta" with the command, backend, seed, budget and hardware.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+import jax
+
+from envs import tasks as T
+from envs.rollout import rollout_expert, success_summary
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--episodes", type=int, default=200)
+    parser.add_argument("--max-steps", type=int, default=600)
+    parser.add_argument("--backend", choices=("cpu", "mjx"), default="cpu")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default="results/expert.json")
+    args = parser.parse_args(argv)
+    results = {}
+    start = time.time()
+    for i, task in enumerate(T.TASKS):
+        traj = rollout_expert(
+            task,
+            args.episodes,
+            args.max_steps,
+            seed=args.seed + i,
+            backend=args.backend,
+            render_images=False,
+        )
+        results[task] = success_summary(traj)[task]
+        r = results[task]
+        print(
+            f"{task:16s} success {r['success']:.3f} over {r['episodes']} episodes, "
+            f"mean steps {r['mean_steps']:.0f}",
+            flush=True,
+        )
+    results["_meta"] = {
+        "command": "python -m envs.measure_expert "
+        + " ".join(sys.argv[1:] if argv is None else argv),
+        "backend": args.backend,
+        "seed": args.seed,
+        "max_steps": args.max_steps,
+        "device": str(jax.devices()[0].device_kind)
+        if args.backend == "mjx"
+        else platform.processor() or platform.machine(),
+        "seconds": round(time.time() - start, 1),
+    }
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    with open(args.out, "w") as f:
+        json.dump(results, f, indent=2)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

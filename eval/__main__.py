@@ -49,8 +49,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m eval", description=__doc__.split("\n")[0])
     models = p.add_mutually_exclusive_group(required=True)
     models.add_argument("--workdir", help="training workdir holding every trained model")
-    models.add_argument("--random-models", action="store_true",
-                        help="untrained tiny models (tests the machinery, not the method)")
+    models.add_argument(
+        "--random-models",
+        action="store_true",
+        help="untrained tiny models (tests the machinery, not the method)",
+    )
     p.add_argument("--episodes", type=int, default=50, help="episodes per (method, task) cell")
     p.add_argument("--out", default="results")
     p.add_argument("--methods", nargs="+", default=list(METHODS))
@@ -71,10 +74,17 @@ def parse_args(argv=None) -> argparse.Namespace:
     planner.add_argument("--horizon", type=int, default=16)
     planner.add_argument("--ddim-steps", type=int, default=64)
     planner.add_argument("--guidance", type=float, default=5.0)
-    planner.add_argument("--budgets", nargs="+", type=parse_budget,
-                         default=[(1, 1, 1), (1, 2, 2), (2, 4, 4)], help="BxAxD for the sweep")
+    planner.add_argument(
+        "--budgets",
+        nargs="+",
+        type=parse_budget,
+        default=[(1, 1, 1), (1, 2, 2), (2, 4, 4)],
+        help="BxAxD for the sweep",
+    )
     judge = p.add_argument_group("judge")
-    judge.add_argument("--probe", help="state probe .npz (default OUT/probe.npz; trained if absent)")
+    judge.add_argument(
+        "--probe", help="state probe .npz (default OUT/probe.npz; trained if absent)"
+    )
     judge.add_argument("--probe-steps", type=int, default=4000)
     p.add_argument("--gifs", type=int, default=1, help="GIFs per (video method, task); 0: none")
     args = p.parse_args(argv)
@@ -96,12 +106,22 @@ class Runner:
     def __init__(self, args, models: EvalModels):
         self.args, self.models = args, models
         self.store = TB.ResultStore(os.path.join(args.out, "episodes.jsonl"))
-        self.loop = LoopConfig(args.max_steps, args.frames_per_plan, args.calls_per_frame,
-                               "every_frame", args.text_steps).validate()
-        self.plan = PlanConfig(beams=args.beams, text_branch=args.text_branch,
-                               video_branch=args.video_branch, horizon=args.horizon,
-                               ddim_steps=args.ddim_steps, guidance=args.guidance,
-                               keep_tree_clips=False).validate()
+        self.loop = LoopConfig(
+            args.max_steps,
+            args.frames_per_plan,
+            args.calls_per_frame,
+            "every_frame",
+            args.text_steps,
+        ).validate()
+        self.plan = PlanConfig(
+            beams=args.beams,
+            text_branch=args.text_branch,
+            video_branch=args.video_branch,
+            horizon=args.horizon,
+            ddim_steps=args.ddim_steps,
+            guidance=args.guidance,
+            keep_tree_clips=False,
+        ).validate()
         self.source = "random-models" if args.random_models else os.path.abspath(args.workdir)
         self._envs: dict[str, BatchEnv] = {}
         self._probe = None
@@ -161,19 +181,23 @@ class Runner:
             ok = J.judge_plan(self.probe(), video, env.task_id, env.argument)
             return [{"success": bool(s)} for s in ok]
         record = method in VIDEO_METHODS and batch < self.args.gifs
-        res = run_episodes(env, reset_seed, replanner(method, self.models, loop, plan), loop, rng,
-                           record=record)
+        res = run_episodes(
+            env, reset_seed, replanner(method, self.models, loop, plan), loop, rng, record=record
+        )
         if record:
             self._gif(method, env.task, loop, batch, res)
-        return [{"reward": float(r), "success": bool(s), "steps": int(t)}
-                for r, s, t in zip(res.reward, res.success, res.steps)]
+        return [
+            {"reward": float(r), "success": bool(s), "steps": int(t)}
+            for r, s, t in zip(res.reward, res.success, res.steps, strict=True)
+        ]
 
     def _gif(self, method, task, loop, batch, res) -> None:
         rec = res.record
         frames = np.concatenate([rec["executed"], rec["plan_frame"]], axis=2)  # side by side
         stride = max(1, len(frames) // 200)
-        path = os.path.join(self.args.out, "gifs",
-                            f"{method}_{loop.extraction}_{task}_{self.args.seed}_{batch}.gif")
+        path = os.path.join(
+            self.args.out, "gifs", f"{method}_{loop.extraction}_{task}_{self.args.seed}_{batch}.gif"
+        )
         outcome = "success" if res.success[0] else f"reward {res.reward[0]:.0f}"
         captions = [f"{t} ({outcome})"[:60] for t in rec["text"][::stride]]
         self.gifs.append(viz.write_gif(path, frames[::stride], captions, fps=10, scale=4))
@@ -194,22 +218,44 @@ def _about(args, runner: Runner, extra: str = "") -> list[str]:
 
 
 def video_accuracy_table(runner: Runner, methods, tasks) -> dict:
-    data = {m: {t: TB.summarize_accuracy(runner.cell("video", m, t)) for t in tasks}
-            for m in methods if m in VIDEO_METHODS}
-    md = TB.markdown_table("Video-plan accuracy (state-probe judge)", data, TB.accuracy_cell,
-                           "method", _about(runner.args, runner,
-                                            "Accuracy: any plan frame satisfies the goal by the "
-                                            "probed block poses; Wilson interval."))
+    data = {
+        m: {t: TB.summarize_accuracy(runner.cell("video", m, t)) for t in tasks}
+        for m in methods
+        if m in VIDEO_METHODS
+    }
+    md = TB.markdown_table(
+        "Video-plan accuracy (state-probe judge)",
+        data,
+        TB.accuracy_cell,
+        "method",
+        _about(
+            runner.args,
+            runner,
+            "Accuracy: any plan frame satisfies the goal by the "
+            "probed block poses; Wilson interval.",
+        ),
+    )
     TB.write_table(runner.args.out, "video_accuracy", data, md)
     return data
 
 
 def execution_table(runner: Runner, methods, tasks) -> dict:
-    data = {m: {t: TB.summarize_execution(runner.cell("execution", m, t)) for t in tasks}
-            for m in methods}
-    md = TB.markdown_table("Execution: reward / completion", data, TB.execution_cell, "method",
-                           _about(runner.args, runner, "Reward 0-100 at the end (mean +- 1.96 "
-                                  "s.e.); completion = success share (Wilson interval)."))
+    data = {
+        m: {t: TB.summarize_execution(runner.cell("execution", m, t)) for t in tasks}
+        for m in methods
+    }
+    md = TB.markdown_table(
+        "Execution: reward / completion",
+        data,
+        TB.execution_cell,
+        "method",
+        _about(
+            runner.args,
+            runner,
+            "Reward 0-100 at the end (mean +- 1.96 "
+            "s.e.); completion = success share (Wilson interval).",
+        ),
+    )
     TB.write_table(runner.args.out, "execution", data, md)
     return data
 
@@ -220,20 +266,36 @@ def budget_table(runner: Runner, tasks) -> dict:
         name = f"B{b}_A{a}_D{d}"
         plan = dataclasses.replace(runner.plan, beams=b, text_branch=a, video_branch=d)
         video = {t: TB.summarize_accuracy(runner.cell("video", "vlp", t, plan=plan)) for t in tasks}
-        execu = {t: TB.summarize_execution(runner.cell("execution", "vlp", t, plan=plan))
-                 for t in tasks}
-        data[name] = {"beams": b, "text_branch": a, "video_branch": d,
-                      "video_accuracy": video, "execution": execu}
+        execu = {
+            t: TB.summarize_execution(runner.cell("execution", "vlp", t, plan=plan)) for t in tasks
+        }
+        data[name] = {
+            "beams": b,
+            "text_branch": a,
+            "video_branch": d,
+            "video_accuracy": video,
+            "execution": execu,
+        }
         rows_md[f"{name} video accuracy"] = {t: ("acc", s) for t, s in video.items()}
         rows_md[f"{name} execution"] = {t: ("exe", s) for t, s in execu.items()}
     cell = lambda kv: TB.accuracy_cell(kv[1]) if kv[0] == "acc" else TB.execution_cell(kv[1])
-    md = TB.markdown_table("Planning budget (B beams, A text branch, D video branch), VLP", rows_md,
-                           cell, "budget", _about(runner.args, runner))
+    md = TB.markdown_table(
+        "Planning budget (B beams, A text branch, D video branch), VLP",
+        rows_md,
+        cell,
+        "budget",
+        _about(runner.args, runner),
+    )
     TB.write_table(runner.args.out, "budget", data, md)
     mean = lambda cells, key: float(np.mean([c[key] for c in cells.values()]))
-    TB.budget_plot(os.path.join(runner.args.out, "budget.png"), [n.replace("_", " ") for n in data],
-                   {"video accuracy": [mean(v["video_accuracy"], "accuracy") for v in data.values()],
-                    "completion": [mean(v["execution"], "completion") for v in data.values()]})
+    TB.budget_plot(
+        os.path.join(runner.args.out, "budget.png"),
+        [n.replace("_", " ") for n in data],
+        {
+            "video accuracy": [mean(v["video_accuracy"], "accuracy") for v in data.values()],
+            "completion": [mean(v["execution"], "completion") for v in data.values()],
+        },
+    )
     return data
 
 
@@ -241,13 +303,22 @@ def extraction_table(runner: Runner, tasks) -> dict:
     data = {}
     for extraction in EXTRACTIONS:
         loop = dataclasses.replace(runner.loop, extraction=extraction)
-        data[extraction] = {t: TB.summarize_execution(runner.cell("execution", "vlp", t, loop=loop))
-                            for t in tasks}
-    md = TB.markdown_table("Action extraction from VLP plans", data, TB.execution_cell,
-                           "extraction", _about(runner.args, runner,
-                                                "every_frame: policy toward each plan frame; "
-                                                "last_frame: toward the chunk's last frame; "
-                                                "inverse_dynamics: inverse model on plan frames."))
+        data[extraction] = {
+            t: TB.summarize_execution(runner.cell("execution", "vlp", t, loop=loop)) for t in tasks
+        }
+    md = TB.markdown_table(
+        "Action extraction from VLP plans",
+        data,
+        TB.execution_cell,
+        "extraction",
+        _about(
+            runner.args,
+            runner,
+            "every_frame: policy toward each plan frame; "
+            "last_frame: toward the chunk's last frame; "
+            "inverse_dynamics: inverse model on plan frames.",
+        ),
+    )
     TB.write_table(runner.args.out, "extraction", data, md)
     return data
 

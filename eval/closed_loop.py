@@ -129,7 +129,8 @@ def run_episodes(
     record: bool = False,
 ) -> Episodes:
     """Resets `env` with `seed` and runs `replan`'s chunks until every world succeeded or
-    `config.max_steps` control steps passed. `rng` seeds the method (folded with the chunk index)."""
+    `config.max_steps` control steps passed. `rng` seeds the method (folded with the chunk
+    index)."""
     config.validate()
     obs = env.reset(seed)
     n = env.num_envs
@@ -157,7 +158,9 @@ def run_episodes(
                 texts.append(" | ".join(chunk.text[0]) if chunk.text else "")
             actions = np.asarray(chunk.act(i, obs), np.float32)
             if actions.shape != (n, 2):
-                raise ValueError(f"a method returned actions of shape {actions.shape}, not {(n, 2)}")
+                raise ValueError(
+                    f"a method returned actions of shape {actions.shape}, not {(n, 2)}"
+                )
             active = ~success
             actions = np.where(active[:, None], actions, 0.0).astype(np.float32)
             obs, r, s = env.step(actions)

@@ -84,7 +84,9 @@ class StateProbe:
     @classmethod
     def load(cls, path: str) -> StateProbe:
         if not os.path.exists(path):
-            raise FileNotFoundError(f"no state probe at {path}; train one with python -m eval.judge")
+            raise FileNotFoundError(
+                f"no state probe at {path}; train one with python -m eval.judge"
+            )
         with np.load(path) as data:
             meta = json.loads(str(data["__meta__"]))
             flat = {k: jnp.asarray(data[k]) for k in data.files if k != "__meta__"}
@@ -127,7 +129,9 @@ def _one_frame(rng, image_shape, supersample):
     keep = jax.random.uniform(k_mask, (C.NUM_BLOCKS,)) < share
     xy = jnp.where(keep[:, None], solved, poses[:, :2])
     poses = jnp.concatenate([xy, poses[:, 2:]], -1)
-    image = render(poses, pusher, height=image_shape[0], width=image_shape[1], supersample=supersample)
+    image = render(
+        poses, pusher, height=image_shape[0], width=image_shape[1], supersample=supersample
+    )
     return image, poses, task_id.astype(jnp.int32), argument.astype(jnp.int32)
 
 
@@ -139,7 +143,12 @@ def sample_frames(rng, num: int, image_shape=(24, 40), supersample: int = 2):
 
 
 def train_probe(
-    rng, steps: int, batch: int = 128, image_shape=(24, 40), width: int = 32, lr: float = 1e-3,
+    rng,
+    steps: int,
+    batch: int = 128,
+    image_shape=(24, 40),
+    width: int = 32,
+    lr: float = 1e-3,
     progress: bool = False,
 ) -> StateProbe:
     """Trains a probe for `steps` Adam steps on fresh rendered frames (mean squared position

@@ -41,7 +41,9 @@ def check_method(name: str, allowed=METHODS) -> str:
 
 def unipi_video(models: EvalModels, images, goals, plan_config: PlanConfig, rng) -> np.ndarray:
     """UniPi's plan: the goal-conditioned video model rolled out `plan_config.horizon` clips, each
-    from the last frame of the one before. images uint8 [N, h, w, 3] -> uint8 [N, 1 + H * S, ...]."""
+    from the last frame of the one before.
+
+    images uint8 [N, h, w, 3] -> uint8 [N, 1 + H * S, h, w, 3]."""
     models.need("unipi")
     part = models.unipi
     tokens = jnp.asarray(part.tokenizer.encode(list(goals), part.config.text.max_len))
@@ -121,7 +123,10 @@ def text_planner(models: EvalModels, loop: LoopConfig, plan_config: PlanConfig) 
         goal_tokens = jnp.asarray(bundle.tokenizer.encode(list(env.goals), bundle.goal_len))
         tokens = propose(bundle.params, rng, images, goal_tokens, plan_config.temperature)
         # An empty sample (EOS at once) cannot be encoded; the goal text stands in for it.
-        texts = [t or g for t, g in zip(bundle.tokenizer.decode(np.asarray(tokens)), env.goals)]
+        texts = [
+            t or g
+            for t, g in zip(bundle.tokenizer.decode(np.asarray(tokens)), env.goals, strict=True)
+        ]
         policy = models.instruction_policy
         act = lambda i, o: policy.act_text(o["image"], texts)
         return Chunk(loop.text_steps, act, text=[[t] for t in texts])

@@ -40,10 +40,12 @@ class Part:
     @functools.cached_property
     def _act(self):
         config = self.config
-        return jax.jit(lambda params, image, condition: policy_model.act(params, config, image, condition))
+        return jax.jit(
+            lambda params, image, condition: policy_model.act(params, config, image, condition)
+        )
 
     def act_images(self, images, goal_images) -> np.ndarray:
-        """A goal or inverse policy: images, goal (or next) images [N, H, W, 3] -> actions [N, 2]."""
+        """A goal or inverse policy: images, goal (or next) images [N, H, W, 3] -> [N, 2] m."""
         return np.asarray(self._act(self.params, _float_images(images), _float_images(goal_images)))
 
     @functools.cached_property
@@ -57,7 +59,7 @@ class Part:
         )
 
     def sample_video(self, key, first_frames, text_tokens, num_steps: int, guidance: float):
-        """A video model: first frames f32 [N, H, W, 3], tokens [N, L] -> clips f32 [N, S, H, W, 3]."""
+        """A video model: first frames f32 [N, H, W, 3], tokens [N, L] -> f32 [N, S, H, W, 3]."""
         return self._sample(self.params, key, first_frames, text_tokens, num_steps, guidance)
 
     def act_text(self, images, texts) -> np.ndarray:

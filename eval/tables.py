@@ -151,12 +151,19 @@ def accuracy_cell(s: Mapping) -> str:
     return f"{_pct(s['accuracy'])}% [{_pct(lo)}, {_pct(hi)}] (n={s['episodes']})"
 
 
-def markdown_table(title: str, rows: Mapping[str, Mapping[str, Mapping]], cell, header: str,
-                   about: Sequence[str]) -> str:
+def markdown_table(
+    title: str, rows: Mapping[str, Mapping[str, Mapping]], cell, header: str, about: Sequence[str]
+) -> str:
     """rows: row name -> column (task) -> summary; `cell` formats a summary."""
     columns = list(dict.fromkeys(c for row in rows.values() for c in row))
-    lines = [f"# {title}", "", *about, "", f"| {header} | " + " | ".join(columns) + " |",
-             "|---" * (len(columns) + 1) + "|"]
+    lines = [
+        f"# {title}",
+        "",
+        *about,
+        "",
+        f"| {header} | " + " | ".join(columns) + " |",
+        "|---" * (len(columns) + 1) + "|",
+    ]
     for name, row in rows.items():
         cells = [cell(row[c]) if c in row else "-" for c in columns]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
@@ -175,8 +182,9 @@ def write_table(out_dir: str, stem: str, data: Mapping, markdown: str) -> tuple[
     return json_path, md_path
 
 
-def budget_plot(path: str, budgets: Sequence[str], series: Mapping[str, Sequence[float]],
-                size=(560, 360)) -> str:
+def budget_plot(
+    path: str, budgets: Sequence[str], series: Mapping[str, Sequence[float]], size=(560, 360)
+) -> str:
     """A line plot (PIL) of each series (values in [0, 1], NaN skipped) over the budgets."""
     w, h = size
     left, right, top, bottom = 50, 20, 30, 50
@@ -190,13 +198,16 @@ def budget_plot(path: str, budgets: Sequence[str], series: Mapping[str, Sequence
         draw.text((8, y - 6), f"{tick}%", fill=(0, 0, 0), font=font)
     n = len(budgets)
     xs = [left + (i + 0.5) * (w - left - right) / max(n, 1) for i in range(n)]
-    for x, label in zip(xs, budgets):
+    for x, label in zip(xs, budgets, strict=True):
         draw.text((x - 3 * len(label), h - bottom + 8), label, fill=(0, 0, 0), font=font)
     colours = [(200, 40, 40), (40, 80, 200), (30, 150, 60), (160, 120, 20)]
     for k, (name, values) in enumerate(series.items()):
         colour = colours[k % len(colours)]
-        pts = [(x, h - bottom - v * (h - top - bottom)) for x, v in zip(xs, values)
-               if v is not None and not math.isnan(v)]
+        pts = [
+            (x, h - bottom - v * (h - top - bottom))
+            for x, v in zip(xs, values, strict=True)
+            if v is not None and not math.isnan(v)
+        ]
         if len(pts) > 1:
             draw.line(pts, fill=colour, width=2)
         for x, y in pts:

@@ -55,7 +55,9 @@ def test_ci_known_values():
     assert TB.mean_ci([4.0])[1:] == (4.0, 4.0)
     with pytest.raises(ValueError):
         TB.wilson(3, 2)
-    s = TB.summarize_execution([{"reward": 100.0, "success": True}, {"reward": 50.0, "success": False}])
+    s = TB.summarize_execution(
+        [{"reward": 100.0, "success": True}, {"reward": 50.0, "success": False}]
+    )
     assert s["completion"] == 0.5 and s["episodes"] == 2 and s["reward"] == 75.0
 
 
@@ -76,8 +78,9 @@ def test_bad_inputs_give_clear_errors(models):
 def test_closed_loop_runs_every_method(models, method):
     env = BatchEnv("make_line", 2)
     loop = LoopConfig(max_steps=5, frames_per_plan=2, calls_per_frame=2, text_steps=3)
-    res = run_episodes(env, 0, replanner(method, models, loop, PLAN), loop, jax.random.PRNGKey(0),
-                       record=True)
+    res = run_episodes(
+        env, 0, replanner(method, models, loop, PLAN), loop, jax.random.PRNGKey(0), record=True
+    )
     assert res.reward.shape == (2,) and res.success.dtype == bool and np.all(res.steps == 5)
     assert np.all((res.reward >= 0) & (res.reward <= 100))
     assert res.record["executed"].shape == (6, 24, 40, 3)
@@ -89,8 +92,9 @@ def test_closed_loop_runs_every_method(models, method):
 def test_extractions_aim_at_the_right_frames(models, extraction):
     env = BatchEnv("make_line", 2)
     loop = LoopConfig(max_steps=4, frames_per_plan=2, calls_per_frame=2, extraction=extraction)
-    res = run_episodes(env, 1, replanner("vlp", models, loop, PLAN), loop, jax.random.PRNGKey(1),
-                       record=True)
+    res = run_episodes(
+        env, 1, replanner("vlp", models, loop, PLAN), loop, jax.random.PRNGKey(1), record=True
+    )
     assert res.replans == 1 and np.all(res.steps == 4)
 
 
@@ -101,8 +105,10 @@ class _FakeEnv:
     goals = ["make a line in the center of the board"] * 2
 
     def _obs(self):
-        return {"image": np.zeros((2, 24, 40, 3), np.uint8),
-                "block_poses": np.zeros((2, 8, 3), np.float32)}
+        return {
+            "image": np.zeros((2, 24, 40, 3), np.uint8),
+            "block_poses": np.zeros((2, 8, 3), np.float32),
+        }
 
     def reset(self, seed):
         self.argument, self.t, self.actions = np.zeros(2, np.int32), 0, []
@@ -122,12 +128,14 @@ def test_succeeded_worlds_stop_acting():
     assert res.success.tolist() == [True, False] and res.steps.tolist() == [2, 5]
     assert res.reward.tolist() == [100.0, 50.0]
     actions = np.stack(env.actions)  # [5, 2, 2]
-    assert np.all(actions[2:, 0] == 0) and np.all(actions[:2, 0] == 1) and np.all(actions[:, 1] == 1)
+    assert (
+        np.all(actions[2:, 0] == 0) and np.all(actions[:2, 0] == 1) and np.all(actions[:, 1] == 1)
+    )
 
 
 def test_judge_with_oracle_probe_matches_ground_truth():
     images, poses, task_id, argument = jax.device_get(J.sample_frames(jax.random.PRNGKey(3), 64))
-    table = {img.tobytes(): p[:, :2] for img, p in zip(images, poses)}
+    table = {img.tobytes(): p[:, :2] for img, p in zip(images, poses, strict=True)}
 
     class Oracle:
         def predict(self, frames):
@@ -136,8 +144,9 @@ def test_judge_with_oracle_probe_matches_ground_truth():
     for task in range(len(T.TASKS)):
         videos = images.reshape(16, 4, 24, 40, 3)
         args = argument.reshape(16, 4)[:, 0] if task == 0 else 0
-        _, truth = T.score(task, np.broadcast_to(np.asarray(args)[..., None], (16, 4)),
-                           poses.reshape(16, 4, 8, 3))
+        _, truth = T.score(
+            task, np.broadcast_to(np.asarray(args)[..., None], (16, 4)), poses.reshape(16, 4, 8, 3)
+        )
         judged = J.judge_plan(Oracle(), videos, task, args)
         assert judged.tolist() == np.asarray(truth).any(axis=1).tolist()
     assert np.asarray(T.score(task_id, argument, poses)[1]).any()  # solved frames are present
@@ -161,11 +170,40 @@ def test_short_trained_probe_learns_and_round_trips(probe, tmp_path):
 def test_tables_written_and_resume_does_not_recount(models, probe, tmp_path):
     out = str(tmp_path / "results")
     probe_path = probe.save(str(tmp_path / "probe.npz"))
-    common = ["--random-models", "--out", out, "--probe", probe_path, "--num-envs", "2",
-              "--max-steps", "3", "--frames-per-plan", "1", "--calls-per-frame", "1",
-              "--text-steps", "2", "--beams", "1", "--text-branch", "1", "--video-branch", "1",
-              "--horizon", "1", "--ddim-steps", "1", "--tasks", "make_line", "--gifs", "1",
-              "--budgets", "1x1x1", "1x2x1"]
+    common = [
+        "--random-models",
+        "--out",
+        out,
+        "--probe",
+        probe_path,
+        "--num-envs",
+        "2",
+        "--max-steps",
+        "3",
+        "--frames-per-plan",
+        "1",
+        "--calls-per-frame",
+        "1",
+        "--text-steps",
+        "2",
+        "--beams",
+        "1",
+        "--text-branch",
+        "1",
+        "--video-branch",
+        "1",
+        "--horizon",
+        "1",
+        "--ddim-steps",
+        "1",
+        "--tasks",
+        "make_line",
+        "--gifs",
+        "1",
+        "--budgets",
+        "1x1x1",
+        "1x2x1",
+    ]
     methods = ["--methods", "expert", "lava_bc", "vlp"]
     eval_main(common + methods + ["--episodes", "1"], models=models)
     path = os.path.join(out, "episodes.jsonl")

@@ -1,0 +1,70 @@
+# vlp-jax. Every target creates the virtual environment on first use.
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+CONFIG ?= tiny
+WORKDIR ?= workdirs/$(CONFIG)
+
+.PHONY: help demo demo-expert test data expert train train-video train-vlm train-policy \
+        train-baselines plan eval bench bench-env bench-planner gpu-small lint clean
+
+help:
+	@echo "make demo        the main job on a fresh machine (see README)"
+	@echo "make test        the test suite (CPU, tiny configs)"
+	@echo "make data        CONFIG=tiny|small|paper  RLDS dataset of expert episodes"
+	@echo "make expert      expert success per task -> results/expert.json"
+	@echo "make train       CONFIG=...  every model (train-video, train-vlm, train-policy, train-baselines)"
+	@echo "make plan        plan for a fresh board with a trained bundle (WORKDIR=...)"
+	@echo "make eval        closed-loop tables under results/ (WORKDIR=...)"
+	@echo "make bench       environment and planner throughput tables"
+	@echo "make gpu-small   the small config end to end on one GPU (scripts/gpu_small.sh)"
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+demo: demo-expert
+
+demo-expert: $(STAMP)
+	$(PY) -m envs.demo --data data/tiny --out results/demo
+
+test: $(STAMP)
+	$(PY) -m pytest -q tests
+
+data: $(STAMP)
+	$(PY) -m envs.generate --config $(CONFIG)
+
+expert: $(STAMP)
+	$(PY) -m envs.measure_expert --episodes 200 --out results/expert.json
+
+train: $(STAMP)
+	$(PY) -m train --model all --config $(CONFIG) --workdir $(WORKDIR)
+
+train-video train-vlm train-policy train-baselines: train-%: $(STAMP)
+	$(PY) -m train --model $* --config $(CONFIG) --workdir $(WORKDIR)
+
+plan: $(STAMP)
+	$(PY) -m plan --bundle $(WORKDIR) --reset-seed 0 --goal "group the blocks by color" --out results/plan
+
+eval: $(STAMP)
+	$(PY) -m eval --workdir $(WORKDIR) --out results
+
+bench: bench-env bench-planner
+
+bench-env: $(STAMP)
+	$(PY) -m envs.bench --out results/bench_env_cpu.json
+
+bench-planner: $(STAMP)
+	$(PY) -m plan.bench --quick
+
+gpu-small:
+	bash scripts/gpu_small.sh
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+
+clean:
+	rm -rf $(VENV) .cache

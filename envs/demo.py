@@ -1,0 +1,47 @@
+"""Expert demo: generates the `tiny` dataset (if absent) and writes, per long-horizon task, a GIF
+of one stored episode captioned with its active short-horizon instruction.
+
+    python -m envs.demo --out results/demo        # what `make demo-expert` runs
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+from envs import tasks as T
+from envs.generate import generate, get_config
+from vlp_jax.data import open_dataset
+from vlp_jax.viz import write_gif
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--data", default="data/tiny")
+    parser.add_argument("--out", default="results/demo")
+    parser.add_argument("--stride", type=int, default=2, help="keep every k-th frame in the GIF")
+    args = parser.parse_args(argv)
+    if not os.path.exists(args.data):
+        generate(get_config("tiny"), args.data)
+    reader = open_dataset(args.data, "train")
+    written = {}
+    for i in range(len(reader)):
+        episode = reader[i]
+        if episode["task"] in written:
+            continue
+        frames = episode["image"][:: args.stride]
+        captions = [
+            f"{episode['goal']} | {text}" for text in episode["instruction"][:: args.stride]
+        ]
+        path = os.path.join(args.out, f"expert_{episode['task']}.gif")
+        written[episode["task"]] = write_gif(path, frames, captions, fps=10, scale=8)
+        if len(written) == len(T.TASKS):
+            break
+    for task, path in written.items():
+        print(f"{task}: {path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -88,6 +88,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     judge.add_argument("--probe-steps", type=int, default=4000)
     p.add_argument("--gifs", type=int, default=1, help="GIFs per (video method, task); 0: none")
     args = p.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     for m in args.methods:
         check_method(m)
     for t in args.tasks:
@@ -206,7 +207,7 @@ class Runner:
 def _about(args, runner: Runner, extra: str = "") -> list[str]:
     device = jax.devices()[0]
     return [
-        f"Command: `python -m eval {' '.join(shlex.quote(a) for a in sys.argv[1:])}`",
+        f"Command: `python -m eval {' '.join(shlex.quote(a) for a in args.argv)}`",
         f"Models: {runner.source}; seed {args.seed}; hardware: {device.platform} "
         f"({device.device_kind}); physics backend {args.backend}.",
         f"Closed loop: budget {args.max_steps} steps, first {args.frames_per_plan} plan frames, "

@@ -123,7 +123,7 @@ class Runner:
             guidance=args.guidance,
             keep_tree_clips=False,
         ).validate()
-        self.source = "random-models" if args.random_models else os.path.abspath(args.workdir)
+        self.source = "random-models" if args.random_models else os.path.normpath(args.workdir)
         self._envs: dict[str, BatchEnv] = {}
         self._probe = None
         self.gifs: list[str] = []

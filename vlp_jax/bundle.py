@@ -152,21 +152,32 @@ def _init_fn(name: str):
 
 
 def _check_params(name: str, config, params, where: str) -> None:
-    """Raises ConfigMismatchError naming the param paths whose shapes differ from the code's."""
+    """Raises ConfigMismatchError naming the params that are missing, unexpected or of another
+    shape than the model the code builds from `config`."""
     init = _init_fn(name)
     expected = jax.eval_shape(lambda: init(config, jax.random.key(0)))
-    shape = lambda tree: {
-        jax.tree_util.keystr(path): tuple(leaf.shape)
-        for path, leaf in jax.tree_util.tree_leaves_with_path(tree)
+
+    def shapes(tree) -> dict[str, tuple]:
+        return {
+            "/".join(str(getattr(k, "key", k)) for k in path): tuple(leaf.shape)
+            for path, leaf in jax.tree_util.tree_leaves_with_path(tree)
+        }
+
+    want, got = shapes(expected), shapes(params)
+    problems = {
+        "missing": sorted(want.keys() - got.keys()),
+        "unexpected": sorted(got.keys() - want.keys()),
+        "reshaped": [f"{k} {got[k]} != {want[k]}" for k in sorted(want.keys() & got.keys())
+                     if got[k] != want[k]],
     }
-    want, got = shape(expected), shape(params)
-    bad = sorted(k for k in want.keys() | got.keys() if want.get(k) != got.get(k))
-    if bad:
-        details = ", ".join(f"{k}: saved {got.get(k)} != code {want.get(k)}" for k in bad[:8])
+    if any(problems.values()):
+        details = "; ".join(
+            f"{kind} {names[:5]}{' ...' if len(names) > 5 else ''}"
+            for kind, names in problems.items() if names
+        )
         raise checkpoint.ConfigMismatchError(
-            f"the {name} checkpoint at {where} does not fit the model the code builds from its "
-            f"saved config ({len(bad)} params differ: {details}); retrain with "
-            f"`make {_MAKE_TARGET[name]}`"
+            f"the {name} params at {where} do not fit the model the code builds from the saved "
+            f"config: {details}; retrain with `make {_MAKE_TARGET[name]}`"
         )
 
 
@@ -266,8 +277,10 @@ def load(workdir) -> Bundle:
     def value_fn(params, images, goal_tokens):
         return -vlm.predict_steps_to_go(params["vlm"], vlm_config, images, goal_tokens)
 
+    # Uncommitted device arrays: the planner may place them on whichever devices it shards over.
+    params = jax.device_put(jax.device_get({"vlm": vlm_model.params, "video": video_model.params}))
     return Bundle(
-        params={"vlm": vlm_model.params, "video": video_model.params},
+        params=params,
         propose_fn=propose_fn,
         video_fn=video_fn,
         value_fn=value_fn,

@@ -1,0 +1,192 @@
+"""Training entry points on a very small generated dataset, `vlp_jax.bundle.load`, and planning
+with what they trained; configs and loaders reject bad input clearly.
+
+Every model trains for two steps only: these tests check the wiring (data -> batches -> loop ->
+checkpoint -> loader -> planner) and that held-out metrics come out finite; that each model can
+learn is the model tests' job.
+"""
+
+import json
+import math
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from envs import generate, tasks
+from plan.config import PlanConfig
+from plan.search import plan
+from train import __main__ as train_main
+from train import baselines, common, configs, video, vlm
+from vlp_jax import bundle, checkpoint, text
+from vlp_jax.models import policy
+from vlp_jax.models import vlm as vlm_model
+
+STEPS = 2
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    c = generate.get_config("tiny")  # the CPU route
+    c.train_episodes, c.validation_episodes, c.batch_size, c.max_steps = 6, 2, 8, 600
+    path = str(tmp_path_factory.mktemp("data") / "tiny")
+    generate.generate(c, path)
+    return path
+
+
+def tiny(model, dataset):
+    c = configs.get_config(model, "tiny")
+    c.data.path = dataset
+    c.num_steps, c.log_every = STEPS, 1
+    return c
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory):
+    return str(tmp_path_factory.mktemp("workdirs") / "tiny")
+
+
+@pytest.fixture(scope="module")
+def video_metrics(dataset, workdir):
+    return video.train_and_evaluate(tiny("video", dataset), os.path.join(workdir, "video"))
+
+
+@pytest.fixture(scope="module")
+def vlm_metrics(dataset, workdir):
+    return vlm.train_and_evaluate(tiny("vlm", dataset), os.path.join(workdir, "vlm"))
+
+
+def assert_finite(metrics, keys):
+    for key in keys:
+        assert key in metrics, f"{key} missing from {sorted(metrics)}"
+        assert math.isfinite(metrics[key]), f"{key} = {metrics[key]}"
+
+
+def test_configs_cover_every_model_and_size():
+    for model in bundle.MODEL_NAMES:
+        for name in configs.CONFIG_NAMES:
+            c = configs.get_config(model, name)
+            assert c.model_name == model and c.data.path == f"data/{name}"
+            assert c.batch_size % 8 == 0  # the fake-device count of the test session
+    assert configs.get_config("unipi", "small").model.text_source == "goal"
+    assert configs.get_config("lang_policy", "small").data.text == "goal"
+    assert configs.get_config("lang_policy_short", "small").data.text == "instruction"
+    small = configs.get_config("video", "small")
+    assert small.model.frames * small.data.frame_stride == 32  # 3.2 s clips at 10 Hz
+    with pytest.raises(ValueError, match="tiny, small, paper"):
+        configs.get_config("video", "huge")
+    with pytest.raises(ValueError, match="goal_policy"):
+        configs.get_config("diffusion", "tiny")
+
+
+def test_tokenizer_knows_every_world_text(dataset):
+    config = tiny("vlm", dataset)
+    config2, train, val, tokenizer = common.prepare(config)
+    assert config2.model.vocab_size == tokenizer.vocab_size
+    assert config.model.vocab_size != tokenizer.vocab_size  # the input config is not changed
+    texts = tasks.all_instruction_texts() + tasks.all_goal_texts()
+    tokens = tokenizer.encode(texts, 16)
+    assert not np.any(tokens == text.UNK)
+    assert train.num_episodes == 6 and val.num_episodes == 2
+
+
+def test_video_entry_point(video_metrics, workdir):
+    assert_finite(video_metrics, ["eval/psnr", "eval/ssim", "eval/loss", "train/loss"])
+    assert video_metrics["step"] == STEPS
+    assert 0.0 < video_metrics["eval/psnr"] < 100.0
+    assert os.path.getsize(os.path.join(workdir, "video", "samples.gif")) > 0
+
+
+def test_vlm_entry_point(vlm_metrics):
+    assert_finite(vlm_metrics, ["eval/exact_match", "eval/token_accuracy",
+                                "eval/value_mae_steps", "eval/loss"])
+    assert 0.0 <= vlm_metrics["eval/exact_match"] <= vlm_metrics["eval/token_accuracy"] <= 1.0
+    assert vlm_metrics["eval/value_mae_steps"] > 0.0
+
+
+def test_main_trains_a_policy_and_writes_the_summary(dataset, workdir):
+    train_main.main(["--model", "goal_policy", "--config", "tiny", "--workdir", workdir,
+                     "--data", dataset, "--num_steps", str(STEPS)])
+    with open(os.path.join(workdir, train_main.SUMMARY)) as f:
+        summary = json.load(f)
+    entry = summary["goal_policy"]
+    assert_finite(entry["held_out"], ["action_mse", "action_mae_m"])
+    assert entry["steps"] == STEPS and entry["device"].startswith("8x")
+    policies = bundle.load_policies(workdir)
+    assert list(policies) == ["goal_policy"]
+    goal = policies["goal_policy"]
+    assert goal.config.kind == "goal" and goal.step == STEPS
+    images = np.zeros((2, 24, 40, 3), np.float32)
+    action = policy.act(goal.params, goal.config, images, images)
+    assert action.shape == (2, 2) and np.all(np.abs(action) <= goal.config.action_scale)
+
+
+def test_baselines_entry_point_trains_a_language_policy(dataset, workdir):
+    metrics = baselines.train_and_evaluate(
+        tiny("lang_policy_short", dataset), os.path.join(workdir, "lang_policy_short")
+    )
+    assert_finite(metrics, ["eval/action_mse", "eval/action_mae_m"])
+    with pytest.raises(ValueError, match="unipi"):
+        baselines.train_and_evaluate(tiny("vlm", dataset), os.path.join(workdir, "x"))
+
+
+def test_load_gives_a_bundle_the_planner_plans_with(video_metrics, vlm_metrics, workdir):
+    b = bundle.load(workdir)
+    assert b.image_shape == (24, 40)
+    assert b.clip_len == configs.get_config("video", "tiny").model.frames
+    assert b.configs["vlm"].vocab_size == b.tokenizer.vocab_size
+    saved = checkpoint.restore_params(
+        checkpoint.checkpoint_dir(os.path.join(workdir, "vlm")), items=("ema_params",)
+    )
+    leaves = lambda t: jax.tree.leaves(t)
+    for a, c in zip(leaves(b.params["vlm"]), leaves(saved.state["ema_params"]), strict=True):
+        np.testing.assert_array_equal(a, c)  # the EMA params, as trained
+    config = PlanConfig(beams=1, text_branch=1, video_branch=1, horizon=1, replace_every=1,
+                        ddim_steps=2, guidance=2.0)
+    images = np.zeros((1, 24, 40, 3), np.uint8)
+    out = plan(b, images, ["group the blocks by color"], config, jax.random.key(0))
+    assert out.video.shape == (1, 1 + b.clip_len, 24, 40, 3)
+    assert len(out.text) == 1 and len(out.text[0]) == 1
+    assert np.all(np.isfinite(out.values))
+    # value_fn is -(predicted steps to go)
+    goal = b.tokenizer.encode(["group the blocks by color"], b.goal_len)
+    steps = vlm_model.predict_steps_to_go(b.params["vlm"], b.configs["vlm"], images / 255.0, goal)
+    np.testing.assert_allclose(b.value_fn(b.params, images / 255.0, goal), -steps, rtol=1e-6)
+
+
+def test_load_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no training workdir"):
+        bundle.load(tmp_path / "absent")
+    with pytest.raises(checkpoint.CheckpointNotFoundError, match="make train-vlm"):
+        bundle.load(tmp_path)
+    with pytest.raises(checkpoint.CheckpointNotFoundError, match="make train-policy"):
+        bundle.load_policies(tmp_path)
+    with pytest.raises(ValueError, match="unknown model"):
+        bundle.load_model(tmp_path, "superres")
+
+
+def _fake_checkpoint(model_dir, model_config, params, model_name="vlm"):
+    manager = checkpoint.make_manager(checkpoint.checkpoint_dir(model_dir))
+    tokenizer = text.Tokenizer.build(["push the block"])
+    state = {"params": params, "ema_params": params}
+    config = {"model_name": model_name, "model": model_config}
+    checkpoint.save(manager, 1, state, config=config, extras=common.extras(tokenizer))
+    manager.wait_until_finished()
+    manager.close()
+
+
+def test_load_rejects_checkpoints_that_do_not_match_the_code(tmp_path):
+    params = {"w": np.zeros((2, 3), np.float32)}
+    code = vlm_model.vlm_config("tiny").to_dict()
+    stale = {k: v for k, v in code.items() if k != "value_scale"} | {"old_knob": 1}
+    _fake_checkpoint(tmp_path / "stale" / "vlm", stale, params)
+    stale_keys = r"model\.value_scale.*model\.old_knob"
+    with pytest.raises(checkpoint.ConfigMismatchError, match=stale_keys):
+        bundle.load_model(tmp_path / "stale", "vlm")
+    _fake_checkpoint(tmp_path / "shapes" / "vlm", code, params)
+    with pytest.raises(checkpoint.ConfigMismatchError, match=r"unexpected \['w'\]"):
+        bundle.load_model(tmp_path / "shapes", "vlm")
+    _fake_checkpoint(tmp_path / "other" / "vlm", code, params, model_name="video")
+    with pytest.raises(checkpoint.ConfigMismatchError, match="model_name 'video'"):
+        bundle.load_model(tmp_path / "other", "vlm")

@@ -122,6 +122,10 @@ def bench_config(
     clips = problems * config.horizon * config.beams * config.text_branch * config.video_branch
     reference_seconds = float("nan")
     if reference:
+        # Compile the reference's per-call jits first (every call is one candidate, so a 1-step,
+        # 1-candidate plan has the same shapes), then time it like the jitted program.
+        warm = dataclasses.replace(config, beams=1, text_branch=1, video_branch=1, horizon=1)
+        plan_reference(bundle, images[:1], goals[:1], warm, keys[:1])
         reference_seconds = _timed(lambda: plan_reference(bundle, images, goals, config, keys), 1)
     return {
         "config": dataclasses.asdict(config) | {"problems": problems},
@@ -151,6 +155,18 @@ def main(argv=None) -> None:
         "--width", type=int, default=64, help="channels of the stand-in video model"
     )
     parser.add_argument("--no-reference", action="store_true", help="skip the reference timings")
+    parser.add_argument(
+        "--settings",
+        help="B x A x D x H settings to time, e.g. '2x4x4x16,1x1x1x16,2x4x4x2' (default: the paper "
+        "setting and a (B, A, D) sweep at its horizon)",
+    )
+    parser.add_argument(
+        "--reference-max-horizon",
+        type=int,
+        default=None,
+        help="time the reference only for settings with horizon <= this (it is slow; the speed-up "
+        "is then reported on those rows, both sides measured at the same horizon)",
+    )
     args = parser.parse_args(argv)
 
     if args.bundle:
@@ -165,11 +181,20 @@ def main(argv=None) -> None:
         )
     base = dataclasses.replace(PAPER, horizon=2, ddim_steps=4) if args.quick else PAPER
     sweep = QUICK_SWEEP if args.quick else SWEEP
-    configs = [base] + [
-        dataclasses.replace(base, beams=b, text_branch=a, video_branch=d)
-        for b, a, d in sweep
-        if (b, a, d) != (base.beams, base.text_branch, base.video_branch)
-    ]
+    if args.settings:
+        settings = [tuple(int(v) for v in item.split("x")) for item in args.settings.split(",")]
+        if any(len(s) != 4 for s in settings):
+            raise SystemExit(f"--settings takes BxAxDxH items, got {args.settings!r}")
+        configs = [
+            dataclasses.replace(base, beams=b, text_branch=a, video_branch=d, horizon=h)
+            for b, a, d, h in settings
+        ]
+    else:
+        configs = [base] + [
+            dataclasses.replace(base, beams=b, text_branch=a, video_branch=d)
+            for b, a, d in sweep
+            if (b, a, d) != (base.beams, base.text_branch, base.video_branch)
+        ]
     device = f"{jax.device_count()} x {jax.devices()[0].device_kind} ({jax.default_backend()})"
     peak = matmul_peak(1024 if args.quick or jax.default_backend() == "cpu" else 8192)
     print(f"device: {device}; measured bf16 matmul peak {peak / 1e12:.2f} TFLOP/s")
@@ -180,8 +205,11 @@ def main(argv=None) -> None:
     print(header)
     rows = []
     for config in configs:
+        reference = not args.no_reference and (
+            args.reference_max_horizon is None or config.horizon <= args.reference_max_horizon
+        )
         row = {"device": device} | bench_config(
-            bundle, config, args.problems, args.repeats, peak, not args.no_reference
+            bundle, config, args.problems, args.repeats, peak, reference
         )
         rows.append(row)
         print(
@@ -193,10 +221,11 @@ def main(argv=None) -> None:
             f"{row['speedup_vs_reference']:>8.1f}",
             flush=True,
         )
+        if args.out:  # after every row, so a run stopped early keeps what it measured
+            os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+            with open(args.out, "w") as f:
+                json.dump(rows, f, indent=1)
     if args.out:
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        with open(args.out, "w") as f:
-            json.dump(rows, f, indent=1)
         print(f"wrote {args.out}")
 
 

@@ -45,6 +45,7 @@ for stage in $STAGES; do
       cp "$WORKDIR/train_summary.json" "$OUT/train_small.json" || true ;;
     plan)
       ${LIMIT:+timeout $LIMIT} $PY -m plan.bench --bundle "$WORKDIR" --out "$OUT/planner_bench.json" \
+        --settings "${PLAN_SETTINGS:-2x4x4x2,2x4x4x16,1x1x1x16,1x4x4x16,4x4x4x16}" --reference-max-horizon 2 --repeats 2 \
         || log "plan bench failed" ;;
     *) echo "unknown stage $stage"; exit 2 ;;
   esac

@@ -30,7 +30,7 @@ for stage in $STAGES; do
   t0=$(date +%s)
   case $stage in
     bench)
-      ${LIMIT:+timeout $LIMIT} $PY -m envs.bench --batches 1,256,1024,4096 --steps 10 \
+      ${LIMIT:+timeout $LIMIT} $PY -m envs.bench --batches "${BENCH_BATCHES:-1,256,4096}" --steps 10 \
         --out "$OUT/bench_env.json" || log "env bench failed" ;;
     expert)
       $PY -m envs.measure_expert --episodes 200 --backend mjx --out "$OUT/expert_mjx.json" ;;

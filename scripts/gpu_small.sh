@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The `small` configuration end to end on one GPU: environment benchmark, dataset generation
-# (MJX), training of every model, planner benchmark. Writes results, logs and a checkpoint archive
-# under OUT (default: results/gpu_run).
+# (MJX), training of every model, export of the inference bundle (EMA params, bf16), planner
+# benchmark on it. Writes results, logs and the bundle archive under OUT (default: results/gpu_run).
 #
 #   bash scripts/gpu_small.sh                                  # everything, full small config
 #   EPISODES=256 NUM_STEPS=100 STAGES="bench data train plan" bash scripts/gpu_small.sh   # smoke run
@@ -17,13 +17,14 @@ if [ -d .whl ] && ls .whl/*.whl >/dev/null 2>&1; then
   export PYTHONPATH=$PWD:/tmp/site
 fi
 PY=${PY:-python3}
-STAGES=${STAGES:-"bench data train plan"}
+STAGES=${STAGES:-"bench data train export plan"}
 EPISODES=${EPISODES:-}
 NUM_STEPS=${NUM_STEPS:-}
 MODELS=${MODELS:-all}
 LIMIT=${LIMIT:-}  # optional per-stage time limit in seconds (smoke runs)
 WORKDIR=${WORKDIR:-workdirs/small}
 DATA=${DATA:-data/small}
+BUNDLE=${BUNDLE:-bundles/small}  # exported inference bundle (EMA params, bf16)
 log() { echo "[$(date +%H:%M:%S)] $*"; }
 $PY -c "import jax; print('jax', jax.__version__, jax.devices())"
 for stage in $STAGES; do
@@ -43,16 +44,18 @@ for stage in $STAGES; do
           --data "$DATA" ${NUM_STEPS:+--num_steps $NUM_STEPS} || log "train $model failed"
       done
       cp "$WORKDIR/train_summary.json" "$OUT/train_small.json" || true ;;
+    export)
+      $PY -m train.export --workdir "$WORKDIR" --out "$BUNDLE" --dtype bfloat16
+      tar czf "$OUT/bundle.tgz" -C "$(dirname "$BUNDLE")" "$(basename "$BUNDLE")"
+      if [ "$(stat -c %s "$OUT/bundle.tgz")" -gt 15000000 ]; then
+        split -b 15000000 "$OUT/bundle.tgz" "$OUT/bundle.tgz.part-" && rm "$OUT/bundle.tgz"
+      fi ;;
     plan)
-      ${LIMIT:+timeout $LIMIT} $PY -m plan.bench --bundle "$WORKDIR" --out "$OUT/planner_bench.json" \
+      ${LIMIT:+timeout $LIMIT} $PY -m plan.bench --bundle "$BUNDLE" --out "$OUT/planner_bench.json" \
         --settings "${PLAN_SETTINGS:-2x4x4x2,2x4x4x16,1x1x1x16,1x4x4x16,4x4x4x16}" --reference-max-horizon 2 --repeats 2 \
         || log "plan bench failed" ;;
     *) echo "unknown stage $stage"; exit 2 ;;
   esac
   log "stage $stage took $(( $(date +%s) - t0 )) s"
 done
-# Checkpoints travel back as one archive (EMA/params only are what the demo needs).
-if [ -d "$WORKDIR" ]; then
-  tar czf "$OUT/workdir.tgz" -C "$(dirname "$WORKDIR")" "$(basename "$WORKDIR")"
-  ls -la "$OUT"
-fi
+ls -la "$OUT"

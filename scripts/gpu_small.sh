@@ -58,4 +58,9 @@ for stage in $STAGES; do
   esac
   log "stage $stage took $(( $(date +%s) - t0 )) s"
 done
+# Held-out metrics and sample GIFs of every trained model, in one archive.
+if [ -d "$WORKDIR" ]; then
+  (cd "$WORKDIR" && tar czf "$OLDPWD/$OUT/artifacts.tgz" --ignore-failed-read \
+     $(ls -d */*.gif */*.json *.json 2>/dev/null)) || true
+fi
 ls -la "$OUT"

@@ -105,28 +105,23 @@ def test_vlm_entry_point(vlm_metrics):
     assert vlm_metrics["eval/value_mae_steps"] > 0.0
 
 
-def test_main_trains_a_policy_and_writes_the_summary(dataset, workdir):
-    train_main.main(["--model", "goal_policy", "--config", "tiny", "--workdir", workdir,
+def test_main_trains_a_baseline_policy_and_writes_the_summary(dataset, workdir):
+    # main -> train.baselines -> train.policy, the language-conditioned sampler.
+    train_main.main(["--model", "lang_policy_short", "--config", "tiny", "--workdir", workdir,
                      "--data", dataset, "--num_steps", str(STEPS)])
     with open(os.path.join(workdir, train_main.SUMMARY)) as f:
         summary = json.load(f)
-    entry = summary["goal_policy"]
+    entry = summary["lang_policy_short"]
     assert_finite(entry["held_out"], ["action_mse", "action_mae_m"])
     assert entry["steps"] == STEPS and entry["device"].startswith("8x")
     policies = bundle.load_policies(workdir)
-    assert list(policies) == ["goal_policy"]
-    goal = policies["goal_policy"]
-    assert goal.config.kind == "goal" and goal.step == STEPS
+    assert list(policies) == ["lang_policy_short"]
+    model = policies["lang_policy_short"]
+    assert model.config.kind == "language" and model.step == STEPS
     images = np.zeros((2, 24, 40, 3), np.float32)
-    action = policy.act(goal.params, goal.config, images, images)
-    assert action.shape == (2, 2) and np.all(np.abs(action) <= goal.config.action_scale)
-
-
-def test_baselines_entry_point_trains_a_language_policy(dataset, workdir):
-    metrics = baselines.train_and_evaluate(
-        tiny("lang_policy_short", dataset), os.path.join(workdir, "lang_policy_short")
-    )
-    assert_finite(metrics, ["eval/action_mse", "eval/action_mae_m"])
+    tokens = model.tokenizer.encode(tasks.all_instruction_texts()[:2], model.config.text_len)
+    action = policy.act(model.params, model.config, images, tokens)
+    assert action.shape == (2, 2) and np.all(np.abs(action) <= model.config.action_scale)
     with pytest.raises(ValueError, match="unipi"):
         baselines.train_and_evaluate(tiny("vlm", dataset), os.path.join(workdir, "x"))
 

@@ -52,28 +52,30 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
 
     held = common.held_out(lambda r, n: sample_batch(val, r, n), config.eval.num_clips, config.seed)
     held_texts = tokenizer.decode(held["text"])
-    sample = jax.jit(
-        lambda params, rng, first, tokens: video.sample(
-            params, model_config, rng, first, tokens, config.eval.ddim_steps, config.eval.guidance
-        )
-    )
-    val_loss = jax.jit(
-        lambda params, batch, rng: video.loss(
+
+    @jax.jit
+    def evaluate(params, batch, rng):
+        # One program: eager metric ops would each compile on their own.
+        truth = to_float_images(batch["clip"])  # [N, S, H, W, 3]
+        clips = video.sample(
+            params, model_config, rng, to_float_images(batch["first_frame"]), batch["text"],
+            config.eval.ddim_steps, config.eval.guidance,
+        )  # [N, S, H, W, 3]
+        loss = video.loss(
             params, model_config, common.to_float(batch, _IMAGE_KEYS), rng, train=False
         )[0]
-    )
+        metrics = {
+            "psnr": video.psnr(clips, truth).mean(),
+            "ssim": video.ssim(clips, truth).mean(),
+            "loss": loss,
+        }
+        return clips, metrics
 
     def eval_fn(params, ema_params, step):
         del params
-        rng = jax.random.key(config.seed)
-        truth = to_float_images(held["clip"])  # [N, S, H, W, 3]
-        clips = sample(ema_params, rng, to_float_images(held["first_frame"]), held["text"])
+        clips, metrics = evaluate(ema_params, held, jax.random.key(config.seed))
         _write_samples(os.path.join(workdir, "samples.gif"), held, clips, held_texts, step)
-        return {
-            "psnr": float(np.mean(video.psnr(clips, truth))),
-            "ssim": float(np.mean(video.ssim(clips, truth))),
-            "loss": float(val_loss(ema_params, held, rng)),
-        }
+        return {k: float(v) for k, v in metrics.items()}
 
     return loop.train_and_evaluate(
         config,

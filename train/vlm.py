@@ -12,7 +12,6 @@ in steps, and the teacher-forced loss.
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
@@ -56,18 +55,23 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
     held = common.held_out(lambda r, n: sample_batch(val, r, n), config.eval.num_examples,
                            config.seed)
 
+    @jax.jit
+    def scores(actions, labels, steps, steps_to_go):
+        return {
+            "exact_match": vlm.exact_match(actions, labels),
+            "token_accuracy": vlm.token_accuracy(actions, labels),
+            "value_mae_steps": vlm.value_mae(steps, steps_to_go),
+        }
+
     def eval_fn(params, ema_params, step):
         del params, step
         outs = [evaluate_chunk(ema_params, c) for c in common.chunks(held, config.eval.batch_size)]
-        actions = jnp.concatenate([o[0] for o in outs])
-        steps = jnp.concatenate([o[1] for o in outs])
-        sizes = np.array([len(o[1]) for o in outs])
-        return {
-            "exact_match": float(vlm.exact_match(actions, held["action_text"])),
-            "token_accuracy": float(vlm.token_accuracy(actions, held["action_text"])),
-            "value_mae_steps": float(vlm.value_mae(steps, jnp.asarray(held["steps_to_go"]))),
-            "loss": float(np.average([float(o[2]) for o in outs], weights=sizes)),
-        }
+        actions = np.concatenate([o[0] for o in outs])  # [N, La]
+        steps = np.concatenate([o[1] for o in outs])  # [N]
+        sizes = [len(o[1]) for o in outs]
+        metrics = scores(actions, held["action_text"], steps, held["steps_to_go"])
+        metrics["loss"] = np.average([o[2] for o in outs], weights=sizes)
+        return {k: float(v) for k, v in metrics.items()}
 
     return loop.train_and_evaluate(
         config,

@@ -18,7 +18,7 @@ from envs import generate, tasks
 from plan.config import PlanConfig
 from plan.search import plan
 from train import __main__ as train_main
-from train import baselines, common, configs, video, vlm
+from train import baselines, common, configs, export, video, vlm
 from vlp_jax import bundle, checkpoint, text
 from vlp_jax.models import policy
 from vlp_jax.models import vlm as vlm_model
@@ -144,6 +144,11 @@ def test_load_gives_a_bundle_the_planner_plans_with(video_metrics, vlm_metrics, 
     assert out.video.shape == (1, 1 + b.clip_len, 24, 40, 3)
     assert len(out.text) == 1 and len(out.text[0]) == 1
     assert np.all(np.isfinite(out.values))
+    # An exported bundle (bfloat16 EMA params) loads back as float32.
+    exported = os.path.join(os.path.dirname(workdir), "exported")
+    export.export(workdir, exported, "bfloat16")
+    video_params = bundle.load_model(exported, "video").params
+    assert {x.dtype for x in jax.tree.leaves(video_params)} == {np.dtype("float32")}
     # value_fn is -(predicted steps to go)
     goal = b.tokenizer.encode(["group the blocks by color"], b.goal_len)
     steps = vlm_model.predict_steps_to_go(b.params["vlm"], b.configs["vlm"], images / 255.0, goal)

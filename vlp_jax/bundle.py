@@ -22,6 +22,7 @@ from collections.abc import Callable
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import ml_collections
 
 from vlp_jax import checkpoint
@@ -182,8 +183,8 @@ def _check_params(name: str, config, params, where: str) -> None:
 
 
 def load_model(workdir, name: str) -> TrainedModel:
-    """Restores model `name` (one of MODEL_NAMES) from `workdir/<name>/`: EMA params, config,
-    tokenizer.
+    """Restores model `name` (one of MODEL_NAMES) from `workdir/<name>/`: EMA params (as
+    float32), config, tokenizer.
 
     Raises FileNotFoundError for a missing workdir, `CheckpointNotFoundError` when the model was
     never trained there (naming the make target that trains it), and `ConfigMismatchError` when
@@ -229,7 +230,11 @@ def load_model(workdir, name: str) -> TrainedModel:
             f"checkpoint at {where} has no tokenizer in its extras"
         )
     config = _as_config(saved["model"])
-    params = restored.state[INFERENCE_PARAMS]
+    # Models keep float32 params (they cast for compute); an exported bundle may store bfloat16.
+    params = jax.tree.map(
+        lambda x: x.astype("float32") if jnp.issubdtype(x.dtype, jnp.floating) else x,
+        restored.state[INFERENCE_PARAMS],
+    )
     _check_params(name, config, params, where)
     return TrainedModel(
         name, config, params, Tokenizer.from_dict(restored.extras["tokenizer"]), restored.step

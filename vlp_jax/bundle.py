@@ -109,7 +109,7 @@ class TrainedModel:
     """One trained model as saved by its entry point: name, model config, params, tokenizer."""
 
     name: str  # one of MODEL_NAMES
-    config: Any  # ml_collections.ConfigDict of the model (as `video_config(...)` etc. give it)
+    config: ml_collections.ConfigDict  # the model's config, as `video_config(...)` etc. give it
     params: Any  # the EMA params pytree
     tokenizer: Any  # vlp_jax.text.Tokenizer the model's text inputs were encoded with
     step: int  # training steps of the checkpoint
@@ -124,14 +124,9 @@ def _code_model_config(name: str, size: str):
     return policy.policy_config(_POLICY_KIND[name], size)
 
 
-def _flat_keys(tree, prefix: str = "") -> set[str]:
-    keys = set()
-    for key, value in tree.items():
-        if isinstance(value, dict):
-            keys |= _flat_keys(value, f"{prefix}{key}.")
-        else:
-            keys.add(f"{prefix}{key}")
-    return keys
+def _flat_keys(tree) -> set[str]:
+    """Dotted names of the leaf keys of a nested dict."""
+    return set(checkpoint._flatten(tree))
 
 
 def _as_config(tree):

@@ -33,7 +33,8 @@ def main(argv=None):
             continue
         frames = episode["image"][:: args.stride]
         captions = [
-            f"{episode['goal']} | {text}" for text in episode["instruction"][:: args.stride]
+            f"goal: {episode['goal']}\nnow: {text}"
+            for text in episode["instruction"][:: args.stride]
         ]
         path = os.path.join(args.out, f"expert_{episode['task']}.gif")
         written[episode["task"]] = write_gif(path, frames, captions, fps=10, scale=8)

@@ -24,13 +24,15 @@ def upscale(frame: np.ndarray, scale: int) -> np.ndarray:
     return np.repeat(np.repeat(frame, scale, axis=0), scale, axis=1)
 
 
-def caption(frame: np.ndarray, text: str, height: int = 14) -> np.ndarray:
-    """Adds a black band with `text` under a uint8 [H, W, 3] frame."""
+def caption(frame: np.ndarray, text: str, line_height: int = 12) -> np.ndarray:
+    """Adds a black band under a uint8 [H, W, 3] frame with `text`, one band line per text line."""
     h, w, _ = frame.shape
-    img = Image.new("RGB", (w, h + height), (0, 0, 0))
+    lines = text.split("\n")
+    img = Image.new("RGB", (w, h + line_height * len(lines) + 2), (0, 0, 0))
     img.paste(Image.fromarray(frame), (0, 0))
     draw = ImageDraw.Draw(img)
-    draw.text((2, h + 1), text, fill=(255, 255, 255), font=_FONT)
+    for i, line in enumerate(lines):
+        draw.text((2, h + 1 + i * line_height), line, fill=(255, 255, 255), font=_FONT)
     return np.asarray(img)
 
 
@@ -41,7 +43,10 @@ def grid(frames: np.ndarray, cols: int, pad: int = 2) -> np.ndarray:
     out = np.full((rows * (h + pad) + pad, cols * (w + pad) + pad, c), 255, np.uint8)
     for i in range(n):
         r, k = divmod(i, cols)
-        out[pad + r * (h + pad) : pad + r * (h + pad) + h, pad + k * (w + pad) : pad + k * (w + pad) + w] = frames[i]
+        out[
+            pad + r * (h + pad) : pad + r * (h + pad) + h,
+            pad + k * (w + pad) : pad + k * (w + pad) + w,
+        ] = frames[i]
     return out
 
 
@@ -53,7 +58,7 @@ def write_gif(
     scale: int = 8,
 ) -> str:
     """Writes frames [T, H, W, 3] (uint8 or float in [0, 1]) as a looping GIF, with one caption per
-    frame if given. Returns the path."""
+    frame if given ("\n" starts a new caption line). Returns the path."""
     frames = to_uint8(frames)
     if frames.ndim != 4 or frames.shape[-1] != 3:
         raise ValueError(f"write_gif expects frames [T, H, W, 3], got shape {frames.shape}")
@@ -67,6 +72,11 @@ def write_gif(
         images.append(Image.fromarray(frame))
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     images[0].save(
-        path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0, optimize=True
+        path,
+        save_all=True,
+        append_images=images[1:],
+        duration=int(1000 / fps),
+        loop=0,
+        optimize=True,
     )
     return path

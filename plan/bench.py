@@ -27,6 +27,7 @@ import numpy as np
 from plan import search, stand_in
 from plan.config import PlanConfig
 from plan.reference import plan_reference
+from vlp_jax.flops import matmul_peak
 
 PAPER = PlanConfig()  # B=2, A=4, D=4, H=16, 64 DDIM steps
 SWEEP = ((1, 1, 1), (1, 4, 4), (2, 4, 4), (4, 4, 4), (2, 8, 8))
@@ -65,19 +66,6 @@ def matmul_flops(jaxpr) -> float:
         else:
             total += sum(inner) * (eqn.params["length"] if name == "scan" else 1)
     return total
-
-
-def matmul_peak(n: int, repeats: int = 5) -> float:
-    """Measured bf16 FLOP/s of an [n, n] @ [n, n] product on the default device (best time)."""
-    a = jax.random.normal(jax.random.key(0), (n, n), jnp.bfloat16)
-    dot = jax.jit(lambda x, y: jnp.dot(x, y, preferred_element_type=jnp.float32))
-    dot(a, a).block_until_ready()
-    best = math.inf
-    for _ in range(repeats):
-        start = time.perf_counter()
-        dot(a, a).block_until_ready()
-        best = min(best, time.perf_counter() - start)
-    return 2.0 * n**3 / best
 
 
 def _timed(fn, repeats: int) -> float:

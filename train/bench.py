@@ -1,0 +1,280 @@
+"""Training and sampling benchmark: per model, the real jitted update of `train.loop` on synthetic
+batches of the entry points' shapes, with its model FLOPs and share of a measured bf16 matmul
+peak; and the samplers the planner calls (video DDIM clips, VLM text actions).
+
+  python -m train.bench                                   (small config, every model; one GPU)
+  python -m train.bench --config tiny --steps 3           (CPU-sized)
+  python -m train.bench --models video,vlm --batch 128 --out results/train_bench.json
+
+Training: `make_optimizer`, `create_train_state` and `make_train_step` of `train.loop`, jitted with
+the loop's shardings (batch split over every device, params replicated or FSDP) and the loss the
+entry point binds; batches are uint8 images, int32 tokens of the config's text lengths (world
+texts, vocabulary as `train.common.prepare` builds it) and float32 labels, made once on the host.
+Times are after compilation and one warm-up step, best of `--repeats` runs of `--steps` steps.
+FLOPs per step are XLA's cost analysis of the compiled step (no loops in it, so nothing is
+undercounted) times the device count: the cost analysis is per device, and replicated optimiser
+work is counted on every device. `peak_fraction` divides the achieved FLOP/s by the measured peak
+of one device times the device count.
+
+Sampling runs unsharded on the default device: `video.sample` with the config's eval DDIM steps and
+guidance (FLOPs: `video.flops_per_sample` x steps x CFG passes), and `vlm.sample_actions` at the
+planner's default temperature (FLOPs: `vlm.flops_per_sample(config, "sample")`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import time
+
+import jax
+import ml_collections
+import numpy as np
+
+from envs import tasks
+from train import common, configs, loop
+from vlp_jax import sharding
+from vlp_jax.flops import compiled_flops, matmul_peak
+from vlp_jax.models import policy, video, vlm
+from vlp_jax.models.layers import to_float_images
+
+MODELS = ("video", "unipi", "vlm", "goal_policy", "inverse", "lang_policy", "lang_policy_short")
+VIDEO_MODELS = ("video", "unipi")
+# PlanConfig.temperature's default; train does not import plan, so the value is repeated here.
+PLANNER_TEMPERATURE = 0.3
+
+
+def _with_vocab(config: ml_collections.ConfigDict, vocab_size: int) -> ml_collections.ConfigDict:
+    """`config` with the model's vocabulary size set, where `train.common.prepare` sets it."""
+    config = config.copy_and_resolve_references()
+    if "text" in config.model:
+        config.model.text.vocab_size = vocab_size
+    else:
+        config.model.vocab_size = vocab_size
+    return config
+
+
+def _tokens(tokenizer, rng: np.random.Generator, texts: list[str], batch_size: int, length: int):
+    return tokenizer.encode(list(rng.choice(texts, batch_size)), length)  # int32 [B, length]
+
+
+def synthetic_batch(config: ml_collections.ConfigDict, tokenizer, rng: np.random.Generator,
+                    batch_size: int) -> dict[str, np.ndarray]:
+    """A host batch of the keys, shapes and dtypes the model's entry point feeds the loop."""
+    m = config.model
+    texts = {"instruction": tasks.all_instruction_texts(), "goal": tasks.all_goal_texts()}
+    image_size = tuple(m.image_size) if "image_size" in m else (m.height, m.width)
+    image = lambda *lead: rng.integers(0, 256, (*lead, *image_size, 3), dtype=np.uint8)  # noqa
+    b = batch_size
+    if config.model_name in VIDEO_MODELS:
+        return {
+            "first_frame": image(b),  # uint8 [B, H, W, 3]
+            "clip": image(b, m.frames),  # uint8 [B, S, H, W, 3]
+            "text": _tokens(tokenizer, rng, texts[config.data.text], b, m.text.max_len),
+        }
+    if config.model_name == "vlm":
+        return {
+            "image": image(b),  # uint8 [B, H, W, 3]
+            "goal": _tokens(tokenizer, rng, texts["goal"], b, m.goal_len),  # int32 [B, Lg]
+            "action_text": _tokens(tokenizer, rng, texts["instruction"], b, m.action_len),
+            "steps_to_go": rng.integers(0, 200, b).astype(np.float32),  # [B]
+        }
+    action = rng.uniform(-m.action_scale, m.action_scale, (b, m.action_dim)).astype(np.float32)
+    if m.kind == "language":
+        text = _tokens(tokenizer, rng, texts[config.data.text], b, m.text_len)  # int32 [B, L]
+        return {"image": image(b), "text": text, "action": action}
+    return {"image": image(b), "goal_image": image(b), "action": action}  # [B, 2] metres
+
+
+def _bind(config: ml_collections.ConfigDict):
+    """(init_fn, loss_fn) of the model, bound as its entry point binds them."""
+    m = config.model
+    if config.model_name in VIDEO_MODELS:
+        module, image_keys = video, ("first_frame", "clip")
+    elif config.model_name == "vlm":
+        module, image_keys = vlm, ("image",)
+    else:
+        module = policy
+        image_keys = ("image",) if m.kind == "language" else ("image", "goal_image")
+
+    def loss_fn(params, batch, rng):
+        return module.loss(params, m, common.to_float(batch, image_keys), rng)
+
+    return (lambda rng: module.init(m, rng)), loss_fn
+
+
+def _best_seconds(fn, repeats: int) -> float:
+    best = math.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+def _bench_train(config, tokenizer, batch_size: int, steps: int, repeats: int):
+    """(row fields, trained params) for the jitted train step of `config`."""
+    mesh = sharding.make_mesh()
+    init_fn, loss_fn = _bind(config)
+    tx, schedule = loop.make_optimizer(config)
+    init_rng, train_rng = jax.random.split(jax.random.PRNGKey(config.seed))
+    create = lambda i, t: loop.create_train_state(init_fn(i), tx, t)  # noqa: E731
+    state_shardings = sharding.param_shardings(
+        jax.eval_shape(create, init_rng, train_rng), mesh, fsdp=bool(config.get("fsdp", False))
+    )
+    state = jax.jit(create, out_shardings=state_shardings)(init_rng, train_rng)
+    host_batch = synthetic_batch(config, tokenizer, np.random.default_rng(config.seed), batch_size)
+    batch = sharding.shard_batch(host_batch, mesh)
+    start = time.perf_counter()
+    train_step = jax.jit(
+        loop.make_train_step(loss_fn, tx, schedule, config.ema_decay),
+        in_shardings=(state_shardings, sharding.batch_sharding(mesh)),
+        out_shardings=(state_shardings, sharding.replicated(mesh)),
+        donate_argnums=0,
+    ).lower(state, batch).compile()
+    compile_s = time.perf_counter() - start
+    flops = compiled_flops(train_step) * mesh.size
+
+    def run(n: int):
+        nonlocal state
+        for _ in range(n):
+            state, metrics = train_step(state, batch)
+        jax.block_until_ready((state, metrics))
+        return metrics
+
+    loss = float(run(1)["loss"])  # warm-up
+    if not math.isfinite(loss):
+        raise FloatingPointError(f"{config.model_name}: loss {loss} on the synthetic batch")
+    seconds = _best_seconds(lambda: run(steps), repeats) / steps
+    fields = {
+        "devices": mesh.size,
+        "train_compile_s": compile_s,
+        "train_step_s": seconds,
+        "train_samples_per_s": batch_size / seconds,
+        "train_flops_per_step": flops,
+        "train_tflops": flops / seconds / 1e12,
+    }
+    return fields, state.params
+
+
+def _bench_sampler(config, tokenizer, params, batch_size: int, repeats: int) -> dict:
+    """Row fields of the model's sampler on the default device; {} for models without one."""
+    m = config.model
+    host = synthetic_batch(config, tokenizer, np.random.default_rng(config.seed + 1), batch_size)
+    params = jax.device_put(params, jax.devices()[0])
+    key = jax.random.key(config.seed)
+    if config.model_name in VIDEO_MODELS:
+        steps, guidance = config.eval.ddim_steps, config.eval.guidance
+        sample = jax.jit(lambda p, r, first, text: video.sample(
+            p, m, r, to_float_images(first), text, steps, guidance))
+        args = (params, key, host["first_frame"], host["text"])
+        passes = 1 if guidance == 1.0 else 2  # CFG batches a conditional and an unconditional pass
+        per_item = video.flops_per_sample(m) * steps * passes
+        unit = "clips"
+    elif config.model_name == "vlm":
+        sample = jax.jit(lambda p, r, image, goal: vlm.sample_actions(
+            p, m, r, to_float_images(image), goal, PLANNER_TEMPERATURE, m.action_len))
+        args = (params, key, host["image"], host["goal"])
+        per_item = vlm.flops_per_sample(m, "sample")
+        unit = "actions"
+    else:
+        return {}
+    start = time.perf_counter()
+    sample = sample.lower(*args).compile()
+    compile_s = time.perf_counter() - start
+    jax.block_until_ready(sample(*args))
+    seconds = _best_seconds(lambda: jax.block_until_ready(sample(*args)), repeats)
+    return {
+        "sampler_unit": unit,
+        "sampler_batch": batch_size,
+        "sampler_compile_s": compile_s,
+        f"sampler_{unit}_per_s": batch_size / seconds,
+        "sampler_flops_per_item": per_item,
+        "sampler_tflops": per_item * batch_size / seconds / 1e12,
+    }
+
+
+def bench_model(model: str, config_name: str, tokenizer, batch_size: int | None, steps: int,
+                sample_batch: int, repeats: int, peak: float) -> dict:
+    """One row of the table: training throughput and FLOPs, and the sampler's where it has one."""
+    config = _with_vocab(configs.get_config(model, config_name), tokenizer.vocab_size)
+    batch_size = batch_size or config.batch_size
+    train, params = _bench_train(config, tokenizer, batch_size, steps, repeats)
+    row = {"model": model, "batch": batch_size, **train}
+    row["peak_fraction"] = train["train_tflops"] * 1e12 / (peak * train["devices"])
+    sampler = _bench_sampler(config, tokenizer, params, sample_batch, repeats)
+    if sampler:
+        sampler["sampler_peak_fraction"] = sampler["sampler_tflops"] * 1e12 / peak
+    return row | sampler
+
+
+def _format(row: dict) -> str:
+    unit = row.get("sampler_unit")
+    sampled = (
+        f"{row[f'sampler_{unit}_per_s']:>10.1f} {unit:<7} {row['sampler_tflops']:>9.4f} "
+        f"{100 * row['sampler_peak_fraction']:>7.2f}"
+        if unit else f"{'-':>10} {'':<7} {'-':>9} {'-':>7}"
+    )
+    return (
+        f"{row['model']:<18} {row['batch']:>5} {row['train_samples_per_s']:>10.1f} "
+        f"{row['train_flops_per_step'] / 1e9:>10.2f} {row['train_tflops']:>8.4f} "
+        f"{100 * row['peak_fraction']:>7.2f} {row['train_compile_s']:>8.1f}  {sampled}"
+    )
+
+
+def main(argv=None) -> list[dict]:
+    parser = argparse.ArgumentParser(
+        prog="python -m train.bench", description=__doc__.splitlines()[0]
+    )
+    parser.add_argument("--models", default=",".join(MODELS),
+                        help=f"comma-separated subset of {','.join(MODELS)}")
+    parser.add_argument("--config", default="small", choices=configs.CONFIG_NAMES)
+    parser.add_argument("--batch", type=int, default=None,
+                        help="training batch size (default: the config's)")
+    parser.add_argument("--steps", type=int, default=10, help="timed training steps per repeat")
+    parser.add_argument("--repeats", type=int, default=3, help="timed repeats; the best counts")
+    parser.add_argument("--sample-batch", type=int, default=None,
+                        help="clips or actions sampled at once (default 32; 2 on CPU)")
+    parser.add_argument("--out", help="write the rows as JSON here")
+    args = parser.parse_args(argv)
+    models = [m for m in args.models.split(",") if m]
+    unknown = sorted(set(models) - set(MODELS))
+    if unknown:
+        parser.error(f"unknown models {unknown}; choose from {', '.join(MODELS)}")
+    for name in ("steps", "repeats", "batch", "sample_batch"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            parser.error(f"--{name.replace('_', '-')} must be a positive int, got {value}")
+    cpu = jax.default_backend() == "cpu"
+    sample_batch = args.sample_batch or (2 if cpu else 32)
+
+    device = f"{common.device_description()} ({jax.default_backend()})"
+    peak = matmul_peak(1024 if cpu else 8192)
+    tokenizer = common.build_tokenizer()  # every world text: the vocabulary `prepare` builds
+    print(f"device: {device}; config {args.config}; measured bf16 matmul peak "
+          f"{peak / 1e12:.3f} TFLOP/s per device; vocab {tokenizer.vocab_size}")
+    print(
+        f"{'model':<18} {'batch':>5} {'samples/s':>10} {'GFLOP/step':>10} {'TFLOP/s':>8} "
+        f"{'peak %':>7} {'compile':>8}  {'sampled/s':>10} {'':<7} {'TFLOP/s':>9} {'peak %':>7}"
+    )
+    rows = []
+    for model in models:
+        row = {"device": device, "config": args.config} | bench_model(
+            model, args.config, tokenizer, args.batch, args.steps, sample_batch, args.repeats,
+            peak,
+        )
+        rows.append(row)
+        print(_format(row), flush=True)
+        if args.out:  # after every row, so a run stopped early keeps what it measured
+            os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+            with open(args.out, "w") as f:
+                json.dump(rows, f, indent=1)
+    if args.out:
+        print(f"wrote {args.out}")
+    return rows
+
+
+if __name__ == "__main__":
+    main()

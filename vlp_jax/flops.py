@@ -1,0 +1,37 @@
+"""FLOP accounting shared by the benchmarks: a measured bf16 matmul peak to compare against, and
+the FLOPs XLA's cost analysis assigns to a compiled program.
+
+XLA counts the body of a loop (scan, while) once, whatever its trip count; a caller that times a
+looping program multiplies by the trip count itself.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import jax
+import jax.numpy as jnp
+
+
+def matmul_peak(n: int, repeats: int = 5) -> float:
+    """Measured bf16 FLOP/s of an [n, n] @ [n, n] product on the default device (best time)."""
+    a = jax.random.normal(jax.random.key(0), (n, n), jnp.bfloat16)
+    dot = jax.jit(lambda x, y: jnp.dot(x, y, preferred_element_type=jnp.float32))
+    dot(a, a).block_until_ready()
+    best = math.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        dot(a, a).block_until_ready()
+        best = min(best, time.perf_counter() - start)
+    return 2.0 * n**3 / best
+
+
+def compiled_flops(compiled) -> float:
+    """FLOPs of a `jax.stages.Compiled` program by XLA's cost analysis (NaN when it has none)."""
+    cost = compiled.cost_analysis()
+    if isinstance(cost, list | tuple):  # older jax returned one dict per device program
+        cost = cost[0] if cost else None
+    if not cost or "flops" not in cost:
+        return float("nan")
+    return float(cost["flops"])

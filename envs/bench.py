@@ -129,33 +129,38 @@ def main(argv=None):
     batches = [int(b) for b in args.batches.split(",")]
     device = jax.devices()[0]
     device_name = f"{device.platform}:{getattr(device, 'device_kind', '')}"
-    rows = []
-    base = bench_mujoco_loop(50)
-    rows.append({"row": "mujoco loop", "batch": 1, "per_s": base})
-    for n in batches:
-        rows.append({"row": "C engine", "batch": n, "per_s": bench_c_engine(n, args.steps)})
-        if not args.no_mjx:
-            rows.append({"row": "MJX step", "batch": n, "per_s": bench_mjx(n, args.steps)})
-        for shape in ((24, 40), (48, 80)):
-            rows.append(
-                {
-                    "row": f"render {shape[0]}x{shape[1]}",
-                    "batch": n,
-                    "per_s": bench_render(n, shape),
-                }
-            )
-        rows.append({"row": "mjx.ray 24x40", "batch": n, "per_s": bench_ray(n, (24, 40))})
     print(f"device: {device_name}")
     print(f"{'row':16s} {'batch':>6s} {'per second':>12s} {'vs mujoco loop':>15s}")
-    for r in rows:
-        unit = "frames" if r["row"].startswith(("render", "mjx.ray")) else "world steps"
-        ratio = r["per_s"] / base if unit == "world steps" else float("nan")
-        r["unit"], r["ratio_vs_mujoco_loop"] = unit, ratio
-        print(f"{r['row']:16s} {r['batch']:6d} {r['per_s']:12.0f} {ratio:15.2f}  {unit}/s")
-    if args.out:
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        with open(args.out, "w") as f:
-            json.dump({"device": device_name, "rows": rows}, f, indent=2)
+    rows = []
+    base = bench_mujoco_loop(50)
+
+    def record(name, batch, per_s):
+        """Prints a row as soon as it is measured and rewrites --out, so a cut run keeps it."""
+        unit = "frames" if name.startswith(("render", "mjx.ray")) else "world steps"
+        ratio = per_s / base if unit == "world steps" else float("nan")
+        rows.append(
+            {
+                "row": name,
+                "batch": batch,
+                "per_s": per_s,
+                "unit": unit,
+                "ratio_vs_mujoco_loop": ratio,
+            }
+        )
+        print(f"{name:16s} {batch:6d} {per_s:12.0f} {ratio:15.2f}  {unit}/s", flush=True)
+        if args.out:
+            os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+            with open(args.out, "w") as f:
+                json.dump({"device": device_name, "rows": rows}, f, indent=2)
+
+    record("mujoco loop", 1, base)
+    for n in batches:
+        record("C engine", n, bench_c_engine(n, args.steps))
+        if not args.no_mjx:
+            record("MJX step", n, bench_mjx(n, args.steps))
+        for shape in ((24, 40), (48, 80)):
+            record(f"render {shape[0]}x{shape[1]}", n, bench_render(n, shape))
+        record("mjx.ray 24x40", n, bench_ray(n, (24, 40)))
 
 
 if __name__ == "__main__":

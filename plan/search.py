@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import threading
 from collections.abc import Sequence
 
 import jax
@@ -318,7 +319,12 @@ def _program(propose_fn, video_fn, value_fn, clip_len: int, config: PlanConfig, 
             tree=tree,
         )
 
-    return jax.jit(program)
+    # Inputs and outputs replicated on the mesh (params are placed there by place_params): left
+    # to XLA, their shardings may split an axis in a way a 1-D mesh cannot name (e.g. 2 problems
+    # over 2 x 4 devices), which jit rejects once an argument is on the mesh. Inside, the
+    # candidate axis is sharded as before.
+    replicated = NamedSharding(mesh, P())
+    return jax.jit(program, in_shardings=replicated, out_shardings=replicated)
 
 
 def assemble_plan(raw: dict, tokenizer, keep_tree_clips: bool) -> Plan:
@@ -350,6 +356,43 @@ def assemble_plan(raw: dict, tokenizer, keep_tree_clips: bool) -> Plan:
     )
 
 
+# The last params placed by `place_params`: (source leaves, treedef, devices, placed params).
+_placed = None
+_placed_lock = threading.Lock()
+
+
+def place_params(params, devices: Sequence[jax.Device]):
+    """`params` replicated on every device of the planner's mesh over `devices`.
+
+    The program's inputs must sit on its mesh; a Bundle's params may sit anywhere (committed to
+    one device, as `vlp_jax.checkpoint.restore_params` gives them, uncommitted, or already on
+    the mesh, when this copies nothing). The last result is kept (as is its source) while the
+    same params (the same jax.Array leaves) are planned with on the same devices, so repeated
+    plan() calls copy them once. Leaves that are not jax.Arrays (numpy, which may change in
+    place) are placed anew on every call.
+    """
+    global _placed
+    devices = tuple(devices)
+    leaves, treedef = jax.tree.flatten(params)
+    cacheable = all(isinstance(x, jax.Array) for x in leaves)
+    with _placed_lock:
+        hit = _placed
+    if (
+        cacheable
+        and hit is not None
+        and hit[1] == treedef
+        and hit[2] == devices
+        and len(hit[0]) == len(leaves)
+        and all(a is b for a, b in zip(hit[0], leaves))
+    ):
+        return hit[3]
+    placed = jax.device_put(params, NamedSharding(make_mesh(devices), P()))
+    if cacheable:
+        with _placed_lock:
+            _placed = (leaves, treedef, devices, placed)
+    return placed
+
+
 def plan(
     bundle: Bundle,
     images,
@@ -362,12 +405,14 @@ def plan(
 
     `rng` is one key (split over the problems) or N keys, one per problem (then problem n's plan
     equals the plan of that problem alone with key rng[n]). The flat candidate axis is sharded over
-    `devices` (default: every visible device). Returns the best-valued beam's Plan."""
+    `devices` (default: every visible device), over which the bundle's params are replicated
+    first, wherever they sit (see `place_params`). Returns the best-valued beam's Plan."""
     images, goal_tokens = prepare_inputs(bundle, images, goals, config)
     keys = problem_keys(rng, images.shape[0])
     devices = tuple(jax.devices() if devices is None else devices)
     program = _program(
         bundle.propose_fn, bundle.video_fn, bundle.value_fn, bundle.clip_len, config, devices
     )
-    raw = program(bundle.params, jnp.asarray(images), jnp.asarray(goal_tokens), keys)
+    params = place_params(bundle.params, devices)
+    raw = program(params, jnp.asarray(images), jnp.asarray(goal_tokens), keys)
     return assemble_plan(raw, bundle.tokenizer, config.keep_tree_clips)

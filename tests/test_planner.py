@@ -11,7 +11,7 @@ import pytest
 from plan import stand_in
 from plan.config import PlanConfig
 from plan.reference import plan_reference
-from plan.search import plan, select
+from plan.search import place_params, plan, select
 
 # Noisy rollouts and a tight clip so that the filter discards, forces and beams get replaced.
 BUNDLE = stand_in.line_bundle(clip_len=3, noise=0.1)
@@ -133,6 +133,30 @@ def test_sharded_equals_single_device(jitted):
     assert jax.device_count() == 8
     one_device = plan(BUNDLE, IMAGES, GOALS, CONFIG, KEYS, devices=jax.devices()[:1])
     assert_same_plan(jitted, one_device)
+
+
+def test_params_committed_to_one_device_plan_on_the_mesh():
+    # As vlp_jax.checkpoint.restore_params gives them: committed, here to a device the mesh
+    # also holds but not its first, so that nothing could pass by accident.
+    bundle = stand_in.conv_bundle(width=4, clip_len=2, image_shape=(8, 8))
+    device = jax.devices()[3]
+    committed = dataclasses.replace(bundle, params=jax.device_put(bundle.params, device))
+    leaf = committed.params["video"]["k1"]
+    assert leaf.committed and leaf.sharding.device_set == {device}
+    config = PlanConfig(beams=2, text_branch=2, video_branch=2, horizon=2, ddim_steps=2)
+    images = np.full((2, 8, 8, 3), 128, np.uint8)
+    assert jax.device_count() == 8
+    p = plan(committed, images, GOALS, config, KEYS)
+    assert_same_plan(p, plan(bundle, images, GOALS, config, KEYS))
+    assert_same_plan(p, plan_reference(committed, images, GOALS, config, KEYS))
+    # Replicated over the mesh once; a second call with the same params copies nothing.
+    placed = place_params(committed.params, jax.devices())
+    assert placed["video"]["k1"].sharding.device_set == set(jax.devices())
+    assert place_params(committed.params, jax.devices()) is placed
+    assert_same_plan(p, plan(committed, images, GOALS, config, KEYS))
+    assert place_params(committed.params, jax.devices()) is placed
+    one = place_params(committed.params, jax.devices()[:1])
+    assert one["video"]["k1"].sharding.device_set == {jax.devices()[0]}
 
 
 def test_chunked_video_calls_equal_one_call(jitted):

@@ -277,10 +277,8 @@ def load(workdir) -> Bundle:
     def value_fn(params, images, goal_tokens):
         return -vlm.predict_steps_to_go(params["vlm"], vlm_config, images, goal_tokens)
 
-    # Uncommitted device arrays: the planner may place them on whichever devices it shards over.
-    params = jax.device_put(jax.device_get({"vlm": vlm_model.params, "video": video_model.params}))
     return Bundle(
-        params=params,
+        params={"vlm": vlm_model.params, "video": video_model.params},
         propose_fn=propose_fn,
         video_fn=video_fn,
         value_fn=value_fn,

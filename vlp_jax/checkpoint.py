@@ -8,16 +8,24 @@ Because pytrees are separate items, inference restores `params`/`ema_params` alo
 knowing the optimiser.
 
 Saves are asynchronous; call `manager.wait_until_finished()` before reading what was written.
+
+Arrays are written replica by replica: a replicated array goes to disk from one of its copies,
+not split into one slice per device. Orbax's replica-parallel default (on CPU) slices every
+array per device with a jitted op per shape, a compilation per distinct leaf shape and a dispatch
+per slice, which made a first save under 8 devices take ~20 s. It is already off by default on
+GPU.
 """
 
 from __future__ import annotations
 
 import json
+import numbers
 import os
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any, NamedTuple
 
 import jax
+import numpy as np
 import orbax.checkpoint as ocp
 
 PyTree = Any
@@ -61,6 +69,25 @@ def _as_json(value: Mapping, what: str) -> dict:
         raise TypeError(f"checkpoint {what} must be JSON-serialisable: {e}") from e
 
 
+def _save_type_handlers() -> ocp.type_handlers.TypeHandlerRegistry:
+    """Orbax's default type handlers, but jax.Arrays without replica-parallel slicing.
+
+    Everything else about the array handler (its array metadata store, the on-disk format) is
+    the default's, so checkpoints read back exactly as before.
+    """
+    default = ocp.type_handlers.get_type_handler(jax.Array)
+    arrays = ocp.type_handlers.ArrayHandler(
+        use_replica_parallel=False,
+        array_metadata_store=getattr(default, "_array_metadata_store", None),
+    )
+    return ocp.type_handlers.create_type_handler_registry(
+        *(
+            (ty, arrays if ty is jax.Array else ocp.type_handlers.get_type_handler(ty))
+            for ty in ocp.type_handlers.supported_types()
+        )
+    )
+
+
 def make_manager(
     directory: str | os.PathLike, *, max_to_keep: int | None = None
 ) -> ocp.CheckpointManager:
@@ -71,7 +98,20 @@ def make_manager(
     options = ocp.CheckpointManagerOptions(
         max_to_keep=max_to_keep, create=True, cleanup_tmp_directories=True
     )
-    return ocp.CheckpointManager(os.path.abspath(directory), options=options)
+    # Pytree items (any name) are written by one handler with the type handlers above; the
+    # format is StandardCheckpointHandler's (it wraps this handler), so `_reader` reads them.
+    registry = ocp.handlers.DefaultCheckpointHandlerRegistry()
+    registry.add(
+        None,
+        ocp.args.PyTreeSave,
+        ocp.PyTreeCheckpointHandler(
+            save_concurrent_gb=96, restore_concurrent_gb=96,  # StandardCheckpointHandler's
+            type_handler_registry=_save_type_handlers(),
+        ),
+    )
+    return ocp.CheckpointManager(
+        os.path.abspath(directory), options=options, handler_registry=registry
+    )
 
 
 def save(
@@ -91,7 +131,13 @@ def save(
     reserved = set(state) & set(_JSON_ITEMS)
     if reserved:
         raise ValueError(f"state item names {sorted(reserved)} are reserved for JSON items")
-    args = {name: ocp.args.StandardSave(tree) for name, tree in state.items()}
+    for name, tree in state.items():
+        if tree is None or isinstance(tree, (jax.Array, np.ndarray, numbers.Number)):
+            raise ValueError(
+                f"state item {name!r} must be a container pytree (a dict, tuple, ...), "
+                f"got {type(tree).__name__}"
+            )
+    args = {name: ocp.args.PyTreeSave(tree) for name, tree in state.items()}
     args[CONFIG_ITEM] = ocp.args.JsonSave(_as_json(config, "config"))
     args[EXTRAS_ITEM] = ocp.args.JsonSave(_as_json(extras or {}, "extras"))
     manager.save(int(step), args=ocp.args.Composite(**args), force=True)

@@ -383,7 +383,7 @@ def place_params(params, devices: Sequence[jax.Device]):
         and hit[1] == treedef
         and hit[2] == devices
         and len(hit[0]) == len(leaves)
-        and all(a is b for a, b in zip(hit[0], leaves))
+        and all(a is b for a, b in zip(hit[0], leaves, strict=True))
     ):
         return hit[3]
     placed = jax.device_put(params, NamedSharding(make_mesh(devices), P()))

@@ -5,16 +5,18 @@ the far edge, x = 0.60 + margin), image columns along y (the left column is +y).
 square — the board is 0.45 m deep and 0.61 m wide and the base image is 24 x 40 — which is the
 foreshortening a camera tilted toward the board would give.
 
-Each pixel is the average of `supersample`^2 sub-pixel samples; a sample takes the colour of the
-pusher's if it lies under the pusher, else the colour of the block whose footprint contains it
-(cube: a square; moon: a disc minus an offset disc, oriented by the block's yaw), else the board's. Everything is elementwise
-float32 math on the poses, so the image is a pure function of (block poses, pusher position) and
-the same under jit, vmap, on CPU and on GPU (up to float rounding at shape boundaries).
+Each pixel is the average of `supersample`^2 sub-pixel samples; a sample takes the pusher's
+colour if it lies under the pusher, else the colour of the block whose footprint contains it
+(cube: a square; moon: a disc minus an offset disc, oriented by the block's yaw), else the
+board's. Everything is elementwise float32 math on the poses, so the image is a pure function of
+(block poses, pusher position) and the same under jit, vmap, on CPU and on GPU (up to float
+rounding at shape boundaries).
 
 Why not a library renderer: MuJoCo's OpenGL renderer does not batch inside jit; the MJWarp batch
-renderer is GPU-only (needs warp); `mjx.ray` casts against collision geoms, which here are spheres
-(planar circle collision is what keeps MJX fast and robust), so it could not draw the cube and
-moon shapes. `make bench` measures this renderer against `mjx.ray` side by side.
+renderer is GPU-only (needs warp). `mjx.ray` batches and is about 2-3x faster per frame on the CPU
+here (one ray per pixel, `make bench`), but it casts against the collision geoms, which are
+spheres (planar circle collision is what keeps MJX fast and robust), so it could not draw the cube
+and moon shapes, nor antialias.
 """
 
 from __future__ import annotations
@@ -77,7 +79,7 @@ def render(
     width: int = 40,
     supersample: int = 2,
 ) -> jax.Array:
-    """block_poses [..., 8, 3] (x, y, yaw), pusher_xy [..., 2] -> uint8 image [..., height, width, 3]."""
+    """block_poses [..., 8, 3] (x, y, yaw), pusher_xy [..., 2] -> uint8 [..., height, width, 3]."""
     batch = block_poses.shape[:-2]
     if block_poses.shape[-2:] != (C.NUM_BLOCKS, 3) or pusher_xy.shape[-1:] != (2,):
         raise ValueError(

@@ -64,7 +64,7 @@ def _score_and_act(task_id, argument, expert_state, poses, pusher, setpoint, rng
 
 
 def render_trajectory(block_poses, effector, image_shape=(24, 40), supersample=2, chunk=512):
-    """Images for recorded poses [N, T, 8, 3] / [N, T, 2] -> uint8 [N, T, H, W, 3], in jitted chunks.
+    """Images for recorded poses [N, T, 8, 3] / [N, T, 2] -> uint8 [N, T, H, W, 3], jitted chunks.
 
     Rendering is a pure function of the poses, so it runs once over the whole batch after the
     physics (the same renderer as TabletopEnv's observations)."""

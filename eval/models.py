@@ -22,6 +22,7 @@ import ml_collections
 import numpy as np
 
 from envs import tasks as T
+from vlp_jax import bundle as bundle_lib
 from vlp_jax.bundle import Bundle
 from vlp_jax.models import policy as policy_model
 from vlp_jax.models import video as video_model
@@ -95,32 +96,7 @@ def _float_images(images) -> jax.Array:
 
 def vlm_bundle(vlm: Part, video: Part, tokenizer: Tokenizer) -> Bundle:
     """The planner's Bundle from a VLM (policy + value) and a text-action video model."""
-    vc, mc = video.config, vlm.config
-
-    def propose_fn(params, rng, images, goal_tokens, temperature):
-        return vlm_model.sample_actions(
-            params["vlm"], mc, rng, images, goal_tokens, temperature, mc.action_len
-        )
-
-    def video_fn(params, rng, first_frames, action_tokens, num_steps, guidance):
-        return video_model.sample(
-            params["video"], vc, rng, first_frames, action_tokens, num_steps, guidance
-        )
-
-    def value_fn(params, images, goal_tokens):
-        return -vlm_model.predict_steps_to_go(params["vlm"], mc, images, goal_tokens)
-
-    return Bundle(
-        params={"vlm": vlm.params, "video": video.params},
-        propose_fn=propose_fn,
-        video_fn=video_fn,
-        value_fn=value_fn,
-        tokenizer=tokenizer,
-        goal_len=mc.goal_len,
-        image_shape=tuple(mc.image_size),
-        clip_len=vc.frames,
-        configs={"vlm": mc, "video": vc},
-    ).validate()
+    return bundle_lib.from_models(vlm.params, vlm.config, video.params, video.config, tokenizer)
 
 
 def random_models(seed: int = 0, size: str = "tiny") -> EvalModels:

@@ -27,7 +27,7 @@ import numpy as np
 from plan import search, stand_in
 from plan.config import PlanConfig
 from plan.reference import plan_reference
-from vlp_jax.flops import matmul_peak
+from vlp_jax.flops import best_seconds, matmul_peak
 
 PAPER = PlanConfig()  # B=2, A=4, D=4, H=16, 64 DDIM steps
 SWEEP = ((1, 1, 1), (1, 4, 4), (2, 4, 4), (4, 4, 4), (2, 8, 8))
@@ -68,15 +68,6 @@ def matmul_flops(jaxpr) -> float:
     return total
 
 
-def _timed(fn, repeats: int) -> float:
-    best = math.inf
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - start)
-    return best
-
-
 def bench_config(
     bundle, config: PlanConfig, problems: int, repeats: int, peak: float, reference: bool
 ) -> dict:
@@ -90,7 +81,7 @@ def bench_config(
     start = time.perf_counter()
     run()  # compiles
     compile_seconds = time.perf_counter() - start
-    plan_seconds = _timed(run, repeats)
+    plan_seconds = best_seconds(run, repeats)
 
     f32_images, goal_tokens = search.prepare_inputs(bundle, images, goals, config)
     program = search._program(
@@ -114,7 +105,9 @@ def bench_config(
         # 1-candidate plan has the same shapes), then time it like the jitted program.
         warm = dataclasses.replace(config, beams=1, text_branch=1, video_branch=1, horizon=1)
         plan_reference(bundle, images[:1], goals[:1], warm, keys[:1])
-        reference_seconds = _timed(lambda: plan_reference(bundle, images, goals, config, keys), 1)
+        reference_seconds = best_seconds(
+            lambda: plan_reference(bundle, images, goals, config, keys), 1
+        )
     return {
         "config": dataclasses.asdict(config) | {"problems": problems},
         "plan_seconds": plan_seconds,

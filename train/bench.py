@@ -36,7 +36,7 @@ import numpy as np
 from envs import tasks
 from train import common, configs, loop
 from vlp_jax import sharding
-from vlp_jax.flops import compiled_flops, matmul_peak
+from vlp_jax.flops import best_seconds, compiled_flops, matmul_peak
 from vlp_jax.models import policy, video, vlm
 from vlp_jax.models.layers import to_float_images
 
@@ -60,8 +60,9 @@ def _tokens(tokenizer, rng: np.random.Generator, texts: list[str], batch_size: i
     return tokenizer.encode(list(rng.choice(texts, batch_size)), length)  # int32 [B, length]
 
 
-def synthetic_batch(config: ml_collections.ConfigDict, tokenizer, rng: np.random.Generator,
-                    batch_size: int) -> dict[str, np.ndarray]:
+def synthetic_batch(
+    config: ml_collections.ConfigDict, tokenizer, rng: np.random.Generator, batch_size: int
+) -> dict[str, np.ndarray]:
     """A host batch of the keys, shapes and dtypes the model's entry point feeds the loop."""
     m = config.model
     texts = {"instruction": tasks.all_instruction_texts(), "goal": tasks.all_goal_texts()}
@@ -105,15 +106,6 @@ def _bind(config: ml_collections.ConfigDict):
     return (lambda rng: module.init(m, rng)), loss_fn
 
 
-def _best_seconds(fn, repeats: int) -> float:
-    best = math.inf
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - start)
-    return best
-
-
 def _bench_train(config, tokenizer, batch_size: int, steps: int, repeats: int):
     """(row fields, trained params) for the jitted train step of `config`."""
     mesh = sharding.make_mesh()
@@ -128,12 +120,16 @@ def _bench_train(config, tokenizer, batch_size: int, steps: int, repeats: int):
     host_batch = synthetic_batch(config, tokenizer, np.random.default_rng(config.seed), batch_size)
     batch = sharding.shard_batch(host_batch, mesh)
     start = time.perf_counter()
-    train_step = jax.jit(
-        loop.make_train_step(loss_fn, tx, schedule, config.ema_decay),
-        in_shardings=(state_shardings, sharding.batch_sharding(mesh)),
-        out_shardings=(state_shardings, sharding.replicated(mesh)),
-        donate_argnums=0,
-    ).lower(state, batch).compile()
+    train_step = (
+        jax.jit(
+            loop.make_train_step(loss_fn, tx, schedule, config.ema_decay),
+            in_shardings=(state_shardings, sharding.batch_sharding(mesh)),
+            out_shardings=(state_shardings, sharding.replicated(mesh)),
+            donate_argnums=0,
+        )
+        .lower(state, batch)
+        .compile()
+    )
     compile_s = time.perf_counter() - start
     flops = compiled_flops(train_step) * mesh.size
 
@@ -147,7 +143,7 @@ def _bench_train(config, tokenizer, batch_size: int, steps: int, repeats: int):
     loss = float(run(1)["loss"])  # warm-up
     if not math.isfinite(loss):
         raise FloatingPointError(f"{config.model_name}: loss {loss} on the synthetic batch")
-    seconds = _best_seconds(lambda: run(steps), repeats) / steps
+    seconds = best_seconds(lambda: run(steps), repeats) / steps
     fields = {
         "devices": mesh.size,
         "train_compile_s": compile_s,
@@ -167,15 +163,21 @@ def _bench_sampler(config, tokenizer, params, batch_size: int, repeats: int) -> 
     key = jax.random.key(config.seed)
     if config.model_name in VIDEO_MODELS:
         steps, guidance = config.eval.ddim_steps, config.eval.guidance
-        sample = jax.jit(lambda p, r, first, text: video.sample(
-            p, m, r, to_float_images(first), text, steps, guidance))
+        sample = jax.jit(
+            lambda p, r, first, text: video.sample(
+                p, m, r, to_float_images(first), text, steps, guidance
+            )
+        )
         args = (params, key, host["first_frame"], host["text"])
         passes = 1 if guidance == 1.0 else 2  # CFG batches a conditional and an unconditional pass
         per_item = video.flops_per_sample(m) * steps * passes
         unit = "clips"
     elif config.model_name == "vlm":
-        sample = jax.jit(lambda p, r, image, goal: vlm.sample_actions(
-            p, m, r, to_float_images(image), goal, PLANNER_TEMPERATURE, m.action_len))
+        sample = jax.jit(
+            lambda p, r, image, goal: vlm.sample_actions(
+                p, m, r, to_float_images(image), goal, PLANNER_TEMPERATURE, m.action_len
+            )
+        )
         args = (params, key, host["image"], host["goal"])
         per_item = vlm.flops_per_sample(m, "sample")
         unit = "actions"
@@ -185,7 +187,7 @@ def _bench_sampler(config, tokenizer, params, batch_size: int, repeats: int) -> 
     sample = sample.lower(*args).compile()
     compile_s = time.perf_counter() - start
     jax.block_until_ready(sample(*args))
-    seconds = _best_seconds(lambda: jax.block_until_ready(sample(*args)), repeats)
+    seconds = best_seconds(lambda: jax.block_until_ready(sample(*args)), repeats)
     return {
         "sampler_unit": unit,
         "sampler_batch": batch_size,
@@ -196,8 +198,16 @@ def _bench_sampler(config, tokenizer, params, batch_size: int, repeats: int) -> 
     }
 
 
-def bench_model(model: str, config_name: str, tokenizer, batch_size: int | None, steps: int,
-                sample_batch: int, repeats: int, peak: float) -> dict:
+def bench_model(
+    model: str,
+    config_name: str,
+    tokenizer,
+    batch_size: int | None,
+    steps: int,
+    sample_batch: int,
+    repeats: int,
+    peak: float,
+) -> dict:
     """One row of the table: training throughput and FLOPs, and the sampler's where it has one."""
     config = _with_vocab(configs.get_config(model, config_name), tokenizer.vocab_size)
     batch_size = batch_size or config.batch_size
@@ -215,7 +225,8 @@ def _format(row: dict) -> str:
     sampled = (
         f"{row[f'sampler_{unit}_per_s']:>10.1f} {unit:<7} {row['sampler_tflops']:>9.4f} "
         f"{100 * row['sampler_peak_fraction']:>7.2f}"
-        if unit else f"{'-':>10} {'':<7} {'-':>9} {'-':>7}"
+        if unit
+        else f"{'-':>10} {'':<7} {'-':>9} {'-':>7}"
     )
     return (
         f"{row['model']:<18} {row['batch']:>5} {row['train_samples_per_s']:>10.1f} "
@@ -228,15 +239,21 @@ def main(argv=None) -> list[dict]:
     parser = argparse.ArgumentParser(
         prog="python -m train.bench", description=__doc__.splitlines()[0]
     )
-    parser.add_argument("--models", default=",".join(MODELS),
-                        help=f"comma-separated subset of {','.join(MODELS)}")
+    parser.add_argument(
+        "--models", default=",".join(MODELS), help=f"comma-separated subset of {','.join(MODELS)}"
+    )
     parser.add_argument("--config", default="small", choices=configs.CONFIG_NAMES)
-    parser.add_argument("--batch", type=int, default=None,
-                        help="training batch size (default: the config's)")
+    parser.add_argument(
+        "--batch", type=int, default=None, help="training batch size (default: the config's)"
+    )
     parser.add_argument("--steps", type=int, default=10, help="timed training steps per repeat")
     parser.add_argument("--repeats", type=int, default=3, help="timed repeats; the best counts")
-    parser.add_argument("--sample-batch", type=int, default=None,
-                        help="clips or actions sampled at once (default 32; 2 on CPU)")
+    parser.add_argument(
+        "--sample-batch",
+        type=int,
+        default=None,
+        help="clips or actions sampled at once (default 32; 2 on CPU)",
+    )
     parser.add_argument("--out", help="write the rows as JSON here")
     args = parser.parse_args(argv)
     models = [m for m in args.models.split(",") if m]
@@ -253,8 +270,10 @@ def main(argv=None) -> list[dict]:
     device = f"{common.device_description()} ({jax.default_backend()})"
     peak = matmul_peak(1024 if cpu else 8192)
     tokenizer = common.build_tokenizer()  # every world text: the vocabulary `prepare` builds
-    print(f"device: {device}; config {args.config}; measured bf16 matmul peak "
-          f"{peak / 1e12:.3f} TFLOP/s per device; vocab {tokenizer.vocab_size}")
+    print(
+        f"device: {device}; config {args.config}; measured bf16 matmul peak "
+        f"{peak / 1e12:.3f} TFLOP/s per device; vocab {tokenizer.vocab_size}"
+    )
     print(
         f"{'model':<18} {'batch':>5} {'samples/s':>10} {'GFLOP/step':>10} {'TFLOP/s':>8} "
         f"{'peak %':>7} {'compile':>8}  {'sampled/s':>10} {'':<7} {'TFLOP/s':>9} {'peak %':>7}"
@@ -262,7 +281,13 @@ def main(argv=None) -> list[dict]:
     rows = []
     for model in models:
         row = {"device": device, "config": args.config} | bench_model(
-            model, args.config, tokenizer, args.batch, args.steps, sample_batch, args.repeats,
+            model,
+            args.config,
+            tokenizer,
+            args.batch,
+            args.steps,
+            sample_batch,
+            args.repeats,
             peak,
         )
         rows.append(row)

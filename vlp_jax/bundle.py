@@ -81,7 +81,13 @@ class Bundle:
 
 # Every trainable model, by the name of its sub-directory of a training workdir.
 MODEL_NAMES = (
-    "video", "vlm", "goal_policy", "inverse", "unipi", "lang_policy", "lang_policy_short",
+    "video",
+    "vlm",
+    "goal_policy",
+    "inverse",
+    "unipi",
+    "lang_policy",
+    "lang_policy_short",
 )
 PLANNER_MODELS = ("vlm", "video")
 POLICY_MODELS = ("goal_policy", "inverse", "lang_policy", "lang_policy_short")
@@ -131,6 +137,7 @@ def _flat_keys(tree) -> set[str]:
 
 def _as_config(tree):
     """A saved (JSON) model config -> ConfigDict, lists back to tuples as the code writes them."""
+
     def convert(value):
         if isinstance(value, dict):
             return ml_collections.ConfigDict({k: convert(v) for k, v in value.items()})
@@ -163,13 +170,17 @@ def _check_params(name: str, config, params, where: str) -> None:
     problems = {
         "missing": sorted(want.keys() - got.keys()),
         "unexpected": sorted(got.keys() - want.keys()),
-        "reshaped": [f"{k} {got[k]} != {want[k]}" for k in sorted(want.keys() & got.keys())
-                     if got[k] != want[k]],
+        "reshaped": [
+            f"{k} {got[k]} != {want[k]}"
+            for k in sorted(want.keys() & got.keys())
+            if got[k] != want[k]
+        ],
     }
     if any(problems.values()):
         details = "; ".join(
             f"{kind} {names[:5]}{' ...' if len(names) > 5 else ''}"
-            for kind, names in problems.items() if names
+            for kind, names in problems.items()
+            if names
         )
         raise checkpoint.ConfigMismatchError(
             f"the {name} params at {where} do not fit the model the code builds from the saved "
@@ -250,7 +261,21 @@ def load(workdir) -> Bundle:
             f"the VLM and video model in {workdir} were trained with different tokenizers "
             f"({vlm_model.tokenizer} vs {video_model.tokenizer}); train both on one dataset"
         )
-    vlm_config, video_config = vlm_model.config, video_model.config
+    return from_models(
+        vlm_model.params,
+        vlm_model.config,
+        video_model.params,
+        video_model.config,
+        vlm_model.tokenizer,
+    )
+
+
+def from_models(vlm_params, vlm_config, video_params, video_config, tokenizer) -> Bundle:
+    """Wires a VLM (policy + value) and a text-conditioned video model into the planner's Bundle.
+
+    Raises ValueError when the two disagree on image size or the action length exceeds the video
+    model's text length.
+    """
     image_shape = tuple(int(s) for s in vlm_config.image_size)
     if image_shape != (video_config.height, video_config.width):
         raise ValueError(
@@ -265,7 +290,12 @@ def load(workdir) -> Bundle:
 
     def propose_fn(params, rng, images, goal_tokens, temperature):
         return vlm.sample_actions(
-            params["vlm"], vlm_config, rng, images, goal_tokens, temperature,
+            params["vlm"],
+            vlm_config,
+            rng,
+            images,
+            goal_tokens,
+            temperature,
             vlm_config.action_len,
         )
 
@@ -278,11 +308,11 @@ def load(workdir) -> Bundle:
         return -vlm.predict_steps_to_go(params["vlm"], vlm_config, images, goal_tokens)
 
     return Bundle(
-        params={"vlm": vlm_model.params, "video": video_model.params},
+        params={"vlm": vlm_params, "video": video_params},
         propose_fn=propose_fn,
         video_fn=video_fn,
         value_fn=value_fn,
-        tokenizer=vlm_model.tokenizer,
+        tokenizer=tokenizer,
         goal_len=int(vlm_config.goal_len),
         image_shape=image_shape,
         clip_len=int(video_config.frames),

@@ -1,5 +1,5 @@
-"""FLOP accounting shared by the benchmarks: a measured bf16 matmul peak to compare against, and
-the FLOPs XLA's cost analysis assigns to a compiled program.
+"""FLOP accounting shared by the benchmarks: a measured bf16 matmul peak to compare against, the
+FLOPs XLA's cost analysis assigns to a compiled program, and best-of-n wall-clock timing.
 
 XLA counts the body of a loop (scan, while) once, whatever its trip count; a caller that times a
 looping program multiplies by the trip count itself.
@@ -14,17 +14,22 @@ import jax
 import jax.numpy as jnp
 
 
+def best_seconds(fn, repeats: int) -> float:
+    """The shortest wall-clock time of `repeats` calls of `fn` (which must block on its result)."""
+    best = math.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
 def matmul_peak(n: int, repeats: int = 5) -> float:
     """Measured bf16 FLOP/s of an [n, n] @ [n, n] product on the default device (best time)."""
     a = jax.random.normal(jax.random.key(0), (n, n), jnp.bfloat16)
     dot = jax.jit(lambda x, y: jnp.dot(x, y, preferred_element_type=jnp.float32))
     dot(a, a).block_until_ready()
-    best = math.inf
-    for _ in range(repeats):
-        start = time.perf_counter()
-        dot(a, a).block_until_ready()
-        best = min(best, time.perf_counter() - start)
-    return 2.0 * n**3 / best
+    return 2.0 * n**3 / best_seconds(lambda: dot(a, a).block_until_ready(), repeats)
 
 
 def compiled_flops(compiled) -> float:

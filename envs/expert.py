@@ -4,8 +4,8 @@ short-horizon primitives ("push the red moon to the top left corner").
 Closed loop from ground-truth poses. At a segment boundary (the current primitive's block
 reached its target, or the segment timed out) the expert picks the next primitive from the
 current state; within a segment a pushing controller moves the pusher behind the block
-(orbiting around it when it is on the wrong side) and pushes it toward the primitive's target. Gaussian action noise and a random
-per-episode speed make the data diverse.
+(orbiting around it when it is on the wrong side) and pushes it toward the primitive's target.
+Gaussian action noise and a random per-episode speed make the data diverse.
 
 Per-task choice of primitive:
 * move_to_area: the outside block nearest the area goes to the free slot (of a 3 x 4 grid inset in

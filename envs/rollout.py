@@ -1,9 +1,11 @@
 """Batched expert rollouts on either physics route, returning whole trajectories as numpy.
 
 `rollout_expert(task, num_episodes, max_steps, seed, backend="mjx"|"cpu")` runs the scripted
-expert in `num_episodes` worlds at once. On "mjx" the whole episode (expert, physics, renderer) is
-one jitted `lax.scan` over vmapped worlds — the accelerator path. On "cpu" the same jitted expert
-and renderer run per control step and MuJoCo's C engine does the physics.
+expert in `num_episodes` worlds at once. On "mjx" the whole episode (expert and physics) is one
+jitted `lax.scan` over vmapped worlds — the accelerator path. On "cpu" the same jitted expert runs
+per control step and MuJoCo's C engine does the physics. Either way the images are rendered
+afterwards, in jitted batches, from the recorded poses (rendering is a pure function of them), and
+only up to each episode's first success.
 
 Trajectories hold max_steps + 1 observations (the last one after the final action) and max_steps
 actions; `first_success` gives, per episode, the index of the first observation at which the task

@@ -383,3 +383,14 @@ def test_generated_dataset_round_trip(tmp_path, expert_batch):
     assert np.all(np.diff(ep["segment_index"])[ends[:-1]] == 1)
     flat = load_flat(path, "validation", progress=False)
     assert flat.num_steps == len(episodes[2]["action"])
+
+
+def test_mjx_rollout_path_matches_the_cpu_route_before_contact():
+    """The accelerator's data path (one jitted scan of expert + MJX physics) produces the same
+    trajectory layout as the CPU route, and the same poses while the pusher is still travelling."""
+    a = rollout_expert("group_by_color", 2, 6, seed=3, backend="mjx")
+    b = rollout_expert("group_by_color", 2, 6, seed=3, backend="cpu")
+    assert {k: v.shape for k, v in a.items()} == {k: v.shape for k, v in b.items()}
+    np.testing.assert_allclose(a["block_poses"], b["block_poses"], atol=1e-3)
+    np.testing.assert_allclose(a["effector_translation"], b["effector_translation"], atol=1e-3)
+    np.testing.assert_array_equal(a["image"][:, 0], b["image"][:, 0])

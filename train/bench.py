@@ -106,9 +106,10 @@ def _bind(config: ml_collections.ConfigDict):
     return (lambda rng: module.init(m, rng)), loss_fn
 
 
-def _bench_train(config, tokenizer, batch_size: int, steps: int, repeats: int):
-    """(row fields, trained params) for the jitted train step of `config`."""
-    mesh = sharding.make_mesh()
+def _bench_train(config, tokenizer, batch_size: int, steps: int, repeats: int, devices=None):
+    """(row fields, trained params) for the jitted train step of `config`, data-parallel over
+    `devices` (default: every visible device)."""
+    mesh = sharding.make_mesh(devices)
     init_fn, loss_fn = _bind(config)
     tx, schedule = loop.make_optimizer(config)
     init_rng, train_rng = jax.random.split(jax.random.PRNGKey(config.seed))

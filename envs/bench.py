@@ -15,8 +15,6 @@ A world step is one 10 Hz control step (5 physics substeps). Ratios are against 
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import time
 
 import jax
@@ -27,6 +25,7 @@ import numpy as np
 from envs import tabletop_constants as C
 from envs.render import pixel_centres, render
 from envs.tabletop import CEngine, TabletopEnv, mj_model, sample_layout
+from vlp_jax.flops import save_json
 
 
 def _timeit(fn, repeats):
@@ -149,9 +148,7 @@ def main(argv=None):
         )
         print(f"{name:16s} {batch:6d} {per_s:12.0f} {ratio:15.2f}  {unit}/s", flush=True)
         if args.out:
-            os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-            with open(args.out, "w") as f:
-                json.dump({"device": device_name, "rows": rows}, f, indent=2)
+            save_json(args.out, {"device": device_name, "rows": rows}, indent=2)
 
     record("mujoco loop", 1, base)
     for n in batches:

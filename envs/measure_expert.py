@@ -11,8 +11,6 @@ plus "_meta" with the command, backend, seed, budget and hardware.
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import platform
 import sys
 import time
@@ -21,6 +19,7 @@ import jax
 
 from envs import tasks as T
 from envs.rollout import rollout_expert, success_summary
+from vlp_jax.flops import save_json
 
 
 def main(argv=None):
@@ -62,9 +61,7 @@ def main(argv=None):
         else platform.processor() or platform.machine(),
         "seconds": round(time.time() - start, 1),
     }
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(results, f, indent=2)
+    save_json(args.out, results, indent=2)
     print(f"wrote {args.out}")
 
 

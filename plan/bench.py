@@ -15,9 +15,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
-import os
 import time
 
 import jax
@@ -27,7 +25,7 @@ import numpy as np
 from plan import search, stand_in
 from plan.config import PlanConfig
 from plan.reference import plan_reference
-from vlp_jax.flops import best_seconds, matmul_peak
+from vlp_jax.flops import best_seconds, matmul_peak, save_json
 
 PAPER = PlanConfig()  # B=2, A=4, D=4, H=16, 64 DDIM steps
 SWEEP = ((1, 1, 1), (1, 4, 4), (2, 4, 4), (4, 4, 4), (2, 8, 8))
@@ -203,9 +201,7 @@ def main(argv=None) -> None:
             flush=True,
         )
         if args.out:  # after every row, so a run stopped early keeps what it measured
-            os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-            with open(args.out, "w") as f:
-                json.dump(rows, f, indent=1)
+            save_json(args.out, rows)
     if args.out:
         print(f"wrote {args.out}")
 

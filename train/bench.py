@@ -24,9 +24,7 @@ planner's default temperature (FLOPs: `vlm.flops_per_sample(config, "sample")`).
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import os
 import time
 
 import jax
@@ -36,7 +34,7 @@ import numpy as np
 from envs import tasks
 from train import common, configs, loop
 from vlp_jax import sharding
-from vlp_jax.flops import best_seconds, compiled_flops, matmul_peak
+from vlp_jax.flops import best_seconds, compiled_flops, matmul_peak, save_json
 from vlp_jax.models import policy, video, vlm
 from vlp_jax.models.layers import to_float_images
 
@@ -294,9 +292,7 @@ def main(argv=None) -> list[dict]:
         rows.append(row)
         print(_format(row), flush=True)
         if args.out:  # after every row, so a run stopped early keeps what it measured
-            os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-            with open(args.out, "w") as f:
-                json.dump(rows, f, indent=1)
+            save_json(args.out, rows)
     if args.out:
         print(f"wrote {args.out}")
     return rows

@@ -30,9 +30,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
-import os
 
 import jax
 import numpy as np
@@ -40,7 +38,7 @@ import numpy as np
 from plan import search, stand_in
 from plan.config import PlanConfig
 from train import bench, common, configs
-from vlp_jax.flops import best_seconds
+from vlp_jax.flops import best_seconds, save_json
 
 
 def train_row(config, tokenizer, k: int, per_device_batch: int, steps: int, repeats: int) -> dict:
@@ -206,9 +204,7 @@ def main(argv=None) -> list[dict]:
             rows.append(row)
             print(_format(row), flush=True)
             if args.out:  # after every row, so a run stopped early keeps what it measured
-                os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-                with open(args.out, "w") as f:
-                    json.dump(rows, f, indent=1)
+                save_json(args.out, rows)
     if args.out:
         print(f"wrote {args.out}")
     return rows

@@ -8,7 +8,7 @@ CONFIG ?= tiny
 WORKDIR ?= workdirs/$(CONFIG)
 
 .PHONY: help demo demo-expert test data expert train train-video train-vlm train-policy \
-        train-baselines bundle train-report plan judge eval bench bench-env bench-planner \
+        train-baselines bundle train-report plan judge eval eval-cost bench bench-env bench-planner \
         gpu-wheels gpu-small lint lock clean
 
 help:
@@ -22,7 +22,8 @@ help:
 	@echo "make train-report CONFIG=cpu held-out metrics vs trivial baselines -> results/train_<config>.json"
 	@echo "make plan        plan for a fresh board with a trained bundle (WORKDIR=...)"
 	@echo "make judge       train the video-plan judge -> results/judge.npz, results/judge.json"
-	@echo "make eval        closed-loop tables under results/ (WORKDIR=...)"
+	@echo "make eval        the tables from bundles/cpu -> results/ (EVAL_BUDGET=cpu|paper, resumable)"
+	@echo "make eval-cost   what one replan costs here -> results/replan_cost.json"
 	@echo "make bench       environment and planner throughput tables"
 	@echo "make gpu-wheels  .whl1/: the wheels a bare GPU machine needs (scripts/gpu_wheels.sh)"
 	@echo "make gpu-small   the small config end to end on one GPU (scripts/gpu_runbook.sh)"
@@ -80,8 +81,33 @@ plan: $(STAMP)
 judge: $(STAMP)
 	$(PY) -m eval.judge --out results/judge.npz
 
+# The tables from the shipped bundle. EVAL_BUDGET=cpu (default) is the budget that fits 2 CPU
+# cores in about 2 hours (sized from `make eval-cost`, results/replan_cost.json: one board at a
+# time plans faster per board there than ten); EVAL_BUDGET=paper runs the paper's settings
+# unchanged (a GPU). Resumable: a stopped run continues where it stopped.
+EVAL_BUNDLE ?= bundles/cpu
+EVAL_BUDGET ?= cpu
+EVAL_OUT    ?= results
+CPU_SEARCH  := beams=2 text_branch=2 video_branch=2 ddim_steps=8 guidance=2
+EVAL_ARGS_cpu   := --budget-name cpu --num-envs 1 --video-plans horizon=4 $(CPU_SEARCH) \
+                   --execution $(CPU_SEARCH) max_steps=200
+EVAL_ARGS_paper :=
+EVAL_EPISODES_cpu   := 10 50 20
+EVAL_EPISODES_paper := 50 50 50
+EVAL_HORIZONS_cpu   := 1 2 4
+EVAL_HORIZONS_paper := 1 2 4 16
+EVAL_N = $(word $(1),$(EVAL_EPISODES_$(EVAL_BUDGET)))
+EVAL = $(PY) -m eval --workdir $(EVAL_BUNDLE) --out $(EVAL_OUT) $(EVAL_ARGS_$(EVAL_BUDGET))
+
 eval: $(STAMP)
-	$(PY) -m eval --workdir $(WORKDIR) --out results
+	$(EVAL) --episodes $(call EVAL_N,1) --tables execution extraction
+	$(EVAL) --episodes $(call EVAL_N,2) --tables video_accuracy
+	$(EVAL) --episodes $(call EVAL_N,3) --tables budget horizon --sweep-measures video \
+	    --horizons $(EVAL_HORIZONS_$(EVAL_BUDGET))
+
+eval-cost: $(STAMP)
+	$(PY) -m eval.cost --workdir $(EVAL_BUNDLE) --out $(EVAL_OUT)/replan_cost.json \
+	    --max-steps 200 --cpu-execution $(CPU_SEARCH) --cpu-video-plans horizon=4 $(CPU_SEARCH)
 
 bench: bench-env bench-planner
 

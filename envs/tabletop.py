@@ -249,6 +249,9 @@ class BatchEnv:
         env = BatchEnv("group_by_color", num_envs=8, backend="cpu")
         obs = env.reset(seed=0)            # obs["image"]: uint8 [N, H, W, 3]
         obs, reward, success = env.step(actions)   # actions: [N, 2] deltas in metres
+
+    `held_out_goals` phrases the goals with `tasks.HELD_OUT_GOAL_TEMPLATES`, which no dataset
+    uses (evaluation); the boards and goals are otherwise the same.
     """
 
     def __init__(
@@ -258,6 +261,7 @@ class BatchEnv:
         backend: str = "cpu",
         image_shape=(24, 40),
         supersample: int = 2,
+        held_out_goals: bool = False,
     ):
         if backend not in ("cpu", "mjx"):
             raise ValueError(f"backend must be 'cpu' or 'mjx', got {backend!r}")
@@ -270,6 +274,7 @@ class BatchEnv:
         self.task_id = T.task_index(task)
         self.task, self.num_envs, self.backend = task, num_envs, backend
         self.image_shape, self.supersample = tuple(image_shape), supersample
+        self.held_out_goals = bool(held_out_goals)
         self._env = TabletopEnv(task, image_shape, supersample)
         self._reset = jax.jit(jax.vmap(self._env.reset))
         if backend == "mjx":
@@ -284,7 +289,7 @@ class BatchEnv:
         state = self._reset(jax.random.split(jax.random.PRNGKey(seed), self.num_envs))
         self.argument = np.asarray(state.info["argument"])
         self.goals = [
-            T.Goal(self.task, int(a), int(p)).text
+            T.Goal(self.task, int(a), int(p), self.held_out_goals).text
             for a, p in zip(self.argument, np.asarray(state.info["paraphrase"]), strict=True)
         ]
         if self.backend == "mjx":

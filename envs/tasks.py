@@ -49,6 +49,20 @@ GOAL_TEMPLATES = {
     "group_by_color": ("group the blocks by color", "put the blocks of the same color together"),
     "make_line": ("make a line in the center of the board", "line up the blocks across the middle"),
 }
+# Phrasings that no dataset uses (the generator writes GOAL_TEMPLATES only), for evaluation:
+# the same number per task, made of words the training vocabulary has, so a goal is read, not
+# looked up.
+HELD_OUT_GOAL_TEMPLATES = {
+    "move_to_area": ("push all the blocks to the {area}", "put all the blocks in the {area}"),
+    "group_by_color": (
+        "put the blocks together by color",
+        "group the blocks of the same color together",
+    ),
+    "make_line": (
+        "make a line across the middle of the board",
+        "put every block in a line across the center",
+    ),
+}
 
 
 def task_index(name: str) -> int:
@@ -64,21 +78,26 @@ class Goal:
     task: str
     argument: int
     paraphrase: int
+    held_out: bool = False  # phrased with HELD_OUT_GOAL_TEMPLATES (evaluation)
 
     def __post_init__(self):
         task_index(self.task)
         arguments = len(AREAS) if self.task == "move_to_area" else 1
         if not 0 <= self.argument < arguments:
             raise ValueError(f"{self.task} takes argument 0..{arguments - 1}, got {self.argument}")
-        paraphrases = len(GOAL_TEMPLATES[self.task])
+        paraphrases = len(self.templates)
         if not 0 <= self.paraphrase < paraphrases:
             raise ValueError(
                 f"{self.task} has paraphrases 0..{paraphrases - 1}, got {self.paraphrase}"
             )
 
     @property
+    def templates(self) -> tuple[str, ...]:
+        return (HELD_OUT_GOAL_TEMPLATES if self.held_out else GOAL_TEMPLATES)[self.task]
+
+    @property
     def text(self) -> str:
-        template = GOAL_TEMPLATES[self.task][self.paraphrase]
+        template = self.templates[self.paraphrase]
         return template.format(area=AREAS[self.argument]) if "{area}" in template else template
 
 

@@ -22,7 +22,9 @@ params; rerunning the same command (or one with more episodes) on the same model
 stored episode, so a stopped run continues where it stopped, while retrained models run afresh.
 One evaluation at a time writes to OUT (a lock, OUT/.eval.lock). Episodes are
 run in batches of --num-envs worlds; episode e is world e % num_envs of batch e // num_envs, whose
-reset seed is derived from --seed and the batch index, so every method meets the same boards.
+reset seed is derived from --seed and the batch index, so every method meets the same boards:
+boards no dataset has (EVAL_SEED_BASE) and goals phrased as no dataset phrases them
+(`envs.tasks.HELD_OUT_GOAL_TEMPLATES`).
 """
 
 from __future__ import annotations
@@ -52,9 +54,15 @@ PLANNER_METHODS = ("vlp", "vlp_no_value", "text_planner", "unipi")
 # Figure 3's planning budgets (B, A, D), on make_line.
 FIGURE3_BUDGETS = ((1, 1, 1), (1, 1, 4), (1, 4, 4), (2, 4, 4))
 SWEEP_TASKS = ("make_line",)
+# Table 4 (action extraction) is on group_by_color.
+EXTRACTION_TASKS = ("group_by_color",)
 # Table 3's planning horizons.
 TABLE3_HORIZONS = (1, 2, 4, 16)
 MEASURES = ("video", "execution")
+# Evaluation boards: reset seeds from here on. The generator's come from seed * 2 (+ 1) *
+# 1_000_003 + batch (`envs.generate`), below this for every seed under 500, so no evaluation
+# board is a training board; goals are phrased with templates no dataset uses.
+EVAL_SEED_BASE = 2**30
 
 
 def parse_budget(text: str) -> tuple[int, int, int]:
@@ -148,6 +156,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     sweeps.add_argument(
         "--sweep-tasks", nargs="+", default=list(SWEEP_TASKS), help="tasks of both sweeps"
     )
+    p.add_argument(
+        "--extraction-tasks",
+        nargs="+",
+        default=list(EXTRACTION_TASKS),
+        help="tasks of the action-extraction table (default Table 4's)",
+    )
     sweeps.add_argument(
         "--sweep-measures",
         nargs="+",
@@ -163,7 +177,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     args.argv = list(sys.argv[1:] if argv is None else argv)
     for m in args.methods:
         check_method(m)
-    for t in list(args.tasks) + list(args.sweep_tasks):
+    for t in list(args.tasks) + list(args.sweep_tasks) + list(args.extraction_tasks):
         T.task_index(t)
     for t in args.tables:
         if t not in TABLES:
@@ -201,7 +215,9 @@ class Runner:
     def env(self, task: str) -> BatchEnv:
         if task not in self._envs:
             shape = self.models.bundle.image_shape if self.models.bundle else (24, 40)
-            self._envs[task] = BatchEnv(task, self.args.num_envs, self.args.backend, shape)
+            self._envs[task] = BatchEnv(
+                task, self.args.num_envs, self.args.backend, shape, held_out_goals=True
+            )
         return self._envs[task]
 
     def probe(self) -> J.StateProbe:
@@ -268,7 +284,7 @@ class Runner:
         with tqdm(total=a.episodes, initial=a.episodes - len(todo), desc=label) as bar:
             for batch in sorted({e // n for e in todo}):
                 env = self.env(task)
-                reset_seed = a.seed * 1_000_003 + batch
+                reset_seed = EVAL_SEED_BASE + a.seed * 1_000_003 + batch
                 rng = jax.random.fold_in(jax.random.PRNGKey(a.seed), batch)
                 results = self._run_batch(kind, method, env, reset_seed, rng, loop, plan, batch)
                 for e in (e for e in todo if e // n == batch):
@@ -339,6 +355,34 @@ def _about(args, runner: Runner, kind: str, extra: str = "") -> list[str]:
     return lines
 
 
+def _chart(runner: Runner, stem: str, title: str, panels, kind: str) -> str:
+    """stem.png under OUT: the table's bars with their 95% intervals, its budget and hardware."""
+    device = jax.devices()[0]
+    footer = (
+        f"budget {runner.args.budget_name}; models {runner.source}; seed {runner.args.seed}; "
+        f"{device.platform} ({device.device_kind}), {os.cpu_count()} cores"
+    )
+    if kind in ("video", "sweep"):
+        footer += "\nvideo plans: " + _short(runner.video_plans)
+    if kind in ("execution", "sweep"):
+        loop = runner.loop
+        footer += (
+            "\nexecution: " + _short(runner.execution) + f"; {loop.max_steps} steps, "
+            f"{loop.frames_per_plan} frames x {loop.calls_per_frame} calls per plan"
+        )
+    return TB.bar_chart(
+        os.path.join(runner.args.out, f"{stem}.png"), f"{title} (budget {runner.args.budget_name})",
+        panels, footer,
+    )
+
+
+def _short(c: PlanConfig) -> str:
+    return (
+        f"H {c.horizon}, B {c.beams}, A {c.text_branch}, D {c.video_branch}, {c.ddim_steps} DDIM "
+        f"steps, guidance {c.guidance:g}"
+    )
+
+
 def video_accuracy_table(runner: Runner, methods, tasks) -> dict:
     data = {
         m: {t: runner.summary("video", m, t) for t in tasks} for m in methods if m in VIDEO_METHODS
@@ -357,6 +401,7 @@ def video_accuracy_table(runner: Runner, methods, tasks) -> dict:
         ),
     )
     TB.write_table(runner.args.out, "video_accuracy", data, md)
+    _chart(runner, "video_accuracy", "Video-plan accuracy", TB.accuracy_panels(data), "video")
     return data
 
 
@@ -376,6 +421,7 @@ def execution_table(runner: Runner, methods, tasks) -> dict:
         ),
     )
     TB.write_table(runner.args.out, "execution", data, md)
+    _chart(runner, "execution", "Execution", TB.execution_panels(data), "execution")
     return data
 
 
@@ -407,15 +453,27 @@ def sweep_table(runner: Runner, stem: str, title: str, points) -> dict:
         f"{title}, VLP, budget {a.budget_name}", rows_md, cell, "point", _about(a, runner, "sweep")
     )
     TB.write_table(a.out, stem, data, md)
-    mean = lambda cells, key: float(np.mean([c[key] for c in cells.values()]))
-    series = {}
-    if "video" in a.sweep_measures:
-        series["video accuracy"] = [mean(v["video_accuracy"], "accuracy") for v in data.values()]
-    if "execution" in a.sweep_measures:
-        series["completion"] = [mean(v["execution"], "completion") for v in data.values()]
-    TB.budget_plot(
-        os.path.join(a.out, f"{stem}.png"), [n.replace("_", " ") for n in data], series, title
-    )
+    # Bars per point, one per task, with their intervals.
+    panels = []
+    for measure, key, label in (
+        ("video", "video_accuracy", "plan accuracy (%)"),
+        ("execution", "execution", "completion (%)"),
+        ("execution", "execution", "reward (0-100)"),
+    ):
+        if measure not in a.sweep_measures:
+            continue
+        bars = {}
+        for name, row in data.items():
+            for t, s in row[key].items():
+                if key == "video_accuracy":
+                    v = tuple(100 * x for x in (s["accuracy"], *s["ci95"]))
+                elif label.startswith("completion"):
+                    v = tuple(100 * x for x in (s["completion"], *s["ci95"]["completion"]))
+                else:
+                    v = (s["reward"], *s["ci95"]["reward"])
+                bars.setdefault(name.replace("_", " "), {})[t] = v
+        panels.append((label, 100.0, bars))
+    _chart(runner, stem, f"{title}, VLP", panels, "sweep")
     return data
 
 
@@ -453,6 +511,8 @@ def extraction_table(runner: Runner, tasks) -> dict:
         ),
     )
     TB.write_table(runner.args.out, "extraction", data, md)
+    _chart(runner, "extraction", "Action extraction from VLP plans", TB.execution_panels(data),
+           "execution")
     return data
 
 
@@ -479,7 +539,7 @@ def _run_tables(args, models: EvalModels | None) -> dict:
     if "horizon" in args.tables and "vlp" in args.methods:
         out["horizon"] = horizon_table(runner)
     if "extraction" in args.tables and "vlp" in args.methods:
-        out["extraction"] = extraction_table(runner, args.tasks)
+        out["extraction"] = extraction_table(runner, args.extraction_tasks)
     print(f"{len(runner.store)} episodes stored in {runner.store.path}; tables in {args.out}")
     for name in out:
         with open(os.path.join(args.out, f"{name}.md")) as f:

@@ -44,7 +44,7 @@ from tqdm import tqdm
 from envs import expert as E
 from envs import tabletop_constants as C
 from envs import tasks as T
-from envs.render import render
+from envs.render import pixel_centres, render
 from envs.tabletop import sample_layout
 from vlp_jax import errors, files
 
@@ -55,25 +55,52 @@ _HALF = np.array([(C.X_MAX - C.X_MIN) / 2, (C.Y_MAX - C.Y_MIN) / 2], np.float32)
 DEGENERATE = ("blank", "blurred", "averaged", "mixed", "noisy", "erased", "faded")
 KINDS = ("clean",) + DEGENERATE
 VALID_THRESHOLD = 0.5
-_FORMAT = 2  # saved-judge format: 1 had no validity head
+_FORMAT = 3  # saved-judge format: 1 had no validity head, 2 regressed positions from a dense layer
 
 
 class ProbeNet(nn.Module):
     """f32 images [M, H, W, 3] in [0, 1] -> (positions [M, 8, 2] in board units (-1..1 over the
-    board's extent), validity logits [M])."""
+    board's extent), validity logits [M]).
+
+    Keypoints by spatial soft-argmax: full-resolution (dilated) convs give one heatmap per block;
+    a block's position is the expectation of its heatmap's softmax over the pixel centres' board
+    coordinates (exact for the orthographic camera), so it is translation-equivariant and resolves
+    a fraction of a pixel. The validity head reads, per block, the distance to the nearest other
+    keypoint (a missing block's heatmap lands on its same-coloured twin), the heatmap's peak,
+    log-sum-exp and spread (a faded block has a weak peak, a ghosted one a wide spread) beside the
+    pooled features."""
 
     width: int = 32
 
     @nn.compact
     def __call__(self, images):
+        m, h, w, _ = images.shape
         x = images * 2.0 - 1.0
-        x = nn.relu(nn.Conv(self.width, (3, 3))(x))
-        for mult in (2, 4, 4):
-            x = nn.relu(nn.Conv(self.width * mult, (3, 3), strides=2)(x))
-        x = x.reshape(x.shape[0], -1)
-        x = nn.relu(nn.Dense(8 * self.width)(x))
-        positions = nn.Dense(C.NUM_BLOCKS * 2)(x).reshape(-1, C.NUM_BLOCKS, 2)
-        validity = nn.Dense(1, name="validity")(nn.relu(nn.Dense(2 * self.width)(x)))[:, 0]
+        for dilation in (1, 1, 2, 2):
+            x = nn.relu(nn.Conv(self.width, (3, 3), kernel_dilation=dilation)(x))
+        heat = nn.Conv(C.NUM_BLOCKS, (1, 1), name="heatmaps")(x).reshape(m, h * w, C.NUM_BLOCKS)
+        grid = (pixel_centres(h, w, 1).reshape(h * w, 2) - _CENTRE) / _HALF  # [P, 2]
+        prob = jax.nn.softmax(heat, axis=1)  # [M, P, 8]
+        positions = jnp.einsum("mpk,pc->mkc", prob, grid)
+        offsets = grid[None, :, None] - positions[:, None]  # [M, P, 8, 2]
+        spread = jnp.einsum("mpk,mpk->mk", prob, jnp.sum(offsets**2, -1))
+        # Blocks cannot overlap, so two keypoints close together mean one block is missing (its
+        # heatmap found the block of the same colour) or ghosted: each block's nearest other one.
+        gap = jnp.linalg.norm(positions[:, :, None] - positions[:, None] + 1e-6, axis=-1)
+        gap = jnp.min(gap + 10.0 * jnp.eye(C.NUM_BLOCKS), axis=-1)  # [M, 8], board units
+        features = jnp.concatenate(
+            [
+                gap,
+                heat.max(axis=1),
+                jax.scipy.special.logsumexp(heat, axis=1) - np.log(h * w),
+                jnp.sqrt(spread + 1e-6),
+                x.mean(axis=(1, 2)),
+                x.max(axis=(1, 2)),
+            ],
+            -1,
+        )
+        hidden = nn.relu(nn.Dense(2 * self.width)(features))
+        validity = nn.Dense(1, name="validity")(hidden)[:, 0]
         return positions, validity
 
 
@@ -127,9 +154,11 @@ class StateProbe:
         with np.load(path) as data:
             meta = json.loads(str(data["__meta__"]))
             flat = {k: jnp.asarray(data[k]) for k in data.files if k != "__meta__"}
-        if meta.get("format", 1) != _FORMAT:
+        version = meta.get("format", 1)
+        if version != _FORMAT:
+            what = "has no validity head" if version == 1 else "is an older architecture"
             raise ValueError(
-                f"the judge at {path} has no validity head (format {meta.get('format', 1)}); "
+                f"the judge at {path} {what} (format {version}, this code reads {_FORMAT}); "
                 f"retrain it with python -m eval.judge"
             )
         params = traverse_util.unflatten_dict(flat, sep="/")

@@ -1,5 +1,5 @@
 """Benchmark tables: confidence intervals, the resumable per-episode store, summaries, Markdown and
-JSON writers, and the budget plot.
+JSON writers, and the bar charts with their intervals.
 
 Intervals: completion (a success rate) gets the Wilson score interval; reward gets mean +- 1.96
 standard errors (sample standard deviation). Both at 95%.
@@ -175,43 +175,89 @@ def write_table(out_dir: str, stem: str, data: Mapping, markdown: str) -> tuple[
     return json_path, md_path
 
 
-def budget_plot(
+_COLOURS = [(90, 90, 90), (200, 120, 40), (40, 80, 200), (30, 150, 60), (160, 60, 160),
+            (200, 40, 40), (20, 150, 150), (120, 100, 20)]
+
+
+def bar_chart(
     path: str,
-    budgets: Sequence[str],
-    series: Mapping[str, Sequence[float]],
-    xlabel: str = "planning budget (B, A, D)",
-    size=(560, 360),
+    title: str,
+    panels: Sequence[tuple[str, float, Mapping[str, Mapping[str, tuple[float, float, float]]]]],
+    footer: str = "",
+    size=(760, 330),
 ) -> str:
-    """A line plot (PIL) of each series (values in [0, 1], NaN skipped) over the sweep's points
-    (`budgets`, labelled `xlabel`)."""
-    w, h = size
-    left, right, top, bottom = 50, 20, 30, 50
-    img = Image.new("RGB", size, (255, 255, 255))
+    """Grouped bars with 95% intervals (PIL), one panel per (y label, y max, data) in `panels`;
+    data: group (task) -> series (method) -> (value, lo, hi), in the y label's units. `footer`
+    (the budget and hardware) is written under the panels."""
+    w, panel_h = size
+    top_title, legend_h, foot_h = 24, 18, 16 * (1 + footer.count("\n")) + 6 if footer else 0
+    h = top_title + legend_h + panel_h * len(panels) + foot_h
+    img = Image.new("RGB", (w, h), (255, 255, 255))
     draw = ImageDraw.Draw(img)
     font = ImageFont.load_default()
-    draw.line([(left, top), (left, h - bottom), (w - right, h - bottom)], fill=(0, 0, 0))
-    for tick in range(0, 101, 25):
-        y = h - bottom - tick / 100 * (h - top - bottom)
-        draw.line([(left - 4, y), (left, y)], fill=(0, 0, 0))
-        draw.text((8, y - 6), f"{tick}%", fill=(0, 0, 0), font=font)
-    n = len(budgets)
-    xs = [left + (i + 0.5) * (w - left - right) / max(n, 1) for i in range(n)]
-    for x, label in zip(xs, budgets, strict=True):
-        draw.text((x - 3 * len(label), h - bottom + 8), label, fill=(0, 0, 0), font=font)
-    colours = [(200, 40, 40), (40, 80, 200), (30, 150, 60), (160, 120, 20)]
-    for k, (name, values) in enumerate(series.items()):
-        colour = colours[k % len(colours)]
-        pts = [
-            (x, h - bottom - v * (h - top - bottom))
-            for x, v in zip(xs, values, strict=True)
-            if v is not None and not math.isnan(v)
-        ]
-        if len(pts) > 1:
-            draw.line(pts, fill=colour, width=2)
-        for x, y in pts:
-            draw.ellipse([x - 3, y - 3, x + 3, y + 3], fill=colour)
-        draw.text((left + 10 + 170 * k, 8), name, fill=colour, font=font)
-    draw.text((w // 2 - 3 * len(xlabel), h - 18), xlabel, fill=(0, 0, 0), font=font)
+    draw.text((10, 6), title, fill=(0, 0, 0), font=font)
+    series = list(dict.fromkeys(s for _, _, d in panels for g in d.values() for s in g))
+    colour = {s: _COLOURS[i % len(_COLOURS)] for i, s in enumerate(series)}
+    x = 10
+    for s in series:
+        draw.rectangle([x, top_title + 3, x + 10, top_title + 13], fill=colour[s])
+        draw.text((x + 14, top_title + 2), s, fill=(0, 0, 0), font=font)
+        x += 20 + 7 * len(s)
+    left, right, bottom = 56, 14, 34
+    for p, (ylabel, ymax, data) in enumerate(panels):
+        y0 = top_title + legend_h + p * panel_h + 10  # panel top
+        y1 = y0 + panel_h - bottom - 10  # axis
+        yv = lambda v: y1 - max(0.0, min(float(v), ymax)) / ymax * (y1 - y0)
+        draw.line([(left, y0), (left, y1), (w - right, y1)], fill=(0, 0, 0))
+        for k in range(5):
+            tick = ymax * k / 4
+            draw.line([(left - 4, yv(tick)), (left, yv(tick))], fill=(0, 0, 0))
+            draw.text((6, yv(tick) - 6), f"{tick:g}", fill=(0, 0, 0), font=font)
+        draw.text((left + 6, y0 - 2), ylabel, fill=(0, 0, 0), font=font)
+        groups = list(data)
+        gw = (w - left - right) / max(len(groups), 1)
+        for g, group in enumerate(groups):
+            bars = data[group]
+            bw = gw * 0.8 / max(len(series), 1)
+            gx = left + g * gw + gw * 0.1
+            for i, s in enumerate(series):
+                if s not in bars:
+                    continue
+                value, lo, hi = bars[s]
+                bx = gx + i * bw
+                draw.rectangle([bx + 1, yv(value), bx + bw - 1, y1], fill=colour[s])
+                cx = bx + bw / 2
+                draw.line([(cx, yv(hi)), (cx, yv(lo))], fill=(0, 0, 0), width=1)
+                for yy in (yv(hi), yv(lo)):
+                    draw.line([(cx - 3, yy), (cx + 3, yy)], fill=(0, 0, 0))
+            draw.text((left + g * gw + gw / 2 - 3 * len(group), y1 + 8), group, fill=(0, 0, 0),
+                      font=font)
+    if footer:
+        draw.multiline_text((10, h - foot_h + 2), footer, fill=(60, 60, 60), font=font)
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     img.save(path)
     return path
+
+
+def execution_panels(data: Mapping[str, Mapping[str, Mapping]]) -> list:
+    """bar_chart panels (reward 0-100, completion %) of row -> task -> summarize_execution."""
+    by_task = lambda f: {
+        t: {m: f(row[t]) for m, row in data.items() if t in row}
+        for t in dict.fromkeys(t for row in data.values() for t in row)
+    }
+    reward = by_task(lambda s: (s["reward"], *s["ci95"]["reward"]))
+    completion = by_task(
+        lambda s: tuple(100 * v for v in (s["completion"], *s["ci95"]["completion"]))
+    )
+    return [("reward (0-100)", 100.0, reward), ("completion (%)", 100.0, completion)]
+
+
+def accuracy_panels(data: Mapping[str, Mapping[str, Mapping]]) -> list:
+    """bar_chart panel (accuracy %) of row -> task -> summarize_accuracy."""
+    tasks = dict.fromkeys(t for row in data.values() for t in row)
+    acc = {
+        t: {m: tuple(100 * v for v in (row[t]["accuracy"], *row[t]["ci95"])) for m, row in
+            data.items() if t in row}
+        for t in tasks
+    }
+    return [("plan accuracy (%)", 100.0, acc)]

@@ -7,6 +7,7 @@ import os
 import jax
 import numpy as np
 import pytest
+from PIL import Image
 
 from envs import tasks as T
 from envs.tabletop import BatchEnv
@@ -207,6 +208,8 @@ def test_tables_written_and_resume_does_not_recount(models, probe, tmp_path):
         "1x2x1",
         "--horizons",
         "1",
+        "--extraction-tasks",
+        "make_line",
     ]
     methods = ["--methods", "expert", "lava_bc", "vlp"]
     eval_main(common + methods + ["--episodes", "1"], models=models)
@@ -229,7 +232,9 @@ def test_tables_written_and_resume_does_not_recount(models, probe, tmp_path):
         md = open(os.path.join(out, f"{stem}.md")).read()
         assert "n=3" in md and "Setting:" in md
     assert set(json.load(open(os.path.join(out, "extraction.json")))) == set(EXTRACTIONS)
-    assert os.path.exists(os.path.join(out, "budget.png"))
+    for stem in ("video_accuracy", "execution", "budget", "horizon", "extraction"):
+        with Image.open(os.path.join(out, f"{stem}.png")) as img:  # a bar chart per table
+            assert img.size[0] > 100 and len(img.getcolors(1 << 16) or ()) > 3
     assert any(f.endswith(".gif") for f in os.listdir(os.path.join(out, "gifs")))
     # A third run with the same settings adds nothing.
     eval_main(common + methods + ["--episodes", "3"], models=models)
@@ -350,3 +355,30 @@ def test_each_table_uses_its_setting_and_sweeps_run_the_papers_points(models, pr
     assert os.path.exists(os.path.join(out, "horizon.png"))
     with pytest.raises(ValueError, match="unknown setting field"):
         eval_main(["--random-models", "--execution", "beam_width=2"], models=models)
+
+
+def test_evaluation_boards_and_goal_phrasings_are_not_the_training_ones():
+    from eval.__main__ import EVAL_SEED_BASE
+
+    # The generator's reset seeds are (2 * seed + 1) * 1_000_003 + batch at most (envs.generate).
+    assert (2 * 499 + 1) * 1_000_003 + 10_000 < EVAL_SEED_BASE
+    train_words = set(Tokenizer.build(T.all_goal_texts() + T.all_instruction_texts()).words)
+    train_goals = set(T.all_goal_texts())
+    env = BatchEnv("move_to_area", 6, "cpu", held_out_goals=True)
+    env.reset(EVAL_SEED_BASE)
+    held_out = {
+        t.format(area=a) for ts in T.HELD_OUT_GOAL_TEMPLATES.values() for t in ts for a in T.AREAS
+    }
+    assert set(env.goals) <= held_out and not held_out & train_goals
+    for text in held_out:  # every word known: the goal is read, not mapped to UNK
+        assert set(text.split()) <= train_words, text
+    same = BatchEnv("move_to_area", 6, "cpu")
+    same.reset(EVAL_SEED_BASE)
+    assert set(same.goals) <= train_goals and list(same.argument) == list(env.argument)
+
+
+def test_replan_cost_is_measured_on_the_loaded_models(models):
+    from eval.cost import time_replan
+
+    row = time_replan(models, PLAN, boards=2)
+    assert row["boards"] == 2 and row["first_s"] > 0 and row["replan_s"] > 0

@@ -141,3 +141,16 @@ def test_judge_command_writes_the_report(tmp_path):
     for key in ("success_agreement", "false_positive_rate", "clean_accepted", "steps", "command"):
         assert key in report
     assert report["steps"] == 2 and J.StateProbe.load(out).image_shape == (24, 40)
+
+
+def test_shipped_judge_rejects_every_degenerate_kind_and_reads_clean_boards(frames, boards):
+    """The judge `make eval` uses (results/judge.npz, `make judge`) on this file's fixtures: each
+    degenerate kind is rejected, clean frames are accepted and their blocks read to ~1 cm."""
+    probe = J.StateProbe.load("results/judge.npz")
+    assert probe.validity(frames["clean"]).mean() > 0.9
+    for kind in J.DEGENERATE:
+        accepted = (probe.validity(frames[kind]) > J.VALID_THRESHOLD).mean()
+        assert accepted <= 0.1, (kind, accepted)
+    images, poses, _, _ = jax.device_get(J.sample_frames(jax.random.PRNGKey(11), N))
+    error = np.linalg.norm(probe.predict(images) - poses[..., :2], axis=-1)
+    assert np.median(error) < 0.015

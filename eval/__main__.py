@@ -46,6 +46,7 @@ from eval import tables as TB
 from eval.closed_loop import EXTRACTIONS, LoopConfig, execution_loop, run_episodes
 from eval.methods import METHODS, VIDEO_METHODS, check_method, plan_video, replanner
 from eval.models import EvalModels, load_models, random_models
+from plan import config as plan_config
 from plan.config import PlanConfig, describe, differences, setting
 from vlp_jax import errors, files, viz
 
@@ -73,35 +74,12 @@ def parse_budget(text: str) -> tuple[int, int, int]:
     return b, a, d
 
 
-_PLAN_FIELDS = {f.name: f.type for f in dataclasses.fields(PlanConfig)}
-_LOOP_FIELDS = {f.name: f.type for f in dataclasses.fields(LoopConfig)}
-
-
 def parse_overrides(items, loop_allowed: bool) -> tuple[dict, dict]:
     """KEY=VALUE strings -> (PlanConfig overrides, LoopConfig overrides), values typed by field."""
-    plan, loop = {}, {}
-    for item in items or ():
-        key, sep, value = item.partition("=")
-        key = key.strip().replace("-", "_")
-        if not sep:
-            raise ValueError(f"an override is KEY=VALUE, got {item!r}")
-        if key in _PLAN_FIELDS:
-            target, kind = plan, _PLAN_FIELDS[key]
-        elif loop_allowed and key in _LOOP_FIELDS:
-            target, kind = loop, _LOOP_FIELDS[key]
-        else:
-            known = sorted(_PLAN_FIELDS) + (sorted(_LOOP_FIELDS) if loop_allowed else [])
-            raise ValueError(f"unknown setting field {key!r}; known: {', '.join(known)}")
-        kind = str(kind)
-        if "bool" in kind:
-            target[key] = value.lower() in ("1", "true", "yes")
-        elif "float" in kind:
-            target[key] = float(value)
-        elif "int" in kind:
-            target[key] = None if value.lower() == "none" else int(value)
-        else:
-            target[key] = value
-    return plan, loop
+    if loop_allowed:
+        plan, loop = plan_config.parse_overrides(items, PlanConfig, LoopConfig)
+        return plan, loop
+    return plan_config.parse_overrides(items, PlanConfig)[0], {}
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -371,8 +349,10 @@ def _chart(runner: Runner, stem: str, title: str, panels, kind: str) -> str:
             f"{loop.frames_per_plan} frames x {loop.calls_per_frame} calls per plan"
         )
     return TB.bar_chart(
-        os.path.join(runner.args.out, f"{stem}.png"), f"{title} (budget {runner.args.budget_name})",
-        panels, footer,
+        os.path.join(runner.args.out, f"{stem}.png"),
+        f"{title} (budget {runner.args.budget_name})",
+        panels,
+        footer,
     )
 
 
@@ -511,8 +491,13 @@ def extraction_table(runner: Runner, tasks) -> dict:
         ),
     )
     TB.write_table(runner.args.out, "extraction", data, md)
-    _chart(runner, "extraction", "Action extraction from VLP plans", TB.execution_panels(data),
-           "execution")
+    _chart(
+        runner,
+        "extraction",
+        "Action extraction from VLP plans",
+        TB.execution_panels(data),
+        "execution",
+    )
     return data
 
 

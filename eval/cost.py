@@ -10,8 +10,8 @@ planner on a fresh board, text proposals, clips, values) on 1 board and on --boa
 a first call that compiles. From the execution rate it gives the cost of one episode at the step
 budget (`--max-steps`, no early stop: an upper bound) and of --episodes episodes per task; from the
 video-plan rate the cost of one plan. Runs each measurement once (a measurement of the paper's
-budget on a CPU takes minutes); the numbers name the hardware. The paper's Table 1 plan (horizon 16) is scaled from the
-paper's execution replan (horizon 2) by the horizon, and says so.
+budget on a CPU takes minutes); the numbers name the hardware. The paper's Table 1 plan (horizon
+16) is scaled from the paper's execution replan (horizon 2) by the horizon, and says so.
 """
 
 from __future__ import annotations
@@ -25,11 +25,10 @@ import time
 import jax
 
 from envs.tabletop import BatchEnv
-from eval.__main__ import parse_overrides
 from eval.closed_loop import execution_loop
 from eval.methods import replanner
 from eval.models import load_models
-from plan.config import describe, setting
+from plan.config import PlanConfig, describe, parse_overrides, setting
 from train.common import device_description
 from vlp_jax import errors, files
 
@@ -72,14 +71,16 @@ def main(argv=None) -> dict:
         plans["execution (paper)"] = ("execution", setting("execution", keep_tree_clips=False))
     for name, items in (("execution", args.cpu_execution), ("video_plans", args.cpu_video_plans)):
         if items:
-            overrides, _ = parse_overrides(items, loop_allowed=False)
+            (overrides,) = parse_overrides(items, PlanConfig)
             plans[f"{name} (smaller)"] = (name, setting(name, keep_tree_clips=False, **overrides))
     rows = []
     for label, (name, plan) in plans.items():
         paper = label.endswith("(paper)")
         for boards in (1,) if paper else sorted({1, args.boards}):
             print(f"timing {label} on {boards} board(s): {describe(name, plan)}", flush=True)
-            row = dict(time_replan(models, plan, boards), setting=label, plan=dataclasses.asdict(plan))
+            row = dict(
+                time_replan(models, plan, boards), setting=label, plan=dataclasses.asdict(plan)
+            )
             per_board = row["replan_s"] / boards
             if name == "execution":
                 max_steps = loop.max_steps if paper else args.max_steps
@@ -123,13 +124,17 @@ def main(argv=None) -> dict:
         "theirs (the row's boards).",
     }
     files.save_json(args.out, report, indent=2)
-    print(f"{'setting':22} {'boards':>6} {'first s':>8} {'replan s':>9} {'per board s':>12} "
-          f"{'episode s':>10} {'h/task':>7}")
+    print(
+        f"{'setting':22} {'boards':>6} {'first s':>8} {'replan s':>9} {'per board s':>12} "
+        f"{'episode s':>10} {'h/task':>7}"
+    )
     for r in rows:
         first = "est." if r["first_s"] is None else f"{r['first_s']:.1f}"
-        print(f"{r['setting']:22} {r['boards']:>6} {first:>8} {r['replan_s']:>9.1f} "
-              f"{r['replan_s'] / r['boards']:>12.2f} {r.get('episode_s_per_board', ''):>10} "
-              f"{r.get('task_hours', ''):>7}")
+        print(
+            f"{r['setting']:22} {r['boards']:>6} {first:>8} {r['replan_s']:>9.1f} "
+            f"{r['replan_s'] / r['boards']:>12.2f} {r.get('episode_s_per_board', ''):>10} "
+            f"{r.get('task_hours', ''):>7}"
+        )
     return report
 
 

@@ -28,7 +28,7 @@ from envs.tabletop import BatchEnv
 from eval.closed_loop import LoopConfig, video_chunk
 from eval.models import EvalModels, load_models
 from plan import viz as plan_viz
-from plan.config import PlanConfig
+from plan.config import PlanConfig, add_plan_flags, plan_from_flags
 from plan.search import Plan, plan
 from train.common import device_description
 from vlp_jax import errors, files, viz
@@ -65,11 +65,15 @@ def run_demo(
     Returns (the first Plan of all boards, its planning seconds, one BoardRun per board)."""
     models.need("bundle", "goal_policy")
     loop.validate()
-    envs = [BatchEnv(task, 1, backend="cpu", image_shape=models.bundle.image_shape)
-            for task in task_names]
+    envs = [
+        BatchEnv(task, 1, backend="cpu", image_shape=models.bundle.image_shape)
+        for task in task_names
+    ]
     obs = [env.reset(seed + i) for i, env in enumerate(envs)]
-    runs = [BoardRun(env.task, env.goals[0], [o["image"][0]], [], []) for env, o in zip(
-        envs, obs, strict=True)]
+    runs = [
+        BoardRun(env.task, env.goals[0], [o["image"][0]], [], [])
+        for env, o in zip(envs, obs, strict=True)
+    ]
 
     def plan_boards(indices, config, key):
         images = np.stack([obs[i]["image"][0] for i in indices])  # [n, h, w, 3] uint8
@@ -129,6 +133,10 @@ def write_board_gif(path: str, run: BoardRun, stride: int = 1) -> str:
     return viz.write_gif(path, np.stack(frames), captions, fps=10.0, scale=6)
 
 
+# The demo's first plan (B, A, D, H); its ddim steps and guidance are the bundle's.
+DEMO_PLAN = {"beams": 2, "text_branch": 2, "video_branch": 2, "horizon": 4}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m eval.demo", description=__doc__.splitlines()[0]
@@ -138,16 +146,20 @@ def main(argv=None) -> int:
     parser.add_argument("--tasks", default=",".join(T.TASKS), help="comma-separated task names")
     parser.add_argument("--seed", type=int, default=0, help="board seed (task i uses seed + i)")
     parser.add_argument("--plan-seed", type=int, default=0, help="planner rng seed")
-    parser.add_argument("--beams", type=int, default=2)
-    parser.add_argument("--text-branch", type=int, default=2)
-    parser.add_argument("--video-branch", type=int, default=2)
-    parser.add_argument("--horizon", type=int, default=4, help="horizon of the first plan")
+    # The first plan's search; ddim steps and guidance default to the bundle's.
+    add_plan_flags(
+        parser,
+        defaults=DEMO_PLAN,
+        fields=("beams", "text_branch", "video_branch", "horizon", "ddim_steps", "guidance"),
+    )
     parser.add_argument("--replan-horizon", type=int, default=2, help="horizon of replans")
-    parser.add_argument("--ddim-steps", type=int, default=None, help="default: the bundle's")
-    parser.add_argument("--guidance", type=float, default=None, help="default: the bundle's")
     parser.add_argument("--frames-per-plan", type=int, default=8)
-    parser.add_argument("--calls-per-frame", type=int, default=None,
-                        help="control steps per plan frame (default: the clips' frame stride)")
+    parser.add_argument(
+        "--calls-per-frame",
+        type=int,
+        default=None,
+        help="control steps per plan frame (default: the clips' frame stride)",
+    )
     parser.add_argument("--max-steps", type=int, default=200)
     args = parser.parse_args(argv)
     task_names = [t for t in args.tasks.split(",") if t]
@@ -162,20 +174,13 @@ def main(argv=None) -> int:
     start = time.perf_counter()
     models = load_models(args.bundle)
     if models.bundle is None or models.goal_policy is None:
-        raise FileNotFoundError(
-            f"{args.bundle} lacks the planner or the goal-conditioned policy"
-        )
+        raise FileNotFoundError(f"{args.bundle} lacks the planner or the goal-conditioned policy")
     video_config = models.bundle.configs["video"]
     stride = models.frame_stride
-    first = PlanConfig(
-        beams=args.beams,
-        text_branch=args.text_branch,
-        video_branch=args.video_branch,
-        horizon=args.horizon,
-        ddim_steps=args.ddim_steps or int(video_config.sample_steps),
-        guidance=args.guidance if args.guidance is not None else float(video_config.guidance),
-        replace_every=5,
-    ).validate()
+    bundle_sampling = PlanConfig(
+        ddim_steps=int(video_config.sample_steps), guidance=float(video_config.guidance)
+    )
+    first = plan_from_flags(args, bundle_sampling)
     replan_config = dataclasses.replace(first, horizon=args.replan_horizon, keep_tree_clips=False)
     loop = LoopConfig(
         max_steps=args.max_steps,
@@ -193,24 +198,36 @@ def main(argv=None) -> int:
         plan_viz.write_plan_gif(os.path.join(args.out, f"vlp_{r.task}_plan.gif"), p, i, r.goal)
         plan_viz.write_tree_png(os.path.join(args.out, f"vlp_{r.task}_tree.png"), p, i)
         write_board_gif(os.path.join(args.out, f"vlp_{r.task}.gif"), r, stride=2)
-        rows.append({
-            "task": r.task, "goal": r.goal, "reward": r.reward, "success": r.success,
-            "execution_steps": r.steps, "plans": r.replans, "first_plan_text": p.text[i],
-            "first_plan_video_shape": list(p.video[i].shape),  # [1 + H * S, h, w, 3]
-        })
+        rows.append(
+            {
+                "task": r.task,
+                "goal": r.goal,
+                "reward": r.reward,
+                "success": r.success,
+                "execution_steps": r.steps,
+                "plans": r.replans,
+                "first_plan_text": p.text[i],
+                "first_plan_video_shape": list(p.video[i].shape),  # [1 + H * S, h, w, 3]
+            }
+        )
     total = time.perf_counter() - start
-    print(f"\nfirst plan: {len(runs)} boards in one call, {plan_seconds:.1f} s "
-          f"(B {first.beams}, A {first.text_branch}, D {first.video_branch}, H {first.horizon}, "
-          f"{first.ddim_steps} DDIM steps)")
-    print(f"{'task':<16} {'reward':>7} {'success':>8} {'plan s':>7} {'steps':>6} {'plans':>6}  "
-          f"first sub-plan")
+    print(
+        f"\nfirst plan: {len(runs)} boards in one call, {plan_seconds:.1f} s "
+        f"(B {first.beams}, A {first.text_branch}, D {first.video_branch}, H {first.horizon}, "
+        f"{first.ddim_steps} DDIM steps)"
+    )
+    print(
+        f"{'task':<16} {'reward':>7} {'success':>8} {'plan s':>7} {'steps':>6} {'plans':>6}  "
+        f"first sub-plan"
+    )
     for row in rows:
-        print(f"{row['task']:<16} {row['reward']:>7.1f} {str(row['success']):>8} "
-              f"{plan_seconds:>7.1f} {row['execution_steps']:>6} {row['plans']:>6}  "
-              f"{' > '.join(row['first_plan_text'])}")
+        print(
+            f"{row['task']:<16} {row['reward']:>7.1f} {str(row['success']):>8} "
+            f"{plan_seconds:>7.1f} {row['execution_steps']:>6} {row['plans']:>6}  "
+            f"{' > '.join(row['first_plan_text'])}"
+        )
     summary = {
-        "command": "python -m eval.demo " + " ".join(argv if argv is not None
-                                                          else sys.argv[1:]),
+        "command": "python -m eval.demo " + " ".join(argv if argv is not None else sys.argv[1:]),
         "bundle": args.bundle,
         "device": device_description(),
         "first_plan": dataclasses.asdict(first),

@@ -175,8 +175,16 @@ def write_table(out_dir: str, stem: str, data: Mapping, markdown: str) -> tuple[
     return json_path, md_path
 
 
-_COLOURS = [(90, 90, 90), (200, 120, 40), (40, 80, 200), (30, 150, 60), (160, 60, 160),
-            (200, 40, 40), (20, 150, 150), (120, 100, 20)]
+_COLOURS = [
+    (90, 90, 90),
+    (200, 120, 40),
+    (40, 80, 200),
+    (30, 150, 60),
+    (160, 60, 160),
+    (200, 40, 40),
+    (20, 150, 150),
+    (120, 100, 20),
+]
 
 
 def bar_chart(
@@ -207,7 +215,9 @@ def bar_chart(
     for p, (ylabel, ymax, data) in enumerate(panels):
         y0 = top_title + legend_h + p * panel_h + 10  # panel top
         y1 = y0 + panel_h - bottom - 10  # axis
-        yv = lambda v: y1 - max(0.0, min(float(v), ymax)) / ymax * (y1 - y0)
+        yv = lambda v, y0=y0, y1=y1, ymax=ymax: (
+            y1 - max(0.0, min(float(v), ymax)) / ymax * (y1 - y0)
+        )
         draw.line([(left, y0), (left, y1), (w - right, y1)], fill=(0, 0, 0))
         for k in range(5):
             tick = ymax * k / 4
@@ -230,8 +240,9 @@ def bar_chart(
                 draw.line([(cx, yv(hi)), (cx, yv(lo))], fill=(0, 0, 0), width=1)
                 for yy in (yv(hi), yv(lo)):
                     draw.line([(cx - 3, yy), (cx + 3, yy)], fill=(0, 0, 0))
-            draw.text((left + g * gw + gw / 2 - 3 * len(group), y1 + 8), group, fill=(0, 0, 0),
-                      font=font)
+            draw.text(
+                (left + g * gw + gw / 2 - 3 * len(group), y1 + 8), group, fill=(0, 0, 0), font=font
+            )
     if footer:
         draw.multiline_text((10, h - foot_h + 2), footer, fill=(60, 60, 60), font=font)
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
@@ -256,8 +267,11 @@ def accuracy_panels(data: Mapping[str, Mapping[str, Mapping]]) -> list:
     """bar_chart panel (accuracy %) of row -> task -> summarize_accuracy."""
     tasks = dict.fromkeys(t for row in data.values() for t in row)
     acc = {
-        t: {m: tuple(100 * v for v in (row[t]["accuracy"], *row[t]["ci95"])) for m, row in
-            data.items() if t in row}
+        t: {
+            m: tuple(100 * v for v in (row[t]["accuracy"], *row[t]["ci95"]))
+            for m, row in data.items()
+            if t in row
+        }
         for t in tasks
     }
     return [("plan accuracy (%)", 100.0, acc)]

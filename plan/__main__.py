@@ -18,7 +18,7 @@ import numpy as np
 from PIL import Image
 
 from plan import viz
-from plan.config import SETTINGS, PlanConfig, setting
+from plan.config import SETTINGS, PlanConfig, add_plan_flags, plan_from_flags, setting
 from plan.search import plan
 from vlp_jax import errors
 from vlp_jax.text import Tokenizer
@@ -122,15 +122,12 @@ def main(argv=None) -> None:
         default="video_plans",
         help="the paper's named setting the flags below override (default video_plans)",
     )
-    for flag in ("beams", "text-branch", "video-branch", "horizon", "ddim-steps", "replace-every"):
-        parser.add_argument(f"--{flag}", type=int, help="default: the setting's")
+    add_plan_flags(parser)
     parser.add_argument("--no-value", action="store_true", help="VLP without the value function")
     parser.add_argument("--seed", type=int, default=0, help="planner rng seed")
     args = parser.parse_args(argv)
 
-    fields = ("beams", "text_branch", "video_branch", "horizon", "ddim_steps", "replace_every")
-    overrides = {k: getattr(args, k) for k in fields if getattr(args, k) is not None}
-    config = setting(args.setting, use_value=not args.no_value, **overrides)
+    config = plan_from_flags(args, setting(args.setting, use_value=not args.no_value))
     bundle = _load_bundle(args)
     for note in goal_notes(bundle, args.goal):
         print(note, file=sys.stderr)

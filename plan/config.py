@@ -147,3 +147,97 @@ def describe(name: str, config: PlanConfig) -> str:
         return f"{name} (the paper's: {budget})"
     changed = ", ".join(f"{k} {v} (paper {p})" for k, (v, p) in diff.items())
     return f"{name}, changed from the paper's: {changed}; in all: {budget}"
+
+
+# ---------------------------------------------------------------- command-line flags, defined once
+
+# The PlanConfig fields a command line sets (use_value and the output-shaping fields are flags of
+# their own where a command offers them).
+PLAN_FLAGS = (
+    "beams",
+    "text_branch",
+    "video_branch",
+    "horizon",
+    "replace_every",
+    "ddim_steps",
+    "guidance",
+    "temperature",
+    "value_clip",
+)
+_HELP = {
+    "beams": "B, beams of the search",
+    "text_branch": "A, text actions proposed per beam",
+    "video_branch": "D, clips generated per action",
+    "horizon": "H, planning steps (the plan has 1 + H * S frames)",
+    "replace_every": "replace the worst beam by the best every this many steps",
+    "ddim_steps": "DDIM steps per clip",
+    "guidance": "classifier-free guidance weight",
+    "temperature": "sampling temperature of the VLM policy",
+    "value_clip": "discard clips whose value jumps by more than this (steps to go)",
+}
+
+
+def _field_type(name: str):
+    kind = str({f.name: f.type for f in dataclasses.fields(PlanConfig)}[name])
+    return float if "float" in kind else int
+
+
+def add_plan_flags(parser, defaults=None, fields=PLAN_FLAGS, title="planner"):
+    """Adds --beams, --text-branch, ... (one per PlanConfig field in `fields`, typed from it) to an
+    argparse parser, in a group named `title`. `defaults` (a PlanConfig or a mapping) sets their
+    defaults; a field without one defaults to None, read by `plan_from_flags` as "the base
+    setting's"."""
+    if isinstance(defaults, PlanConfig):
+        defaults = dataclasses.asdict(defaults)
+    defaults = dict(defaults or {})
+    group = parser.add_argument_group(title)
+    for name in fields:
+        value = defaults.get(name)
+        shown = "the setting's" if value is None else value
+        group.add_argument(
+            "--" + name.replace("_", "-"),
+            type=_field_type(name),
+            default=value,
+            help=f"{_HELP[name]} (default: {shown})",
+        )
+    return group
+
+
+def plan_from_flags(args, base: PlanConfig, fields=PLAN_FLAGS) -> PlanConfig:
+    """`base` with every flag of `fields` that `args` (from `add_plan_flags`) set, validated."""
+    overrides = {f: getattr(args, f) for f in fields if getattr(args, f, None) is not None}
+    return dataclasses.replace(base, **overrides).validate()
+
+
+def parse_overrides(items, *configs) -> list[dict]:
+    """KEY=VALUE strings -> one overrides dict per dataclass type in `configs` (PlanConfig first,
+    say, then a loop config), each value typed by its field; a key no config has is an error
+    naming the known ones."""
+    tables = [{f.name: str(f.type) for f in dataclasses.fields(c)} for c in configs]
+    out = [{} for _ in configs]
+    for item in items or ():
+        key, sep, value = item.partition("=")
+        key = key.strip().replace("-", "_")
+        if not sep:
+            raise ValueError(f"an override is KEY=VALUE, got {item!r}")
+        where = next((i for i, t in enumerate(tables) if key in t), None)
+        if where is None:
+            known = sorted(k for t in tables for k in t)
+            raise ValueError(f"unknown setting field {key!r}; known: {', '.join(known)}")
+        kind = tables[where][key]
+        try:
+            if "bool" in kind:
+                if value.lower() not in ("1", "true", "yes", "0", "false", "no"):
+                    raise ValueError
+                typed = value.lower() in ("1", "true", "yes")
+            elif "float" in kind:
+                typed = float(value)
+            elif "int" in kind:
+                typed = None if value.lower() == "none" else int(value)
+            else:
+                typed = value
+        except ValueError:
+            what = kind.replace(" | None", "")
+            raise ValueError(f"{key} takes {what} values, got {value!r}") from None
+        out[where][key] = typed
+    return out

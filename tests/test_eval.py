@@ -259,11 +259,15 @@ def test_stored_episodes_are_keyed_by_the_models_params_not_only_the_path(models
 
     args = parse_args(["--workdir", "workdirs/tiny", "--out", str(tmp_path)])
     retrained = dataclasses.replace(
-        models, goal_policy=Part(jax.tree.map(lambda p: p + 1, models.goal_policy.params),
-                                 models.goal_policy.config),
+        models,
+        goal_policy=Part(
+            jax.tree.map(lambda p: p + 1, models.goal_policy.params), models.goal_policy.config
+        ),
     )
-    settings = [Runner(args, m).settings("execution", "vlp", LoopConfig(), PLAN)
-                for m in (models, models, retrained)]
+    settings = [
+        Runner(args, m).settings("execution", "vlp", LoopConfig(), PLAN)
+        for m in (models, models, retrained)
+    ]
     assert settings[0] == settings[1] and settings[0] != settings[2]
     assert settings[0]["models"] == settings[2]["models"]  # the same workdir path
 
@@ -319,11 +323,29 @@ def test_each_table_uses_its_setting_and_sweeps_run_the_papers_points(models, pr
     out = str(tmp_path / "results")
     eval_main(
         [
-            "--random-models", "--out", out, "--judge", probe.save(str(tmp_path / "j.npz")),
-            "--episodes", "1", "--num-envs", "1", "--gifs", "0", "--tasks", "make_line",
-            "--methods", "vlp", "--budget-name", "cpu",
-            "--video-plans", "ddim_steps=1", "horizon=3",
-            "--execution", "ddim_steps=1", "max_steps=2",
+            "--random-models",
+            "--out",
+            out,
+            "--judge",
+            probe.save(str(tmp_path / "j.npz")),
+            "--episodes",
+            "1",
+            "--num-envs",
+            "1",
+            "--gifs",
+            "0",
+            "--tasks",
+            "make_line",
+            "--methods",
+            "vlp",
+            "--budget-name",
+            "cpu",
+            "--video-plans",
+            "ddim_steps=1",
+            "horizon=3",
+            "--execution",
+            "ddim_steps=1",
+            "max_steps=2",
         ],
         models=models,
     )
@@ -382,3 +404,28 @@ def test_replan_cost_is_measured_on_the_loaded_models(models):
 
     row = time_replan(models, PLAN, boards=2)
     assert row["boards"] == 2 and row["first_s"] > 0 and row["replan_s"] > 0
+
+
+def test_planner_flags_are_defined_once_from_plan_config():
+    import argparse
+
+    from plan import config as PC
+
+    fields = {f.name for f in dataclasses.fields(PlanConfig)}
+    assert set(PC.PLAN_FLAGS) <= fields
+    parser = argparse.ArgumentParser()
+    PC.add_plan_flags(parser, defaults={"beams": 3})
+    args = parser.parse_args(["--text-branch", "5", "--guidance", "2.5"])
+    config = PC.plan_from_flags(args, setting("execution"))
+    assert (config.beams, config.text_branch, config.guidance) == (3, 5, 2.5)
+    assert config.horizon == setting("execution").horizon  # unset: the base setting's
+    with pytest.raises(ValueError, match="beams"):
+        PC.plan_from_flags(parser.parse_args(["--beams", "0"]), setting("execution"))
+    plan, loop = PC.parse_overrides(
+        ["horizon=3", "max_steps=7", "use_value=no"], PlanConfig, LoopConfig
+    )
+    assert plan == {"horizon": 3, "use_value": False} and loop == {"max_steps": 7}
+    with pytest.raises(ValueError, match="horizon takes int values"):
+        PC.parse_overrides(["horizon=x"], PlanConfig)
+    with pytest.raises(ValueError, match="unknown setting field 'beam'"):
+        PC.parse_overrides(["beam=2"], PlanConfig)

@@ -36,7 +36,7 @@ import jax
 import numpy as np
 
 from plan import search, stand_in
-from plan.config import PlanConfig
+from plan.config import PlanConfig, add_plan_flags, plan_from_flags
 from train import bench, common, configs
 from vlp_jax.files import save_json
 from vlp_jax.flops import best_seconds
@@ -116,6 +116,10 @@ def _ints(text: str) -> list[int]:
     return [int(v) for v in text.split(",") if v]
 
 
+# The search each device plans in the scaling benchmark.
+SCALING_PLAN = {"beams": 2, "text_branch": 2, "video_branch": 2, "horizon": 2, "ddim_steps": 8}
+
+
 def main(argv=None) -> list[dict]:
     parser = argparse.ArgumentParser(
         prog="python -m train.scaling", description=__doc__.splitlines()[0]
@@ -132,11 +136,7 @@ def main(argv=None) -> list[dict]:
     parser.add_argument("--width", type=int, default=32, help="channels of the stand-in model")
     parser.add_argument("--clip-len", type=int, default=16, help="frames of a stand-in clip")
     parser.add_argument("--problems-per-device", type=int, default=1)
-    parser.add_argument("--beams", type=int, default=2)
-    parser.add_argument("--text-branch", type=int, default=2)
-    parser.add_argument("--video-branch", type=int, default=2)
-    parser.add_argument("--horizon", type=int, default=2)
-    parser.add_argument("--ddim-steps", type=int, default=8)
+    add_plan_flags(parser, defaults=SCALING_PLAN, fields=tuple(SCALING_PLAN))
     parser.add_argument("--out", help="write the rows as JSON here")
     args = parser.parse_args(argv)
     for name in (
@@ -151,13 +151,7 @@ def main(argv=None) -> list[dict]:
     counts = sorted({k for k in _ints(args.counts) if 1 <= k <= visible})
     if not counts:
         parser.error(f"no count in {args.counts!r} is between 1 and the {visible} visible devices")
-    plan_config = PlanConfig(
-        beams=args.beams,
-        text_branch=args.text_branch,
-        video_branch=args.video_branch,
-        horizon=args.horizon,
-        ddim_steps=args.ddim_steps,
-    ).validate()
+    plan_config = plan_from_flags(args, PlanConfig(), fields=tuple(SCALING_PLAN))
 
     kind = jax.devices()[0].device_kind
     device = f"{visible}x {kind} ({jax.default_backend()})"

@@ -1,0 +1,341 @@
+"""The bimanual ALOHA-style kitchen world: a brax-style `Env` on MJX, and the same MJCF on MuJoCo's
+C engine.
+
+`AlohaEnv` is pure and Brax-style (`reset(rng)`, `step(state, action)`, jit- and vmap-able), the
+accelerator path. `CEngine` steps the same model with MuJoCo's C engine (`mujoco.rollout`, batched
+over worlds and threads), the CPU path. Both consume the same control vector (`ctrl_from_action`)
+and both are rendered by the same renderer (`envs.aloha_render.render`, a function of qpos).
+
+Action (ACT's layout, 14 numbers): per arm, left first, the 6 joint targets in radians (waist,
+shoulder, elbow, forearm roll, wrist angle, wrist rotate) and the gripper command in [0, 1]
+(0 closed, 1 open), held for one 50 Hz control step of N_SUBSTEPS physics steps. A concrete
+action that has the wrong shape, a NaN or a value outside [ACTION_LOW, ACTION_HIGH] is refused
+with a ValueError naming it; inside jit nothing can be raised, so a non-finite action holds the
+previous targets, an out-of-range one is clipped, and both are counted in
+`metrics["invalid_action"]`.
+
+qpos layout [58]: per arm, left first, the 6 joints then the two fingers (their inner faces'
+distance from the gripper's centre plane); then per object (envs.aloha_constants.OBJECTS) a free
+joint: position [3] and quaternion [4] (w, x, y, z) of its body frame (a container's bottom
+centre, a utensil's handle centre).
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from envs import aloha_constants as C
+from envs import aloha_tasks as T
+from envs.aloha_render import render
+from envs.aloha_scene import mj_model
+from envs.base import Env, State
+
+ARM_QPOS = np.r_[0:6, 8:14]  # the 12 arm joints in qpos
+FINGER_QPOS = np.array([6, 7, 14, 15])  # left arm's two fingers, then the right arm's
+OBJECT_QPOS = 16  # first object's free joint
+NQ = OBJECT_QPOS + 7 * C.NUM_OBJECTS
+GRIPPER_ACTION = np.array([6, 13])  # gripper commands in the action
+
+
+# ---------------------------------------------------------------- actions and controls
+
+
+def check_action(action) -> None:
+    """One clear ValueError each for a wrong shape, a NaN or inf, and a value out of range.
+    Values are checked only where they are concrete (not inside jit)."""
+    shape = getattr(action, "shape", None)
+    if shape is None or shape[-1:] != (C.ACTION_SIZE,):
+        raise ValueError(
+            f"action must have shape [..., {C.ACTION_SIZE}] (per arm, left first: 6 joint "
+            f"targets then the gripper command), got {shape}"
+        )
+    if isinstance(action, jax.core.Tracer):
+        return
+    a = np.asarray(action)
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"action contains NaN or inf at indices {np.argwhere(~np.isfinite(a))}")
+    low, high = C.ACTION_LOW, C.ACTION_HIGH
+    bad = np.argwhere((a < low) | (a > high))
+    if bad.size:
+        i = tuple(int(k) for k in bad[0])
+        raise ValueError(
+            f"action out of range at index {i}: {a[i]:.4g} not in [{low[i[-1]]:.4g}, "
+            f"{high[i[-1]]:.4g}] ({action_name(i[-1])}); {len(bad)} value(s) out of range"
+        )
+
+
+def action_name(index: int) -> str:
+    arm, k = divmod(int(index), 7)
+    return f"{C.ARMS[arm]} {'gripper' if k == 6 else C.ARM_JOINTS[k]}"
+
+
+def next_target(target, action):
+    """The targets an action sets: the action clipped to [ACTION_LOW, ACTION_HIGH], or the previous
+    `target` where the action is not finite. The MJX step and the C route both apply this."""
+    xp = jnp if isinstance(target, jax.Array) or isinstance(action, jax.Array) else np
+    finite = xp.all(xp.isfinite(action), axis=-1, keepdims=True)
+    clipped = xp.clip(xp.where(finite, action, 0.0), C.ACTION_LOW, C.ACTION_HIGH)
+    return xp.where(finite, clipped, target).astype(xp.float32)
+
+
+def finger_from_gripper(g):
+    """Gripper command in [0, 1] -> finger joint target in metres."""
+    return C.FINGER_CLOSED + g * (C.FINGER_OPEN - C.FINGER_CLOSED)
+
+
+def gripper_from_finger(q):
+    return (q - C.FINGER_CLOSED) / (C.FINGER_OPEN - C.FINGER_CLOSED)
+
+
+def ctrl_from_action(action):
+    """action [..., 14] -> actuator controls [..., 16] (each gripper drives both its fingers)."""
+    xp = jnp if isinstance(action, jax.Array) else np
+    left, right = action[..., :7], action[..., 7:]
+
+    def arm(a):
+        f = finger_from_gripper(a[..., 6:7])
+        return xp.concatenate([a[..., :6], f, f], axis=-1)
+
+    return xp.concatenate([arm(left), arm(right)], axis=-1)
+
+
+def joints_from_qpos(qpos):
+    """qpos [..., 58] -> arm state [..., 14] in the action's layout (grippers as commands)."""
+    xp = jnp if isinstance(qpos, jax.Array) else np
+    fingers = qpos[..., FINGER_QPOS]
+    g = gripper_from_finger((fingers[..., 0::2] + fingers[..., 1::2]) / 2)  # [..., 2]
+    return xp.concatenate([qpos[..., 0:6], g[..., 0:1], qpos[..., 8:14], g[..., 1:2]], axis=-1)
+
+
+def object_poses(qpos):
+    """qpos [..., 58] -> object poses [..., 6, 7] (position, quaternion w x y z)."""
+    return qpos[..., OBJECT_QPOS:].reshape(qpos.shape[:-1] + (C.NUM_OBJECTS, 7))
+
+
+# ---------------------------------------------------------------- layouts
+
+
+def _yaw_quat(yaw):
+    return jnp.stack([jnp.cos(yaw / 2), 0 * yaw, 0 * yaw, jnp.sin(yaw / 2)], -1)
+
+
+def _quat_mul(a, b):
+    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    return jnp.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        -1,
+    )
+
+
+def utensil_rest(index: int) -> tuple[float, float]:
+    """(height of the body frame, pitch) of a utensil lying on the table on its handle and head."""
+    r, half = C.UTENSIL_HANDLE_RADIUS, C.UTENSIL_HANDLE_HALF_LENGTH
+    if C.OBJECTS[index] != "spoon":
+        return r, 0.0  # the fork's flat head is thinner than its handle
+    big = C.SPOON_HEAD_RADIUS
+    span = half + C.HEAD_X["spoon"]  # handle end to head centre
+    pitch = float(np.arcsin((big - r) / span))  # head end down
+    return r + (big - r) * half / span, pitch
+
+
+def _workspace_bounds() -> tuple[np.ndarray, np.ndarray]:
+    """Per-object [6, 2] lower and upper bounds of the centre so that the footprint stays inside."""
+    r = C.FOOTPRINT_RADIUS[:, None]
+    lo = np.array([-C.WORKSPACE_X, C.WORKSPACE_Y[0]], np.float32) + r
+    hi = np.array([C.WORKSPACE_X, C.WORKSPACE_Y[1]], np.float32) - r
+    return lo.astype(np.float32), hi.astype(np.float32)
+
+
+def sample_layout(rng: jax.Array) -> jax.Array:
+    """Random upright object poses [6, 7] on the table, footprints apart (jit-able).
+
+    Objects are placed in index order (bowls first): each takes the first of LAYOUT_CANDIDATES
+    uniform draws inside the workspace whose footprint disc clears the discs already placed. If
+    some object finds none (rare), the whole layout falls back to a permutation of a fixed grid
+    whose cells clear every pair."""
+    k_order, k_cand, k_yaw = jax.random.split(rng, 3)
+    lo, hi = _workspace_bounds()
+    radius = jnp.asarray(C.FOOTPRINT_RADIUS)
+    n = C.NUM_OBJECTS
+
+    def place(carry, inputs):
+        xy, ok = carry
+        i, key = inputs
+        cand = jax.random.uniform(
+            key, (C.LAYOUT_CANDIDATES, 2), minval=jnp.asarray(lo)[i], maxval=jnp.asarray(hi)[i]
+        )
+        gap = jnp.linalg.norm(cand[:, None] - xy[None], axis=-1) - radius[None] - radius[i]
+        free = jnp.all((gap >= C.LAYOUT_MARGIN) | (jnp.arange(n) >= i)[None], axis=1)
+        pick = cand[jnp.argmax(free)]
+        return (xy.at[i].set(pick), ok & jnp.any(free)), None
+
+    keys = jax.random.split(k_cand, n)
+    (xy, ok), _ = jax.lax.scan(place, (jnp.zeros((n, 2)), jnp.bool_(True)), (jnp.arange(n), keys))
+    grid = jnp.asarray(C.FALLBACK_GRID)[jax.random.permutation(k_order, n)]
+    xy = jnp.where(ok, xy, grid)
+
+    yaw = jax.random.uniform(k_yaw, (n,), minval=-np.pi, maxval=np.pi)
+    z = np.zeros(n, np.float32)
+    pitch = np.zeros(n, np.float32)
+    for i in C.UTENSILS:
+        z[i], pitch[i] = utensil_rest(i)
+    tilt = jnp.stack([jnp.cos(pitch / 2), 0 * pitch, jnp.sin(pitch / 2), 0 * pitch], -1)
+    quat = _quat_mul(_yaw_quat(yaw), tilt)
+    pos = jnp.concatenate([xy, jnp.asarray(z)[:, None]], axis=-1)
+    return jnp.concatenate([pos, quat], axis=-1).astype(jnp.float32)
+
+
+def qpos_from(arm_joints, poses) -> jax.Array:
+    """Arm state [14] (action layout) and object poses [6, 7] -> qpos [58]."""
+    arm_joints = jnp.asarray(arm_joints, jnp.float32)
+    ctrl = ctrl_from_action(arm_joints)
+    return jnp.concatenate([ctrl, jnp.asarray(poses, jnp.float32).reshape(-1)])
+
+
+# ---------------------------------------------------------------- the MJX environment
+
+
+def observation(sys, qpos, image_shape, supersample):
+    h, w = image_shape
+    return {
+        "image": render(sys, qpos, height=h, width=w, supersample=supersample),  # [4, H, W, 3]
+        "joints": joints_from_qpos(qpos),  # [14]
+        "object_poses": object_poses(qpos),  # [6, 7]
+    }
+
+
+class AlohaEnv(Env):
+    """Two ViperX-300-like arms stacking bowls, cups and utensils, on MJX.
+
+    Args:
+      image_shape: (H, W) of each of the four views (top, front, left wrist, right wrist).
+      supersample: sub-pixel rays per axis in the renderer.
+    """
+
+    def __init__(self, image_shape=C.IMAGE_SHAPE, supersample: int = 2):
+        self.image_shape = tuple(image_shape)
+        self.supersample = supersample
+        self.mj_model = mj_model()
+        self.sys = mjx.put_model(self.mj_model)
+
+    @property
+    def observation_size(self):
+        h, w = self.image_shape
+        return {
+            "image": (len(C.CAMERAS), h, w, 3),
+            "joints": (C.ACTION_SIZE,),
+            "object_poses": (C.NUM_OBJECTS, 7),
+        }
+
+    @property
+    def action_size(self) -> int:
+        return C.ACTION_SIZE
+
+    @property
+    def backend(self) -> str:
+        return "mjx"
+
+    def reset(self, rng: jax.Array) -> State:
+        rng, k_layout = jax.random.split(rng)
+        return self.init_state(sample_layout(k_layout), rng)
+
+    def init_state(self, poses: jax.Array, rng: jax.Array, target=C.HOME_ACTION) -> State:
+        """The state with objects at `poses` [6, 7], at rest, arms at `target` [14]."""
+        target = jnp.asarray(target, jnp.float32)
+        qpos = qpos_from(target, poses)
+        data = mjx.make_data(self.sys).replace(qpos=qpos, ctrl=ctrl_from_action(target))
+        # Positions only: every step recomputes the rest, and a full mjx.forward here would double
+        # what jit(reset) compiles.
+        data = mjx.kinematics(self.sys, data)
+        reward, success = T.score(poses)
+        info = {"rng": rng, "step": jnp.int32(0), "target": target}
+        obs = observation(self.sys, qpos, self.image_shape, self.supersample)
+        metrics = {"success": success.astype(jnp.float32), "invalid_action": jnp.float32(0)}
+        return State(data, obs, reward, success.astype(jnp.float32), metrics, info)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        check_action(action)
+        if action.shape != (C.ACTION_SIZE,):
+            raise ValueError(
+                f"AlohaEnv.step takes one action [{C.ACTION_SIZE}] (vmap for batches), got "
+                f"{action.shape}"
+            )
+        low, high = jnp.asarray(C.ACTION_LOW), jnp.asarray(C.ACTION_HIGH)
+        valid = jnp.all(jnp.isfinite(action) & (action >= low) & (action <= high))
+        target = next_target(state.info["target"], action)
+        data = physics_step(self.sys, state.pipeline_state, ctrl_from_action(target))
+        poses = object_poses(data.qpos)
+        reward, success = T.score(poses)
+        info = dict(state.info, step=state.info["step"] + 1, target=target)
+        obs = observation(self.sys, data.qpos, self.image_shape, self.supersample)
+        metrics = {
+            "success": success.astype(jnp.float32),
+            "invalid_action": 1.0 - valid.astype(jnp.float32),
+        }
+        return State(data, obs, reward, success.astype(jnp.float32), metrics, info)
+
+
+def physics_step(sys: mjx.Model, data: mjx.Data, ctrl: jax.Array) -> mjx.Data:
+    """One control step: N_SUBSTEPS physics steps toward `ctrl` [16], in a lax.scan."""
+    data = data.replace(ctrl=ctrl)
+
+    def substep(d, _):
+        return mjx.step(sys, d), None
+
+    data, _ = jax.lax.scan(substep, data, None, length=C.N_SUBSTEPS)
+    return data
+
+
+# ---------------------------------------------------------------- the C-engine route (CPU)
+
+
+class CEngine:
+    """Batched stepping of an MJCF with MuJoCo's C engine (numpy in, numpy out).
+
+    Each call runs `n_substeps` physics steps per world from (qpos, qvel) with a fixed control,
+    over `num_threads` threads (`mujoco.rollout`)."""
+
+    def __init__(self, model=None, n_substeps=C.N_SUBSTEPS, num_threads: int | None = None):
+        from mujoco import rollout
+
+        self._rollout = rollout
+        self.model = mj_model() if model is None else model
+        self.n_substeps = n_substeps
+        self.num_threads = num_threads or max(1, os.cpu_count() or 1)
+        self._datas = [mujoco.MjData(self.model) for _ in range(self.num_threads)]
+        self._nstate = mujoco.mj_stateSize(self.model, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        # The full physics state is [time, qpos, qvel, act, plugin state].
+        self._qpos_at = mujoco.mj_stateSize(self.model, mujoco.mjtState.mjSTATE_TIME)
+        self._qvel_at = self._qpos_at + self.model.nq
+
+    def step(self, qpos: np.ndarray, qvel: np.ndarray, ctrl: np.ndarray):
+        """qpos [N, nq], qvel [N, nv], ctrl [N, nu] -> (qpos, qvel) after one control step."""
+        n, nq, nv = qpos.shape[0], self.model.nq, self.model.nv
+        state = np.zeros((n, self._nstate))
+        state[:, self._qpos_at : self._qpos_at + nq] = qpos
+        state[:, self._qvel_at : self._qvel_at + nv] = qvel
+        ctrl = np.repeat(np.asarray(ctrl, np.float64)[:, None, :], self.n_substeps, axis=1)
+        out, _ = self._rollout.rollout(
+            self.model,
+            self._datas[: min(self.num_threads, n)],
+            state,
+            ctrl,
+            nstep=self.n_substeps,
+        )
+        last = out[:, -1]
+        return (
+            last[:, self._qpos_at : self._qpos_at + nq].astype(np.float32),
+            last[:, self._qvel_at : self._qvel_at + nv].astype(np.float32),
+        )

@@ -79,6 +79,16 @@ def bench_ray(n, shape, supersample):
     return n * len(C.CAMERAS) / seconds
 
 
+def gl_implementation() -> str:
+    """The OpenGL renderer behind MuJoCo's context (e.g. Mesa's llvmpipe, a CPU rasteriser)."""
+    from OpenGL import GL
+
+    renderer = GLRenderer(1, 1)
+    name = GL.glGetString(GL.GL_RENDERER).decode()
+    renderer.close()
+    return name
+
+
 def bench_gl(n, shape):
     renderer = GLRenderer(*shape)
     qpos = _qpos(n)
@@ -113,8 +123,14 @@ def main(argv=None):
         rows.append({"row": name, "batch": batch, "per_s": per_s, "unit": unit})
         print(f"{name:18s} {batch:6d} {per_s:12.1f}  {unit}/s", flush=True)
         if args.out:
-            save_json(args.out, {"device": device_name, "rows": rows}, indent=2)
+            info = {"device": device_name, "gl": gl, "command": "python -m envs.aloha_bench"}
+            save_json(args.out, {**info, "args": vars(args), "rows": rows}, indent=2)
 
+    try:
+        gl = gl_implementation()
+    except Exception as e:  # no OpenGL context on this machine
+        gl = f"unavailable ({type(e).__name__}: {e})"
+    print(f"MuJoCo GL: {gl}")
     h, w = C.IMAGE_SHAPE
     for n in batches:
         for threads in sorted({1, os.cpu_count() or 1}):
@@ -123,10 +139,8 @@ def main(argv=None):
             record("MJX step", n, bench_mjx(n, args.steps), "world steps")
         for ss in (1, 2):
             record(f"ray {h}x{w} ss{ss}", n, bench_ray(n, (h, w), ss), "frames")
-        try:
+        if not gl.startswith("unavailable"):
             record(f"GL {h}x{w}", n, bench_gl(n, (h, w)), "frames")
-        except Exception as e:  # no OpenGL context on this machine
-            print(f"GL {h}x{w}: unavailable ({type(e).__name__}: {e})")
 
 
 if __name__ == "__main__":

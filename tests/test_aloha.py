@@ -19,7 +19,14 @@ import pytest
 from envs import aloha as A
 from envs import aloha_constants as C
 from envs import aloha_tasks as T
-from envs.aloha_expert import gripper_rotation, solve_grasp_ik, solve_ik, top_down
+from envs.aloha_expert import (
+    gripper_rotation,
+    plan_substeps,
+    run_episode,
+    solve_grasp_ik,
+    solve_ik,
+    top_down,
+)
 from envs.aloha_render import camera_rays, project
 from envs.aloha_scene import WALL_CLEARANCE, mj_model, wall_plates
 
@@ -214,6 +221,40 @@ def test_a_full_stack_stands_and_scores_100():
     assert moved[:4].max() < 5e-3, f"containers moved {moved[:4]}"  # utensils settle onto rims
 
 
+def test_expert_stacks_the_kitchen_with_a_label_per_sub_step():
+    """On a layout every arm can serve (each target within reach of the arm on its object's side),
+    the scripted expert does the five placements in order, one labelled sub-step each."""
+    poses = _far_layout()
+    poses[:4, :2] = [(-0.24, 0.08), (-0.02, 0.05), (-0.2, -0.13), (0.2, -0.08)]
+    poses[4:, :2] = [(0.3, 0.15), (0.32, -0.16)]
+    steps = plan_substeps(poses)
+    assert [(s.obj, s.target, s.arm) for s in steps] == [
+        (0, 1, "left"),
+        (2, 0, "left"),
+        (3, 0, "right"),
+        (4, 2, "right"),
+        (5, 3, "right"),
+    ]
+    ep = run_episode(poses, steps=steps)
+    assert ep["texts"] == [
+        "put the red bowl in the blue bowl",
+        "put the green cup in the red bowl",
+        "put the yellow cup in the red bowl",
+        "put the spoon in the green cup",
+        "put the fork in the yellow cup",
+    ]
+    assert ep["action"].shape == (len(ep["instruction"]), 14) and len(ep["qpos"]) == len(
+        ep["reward"]
+    )
+    A.check_action(ep["action"])  # the expert's actions are valid
+    np.testing.assert_array_equal(np.unique(ep["instruction"]), np.arange(5))
+    assert np.all(np.diff(ep["instruction"]) >= 0), "sub-steps follow each other"
+    assert ep["ik_error"].max() < 5e-3
+    # Each sub-step adds its placement: 20 points after each.
+    ends = np.flatnonzero(np.diff(np.r_[ep["instruction"], -1])) + 1
+    np.testing.assert_array_equal(ep["reward"][ends], [20.0, 40.0, 60.0, 80.0, 100.0])
+
+
 # ---------------------------------------------------------------- MJX (one compile)
 
 _STEPS = 15  # 0.3 s
@@ -260,16 +301,16 @@ def mjx_rollout():
 
 
 def test_mjx_and_c_engine_agree_on_free_motion(mjx_rollout):
-    """Stated tolerance: arm joints within 0.01 rad and objects within 2 mm over 0.3 s of a fixed
-    target (the arms swing by up to half a radian; the pads touch nothing)."""
+    """Stated tolerance: arm joints within 1e-3 rad and objects within 1 mm over 0.3 s of a fixed
+    target (the arms swing by up to half a radian, the pads touch nothing, objects rest)."""
     r = mjx_rollout
     for w in range(2):
         c_qpos = _c_rollout(r["layouts"][w], r["actions"][w])
         m_qpos = r["qpos"][w]
         assert np.abs(c_qpos[-1, A.ARM_QPOS] - C.HOME_ACTION[np.r_[0:6, 7:13]]).max() > 0.3
-        np.testing.assert_allclose(m_qpos[:, :16], c_qpos[:, :16], atol=1e-2)
+        np.testing.assert_allclose(m_qpos[:, :16], c_qpos[:, :16], atol=1e-3)
         np.testing.assert_allclose(
-            A.object_poses(m_qpos)[..., :3], A.object_poses(c_qpos)[..., :3], atol=2e-3
+            A.object_poses(m_qpos)[..., :3], A.object_poses(c_qpos)[..., :3], atol=1e-3
         )
 
 

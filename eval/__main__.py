@@ -244,6 +244,8 @@ class Runner:
         }
         if kind == "execution":
             s["loop"] = dataclasses.asdict(loop)
+        if kind == "video":  # a plan's verdict is the judge's
+            s["judge"] = self.probe().digest()
         if method in PLANNER_METHODS:
             s["plan"] = dataclasses.asdict(plan)
         return s

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import hashlib
 import json
 import os
 import time
@@ -124,6 +125,16 @@ class StateProbe:
         x = jnp.asarray(images, jnp.float32) / (255.0 if images.dtype == np.uint8 else 1.0)
         positions, logits = self._apply(self.params, x)
         return np.asarray(positions) * _HALF + _CENTRE, np.asarray(jax.nn.sigmoid(logits))
+
+    def digest(self) -> str:
+        """16 hex digits of a hash over the params and settings: a retrained judge gives another,
+        so plan verdicts stored under the old one are not reused."""
+        h = hashlib.sha256(repr((self.image_shape, self.width, _FORMAT)).encode())
+        for path, leaf in jax.tree_util.tree_leaves_with_path(self.params):
+            array = np.asarray(leaf)
+            h.update(f"{jax.tree_util.keystr(path)} {array.dtype} {array.shape}".encode())
+            h.update(np.ascontiguousarray(array).tobytes())
+        return h.hexdigest()[:16]
 
     def predict(self, images) -> np.ndarray:
         return self._outputs(images)[0]

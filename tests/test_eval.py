@@ -429,3 +429,15 @@ def test_planner_flags_are_defined_once_from_plan_config():
         PC.parse_overrides(["horizon=x"], PlanConfig)
     with pytest.raises(ValueError, match="unknown setting field 'beam'"):
         PC.parse_overrides(["beam=2"], PlanConfig)
+
+
+def test_stored_plan_verdicts_are_keyed_by_the_judge(models, probe, tmp_path):
+    from eval.__main__ import Runner, parse_args
+
+    other = J.StateProbe(jax.tree.map(lambda p: p + 0.01, probe.params), probe.image_shape, 16)
+    keys = []
+    for judge in (probe, probe, other):
+        path = judge.save(str(tmp_path / f"judge{len(keys)}.npz"))
+        args = parse_args(["--random-models", "--out", str(tmp_path), "--judge", path])
+        keys.append(Runner(args, models).settings("video", "vlp", LoopConfig(), PLAN)["judge"])
+    assert keys[0] == keys[1] != keys[2]

@@ -2,12 +2,14 @@
 whether the frame is a valid board at all; a plan succeeds when one of its valid frames satisfies
 the goal by the probed positions.
 
-This replaces the paper's human raters for Table 1 (video-plan accuracy). The probe is a small
-conv net with two heads, image -> 8 block (x, y) positions and image -> validity logit, trained on
-frames rendered by the environment's own renderer: random layouts (`envs.tabletop.sample_layout`)
-mixed, block by block, with layouts that solve a task (blocks on the centre line, pairs side by
-side, blocks in a corner), so the probe sees solved, partly solved and unsolved boards. No dataset
-is needed.
+This replaces the paper's human raters for Table 1 (video-plan accuracy). The probe (`ProbeNet`)
+finds each block as a keypoint: full-resolution convs give one heatmap per block, and the block's
+position is the soft-argmax of its heatmap over the pixel centres' board coordinates; a validity
+head reads the keypoints' heatmap statistics and how close each keypoint is to the nearest other.
+It is trained on frames rendered by the environment's own renderer: random layouts
+(`envs.tabletop.sample_layout`) mixed, block by block, with layouts that solve a task (blocks on
+the centre line, pairs side by side, blocks in a corner), so the probe sees solved, partly solved
+and unsolved boards. No dataset is needed.
 
 Why a validity head: a position regressor always answers 8 positions, so an empty board or the
 average of many boards (which a diffusion model can produce) got probed positions that solved the
@@ -16,8 +18,9 @@ of a video model is) against the degenerate kinds in `DEGENERATE`: blank boards 
 constant colour), blurred boards (Gaussian blur of 1.5 px or more), averaged boards (the mean of 3
 to 64 boards), mixed boards (two boards blended), noisy boards (Gaussian noise of 0.15 or more),
 partly erased boards (1 to 7 blocks removed or faded to under 40%) and faded frames (the whole
-board blended toward an empty board or a flat colour). A frame is valid when the head's
-probability exceeds `VALID_THRESHOLD`.
+board blended toward an empty board or a flat colour). Training draws erased boards more often,
+half of them with a single block removed (the hardest kind); the held-out report draws every kind
+and every count evenly. A frame is valid when the head's probability exceeds `VALID_THRESHOLD`.
 
     python -m eval.judge --out results/judge.npz --steps 3000 --batch 64   (make judge)
         trains, validates and saves the judge; writes results/judge.json: success agreement with
@@ -56,6 +59,10 @@ _HALF = np.array([(C.X_MAX - C.X_MIN) / 2, (C.Y_MAX - C.Y_MIN) / 2], np.float32)
 DEGENERATE = ("blank", "blurred", "averaged", "mixed", "noisy", "erased", "faded")
 KINDS = ("clean",) + DEGENERATE
 VALID_THRESHOLD = 0.5
+# The training mix: erased boards drawn this many times as often as each other degenerate kind,
+# and this share of them with exactly one block removed.
+_TRAIN_KIND_WEIGHT = {"erased": 3.0}
+_TRAIN_ONE_REMOVED = 0.5
 _FORMAT = 3  # saved-judge format: 1 had no validity head, 2 regressed positions from a dense layer
 
 
@@ -235,11 +242,13 @@ def sample_frames(rng, num: int, image_shape=(24, 40), supersample: int = 2):
 _OFF_BOARD = jnp.array([10.0, 10.0, 0.0], jnp.float32)
 
 
-def board_renders(rng, image_shape, supersample):
-    """One board rendered clean, with 1 to 7 of its blocks removed, and with none of them."""
-    k_layout, k_count, k_perm = jax.random.split(rng, 3)
+def board_renders(rng, image_shape, supersample, one_removed: float = 0.0):
+    """One board rendered clean, with 1 to 7 of its blocks removed (uniformly many; exactly one
+    with probability `one_removed`), and with none of them."""
+    k_layout, k_count, k_perm, k_one = jax.random.split(rng, 4)
     poses, pusher, task_id, argument = _layout(k_layout)
     count = jax.random.randint(k_count, (), 1, C.NUM_BLOCKS)
+    count = jnp.where(jax.random.uniform(k_one) < one_removed, 1, count)
     removed = jax.random.permutation(k_perm, C.NUM_BLOCKS) < count
     draw = lambda p: render(
         p, pusher, height=image_shape[0], width=image_shape[1], supersample=supersample
@@ -295,14 +304,18 @@ def degrade(rng, clean, erased, blank, kinds):
     return jnp.round(jnp.clip(out, 0.0, 1.0) * 255.0) / 255.0
 
 
-@functools.partial(jax.jit, static_argnames=("num", "image_shape", "supersample", "clean_share"))
-def _judge_frames(rng, kind, num, image_shape, supersample, clean_share):
+@functools.partial(
+    jax.jit, static_argnames=("num", "image_shape", "supersample", "clean_share", "train")
+)
+def _judge_frames(rng, kind, num, image_shape, supersample, clean_share, train):
     k_boards, k_kind, k_pick, k_degrade = jax.random.split(rng, 4)
-    renders = jax.vmap(lambda k: board_renders(k, image_shape, supersample))(
+    one_removed = _TRAIN_ONE_REMOVED if train else 0.0
+    renders = jax.vmap(lambda k: board_renders(k, image_shape, supersample, one_removed))(
         jax.random.split(k_boards, num)
     )
     clean, erased, blank = (r.astype(jnp.float32) / 255.0 for r in renders[:3])
-    degenerate = jax.random.randint(k_pick, (num,), 1, len(KINDS))
+    weights = np.array([_TRAIN_KIND_WEIGHT.get(k, 1.0) if train else 1.0 for k in DEGENERATE])
+    degenerate = 1 + jax.random.choice(k_pick, len(DEGENERATE), (num,), p=weights / weights.sum())
     drawn = jnp.where(jax.random.uniform(k_kind, (num,)) < clean_share, 0, degenerate)
     kinds = jnp.where(kind < 0, drawn, kind).astype(jnp.int32)
     images = degrade(k_degrade, clean, erased, blank, kinds)
@@ -316,17 +329,20 @@ def sample_judge_frames(
     supersample: int = 2,
     kind: str | None = None,
     clean_share: float = 0.5,
+    train: bool = False,
 ):
     """Frames for training and testing the judge: images f32 [num, H, W, 3] in [0, 1], poses
     [num, 8, 3], task id and argument (int32 [num]) of each frame's board, and its kind (int32
     [num], index into KINDS; 0 = clean, the only valid kind). kind=None draws clean frames with
     probability `clean_share` and the degenerate kinds evenly otherwise; a name gives only that
-    kind. Jit-able in rng (one compilation serves every kind)."""
+    kind. Jit-able in rng (one compilation serves every kind). `train` draws the training mix:
+    erased boards more often, and half of them with one block removed (the hardest case: a
+    single missing block); held-out validation uses the even mix."""
     if kind is not None and kind not in KINDS:
         raise ValueError(f"unknown frame kind {kind!r}; known: {', '.join(KINDS)}")
     index = -1 if kind is None else KINDS.index(kind)
     return _judge_frames(
-        rng, jnp.int32(index), num, tuple(image_shape), supersample, float(clean_share)
+        rng, jnp.int32(index), num, tuple(image_shape), supersample, float(clean_share), train
     )
 
 
@@ -353,7 +369,7 @@ def train_probe(
 
     @jax.jit
     def update(params, opt, key):
-        images, poses, _, _, kinds = sample_judge_frames(key, batch, image_shape)
+        images, poses, _, _, kinds = sample_judge_frames(key, batch, image_shape, train=True)
         target = (poses[..., :2] - _CENTRE) / _HALF
         valid = (kinds == 0).astype(jnp.float32)
 

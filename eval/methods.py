@@ -10,6 +10,8 @@ Each `<method>(models, loop, plan_config) -> Replanner`; `replanner(name, ...)` 
   text_planner  the VLM policy's sampled text action, executed for `loop.text_steps` steps by the
                 language policy trained on short instructions, then a new text action.
   expert        the scripted expert on ground-truth poses (the upper bound).
+  noop          zero actions for the whole budget: the board as it starts (the trivial
+                baseline; a method that moves no block scores what it scores).
 
 `plan_video(name, ...)` gives the video plan of a video method without executing it (Table 1).
 """
@@ -29,7 +31,7 @@ from plan.config import PlanConfig
 from plan.search import frames_to_uint8
 from plan.search import plan as vlp_plan
 
-METHODS = ("expert", "unipi", "lava_bc", "text_planner", "vlp_no_value", "vlp")
+METHODS = ("expert", "noop", "unipi", "lava_bc", "text_planner", "vlp_no_value", "vlp")
 VIDEO_METHODS = ("unipi", "vlp_no_value", "vlp")
 
 
@@ -163,8 +165,19 @@ def expert(models: EvalModels, loop: LoopConfig, plan_config: PlanConfig) -> Rep
     return replan
 
 
+def noop(models: EvalModels, loop: LoopConfig, plan_config: PlanConfig) -> Replanner:
+    """Zero actions for the whole budget."""
+
+    def replan(env, obs, rng) -> Chunk:
+        zeros = np.zeros((env.num_envs, 2), np.float32)
+        return Chunk(loop.max_steps, lambda i, o: zeros)
+
+    return replan
+
+
 _REGISTRY = {
     "expert": expert,
+    "noop": noop,
     "unipi": unipi,
     "lava_bc": lava_bc,
     "text_planner": text_planner,

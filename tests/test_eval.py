@@ -91,6 +91,9 @@ def test_closed_loop_runs_every_method(models, method):
     assert res.record["executed"].shape == (6, 24, 40, 3)
     expected_chunks = {"vlp": 2, "vlp_no_value": 2, "unipi": 2, "text_planner": 2}
     assert res.replans == expected_chunks.get(method, 1)
+    if method == "noop":  # the trivial baseline leaves the board as it was
+        first = T.score(env.task_id, env.argument, env.reset(0)["block_poses"])[0]
+        np.testing.assert_allclose(res.reward, np.asarray(first), atol=1e-4)
 
 
 @pytest.mark.parametrize("extraction", EXTRACTIONS)

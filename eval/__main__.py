@@ -317,7 +317,7 @@ def _about(args, runner: Runner, kind: str, extra: str = "") -> list[str]:
     lines = [
         f"Command: `python -m eval {' '.join(shlex.quote(a) for a in args.argv)}`",
         f"Models: {runner.source}; seed {args.seed}; hardware: {device.platform} "
-        f"({device.device_kind}); physics backend {args.backend}.",
+        f"({device.device_kind}), {os.cpu_count()} CPU cores; physics backend {args.backend}.",
         f"Budget: {args.budget_name}.",
     ]
     if kind in ("video", "sweep"):

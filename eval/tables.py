@@ -106,6 +106,7 @@ def summarize_execution(records: Iterable[Mapping]) -> dict:
     n = len(records)
     successes = sum(bool(r["success"]) for r in records)
     mean, lo, hi = mean_ci([r["reward"] for r in records])
+    lo, hi = max(lo, 0.0), min(hi, 100.0)  # the reward's range bounds its interval
     c_lo, c_hi = wilson(successes, n)
     return {
         "reward": mean,

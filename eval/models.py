@@ -92,18 +92,29 @@ class EvalModels:
         Retrained models in the same workdir give another digest, so results stored for the
         old ones are never taken for theirs."""
         h = hashlib.sha256()
+
+        def params(tree):
+            for path, leaf in jax.tree_util.tree_leaves_with_path(tree):
+                array = np.asarray(leaf)
+                h.update(f"{jax.tree_util.keystr(path)} {array.dtype} {array.shape}".encode())
+                h.update(np.ascontiguousarray(array).tobytes())
+
         for field in dataclasses.fields(self):
             part = getattr(self, field.name)
             h.update(f"[{field.name}]".encode())
             if part is None:
                 continue
-            if not isinstance(part, Part):  # a setting such as frame_stride
+            if isinstance(part, Part):
+                params(part.params)
+                h.update(f"spacing {getattr(part, 'spacing', None)}".encode())
+            elif isinstance(part, Bundle):
+                # What the planner computes with; never a repr, which holds the addresses of
+                # the bundle's functions and so differs from process to process.
+                params(part.params)
+                words = getattr(part.tokenizer, "words", None)
+                h.update(repr((words, part.goal_len, part.image_shape, part.clip_len)).encode())
+            else:  # a setting such as frame_stride
                 h.update(repr(part).encode())
-                continue
-            for path, leaf in jax.tree_util.tree_leaves_with_path(part.params):
-                array = np.asarray(leaf)
-                h.update(f"{jax.tree_util.keystr(path)} {array.dtype} {array.shape}".encode())
-                h.update(np.ascontiguousarray(array).tobytes())
         return h.hexdigest()[:16]
 
     def need(self, *names: str) -> None:

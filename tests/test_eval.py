@@ -444,3 +444,22 @@ def test_stored_plan_verdicts_are_keyed_by_the_judge(models, probe, tmp_path):
         args = parse_args(["--random-models", "--out", str(tmp_path), "--judge", path])
         keys.append(Runner(args, models).settings("video", "vlp", LoopConfig(), PLAN)["judge"])
     assert keys[0] == keys[1] != keys[2]
+
+
+def test_models_digest_is_the_same_in_every_process():
+    """The store's key must not depend on the process (a bundle's functions have addresses)."""
+    import subprocess
+    import sys
+
+    from eval.models import random_models
+
+    code = "from eval.models import random_models; print(random_models(0).digest())"
+    other = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout.split()[-1]
+    models = random_models(0)
+    assert models.digest() == other
+    rewrapped = dataclasses.replace(
+        models, bundle=dataclasses.replace(models.bundle, propose_fn=lambda *a: None)
+    )
+    assert rewrapped.digest() == other

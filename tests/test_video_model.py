@@ -1,4 +1,5 @@
-"""Video diffusion model: configs, sampler contract, overfitting a batch, SR stage, input checks."""
+"""Video diffusion model: configs, sampler contract, overfitting a batch, SR stage, input checks,
+clip metrics."""
 
 import jax
 import jax.numpy as jnp
@@ -6,7 +7,8 @@ import numpy as np
 import optax
 import pytest
 
-from vlp_jax.models import video
+from vlp_jax import metrics
+from vlp_jax.models import superres, video
 
 N, L = 2, 6
 
@@ -43,14 +45,14 @@ def _batch(config, batch=N):
 def test_configs_and_size(config, params):
     for name in video.CONFIG_NAMES:
         assert video.video_config(name).frames in (4, 8, 16)
-    for name in video.SR_CONFIG_NAMES:
-        sr = video.superres_config(name)
+    for name in superres.CONFIG_NAMES:
+        sr = superres.superres_config(name)
         assert (sr.height, sr.width) == (2 * sr.low_height, 2 * sr.low_width)
     assert video.video_config("paper").frames == 16
     with pytest.raises(ValueError, match="tiny"):
         video.video_config("huge")
     with pytest.raises(ValueError, match="tiny"):
-        video.superres_config("huge")
+        superres.superres_config("huge")
     n_params = sum(x.size for x in jax.tree.leaves(params))
     assert 1e5 < n_params < 1e6
     assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(params))
@@ -92,25 +94,25 @@ def test_adam_overfits_a_fixed_batch(config, params):
 
 
 def test_superres_shapes(config):
-    sr_config = video.superres_config("tiny")
-    sr_params = video.sr_init(sr_config, jax.random.key(6))
+    sr_config = superres.superres_config("tiny")
+    sr_params = superres.sr_init(sr_config, jax.random.key(6))
     k1, k2 = jax.random.split(jax.random.key(7))
     s, h, w = sr_config.frames, sr_config.low_height, sr_config.low_width
     low = jax.random.uniform(k1, (1, s, h, w, 3))  # [1, S, h, w, 3]
     high = jax.random.uniform(k2, (1, s, 2 * h, 2 * w, 3))  # [1, S, 2h, 2w, 3]
     text = jnp.array([[1, 5, 2]], jnp.int32)
     batch = {"low_clip": low, "clip": high, "text": text}
-    value, metrics = jax.jit(lambda k: video.sr_loss(sr_params, sr_config, batch, k))(
+    value, aux = jax.jit(lambda k: superres.sr_loss(sr_params, sr_config, batch, k))(
         jax.random.key(8)
     )
-    assert value.shape == () and np.isfinite(float(value)) and "v_mse" in metrics
-    out = jax.jit(lambda k: video.sr_sample(sr_params, sr_config, k, low, text, 2, 1.0))(
+    assert value.shape == () and np.isfinite(float(value)) and "v_mse" in aux
+    out = jax.jit(lambda k: superres.sr_sample(sr_params, sr_config, k, low, text, 2, 1.0))(
         jax.random.key(9)
     )
     assert out.shape == (1, s, 2 * h, 2 * w, 3)
     assert float(out.min()) >= 0.0 and float(out.max()) <= 1.0
     with pytest.raises(ValueError, match="superres_config"):
-        video.sr_init(config, jax.random.key(0))
+        superres.sr_init(config, jax.random.key(0))
 
 
 def test_bad_inputs_raise(config, params):
@@ -121,38 +123,38 @@ def test_bad_inputs_raise(config, params):
         video.sample(params, config, key, uint8_frames, b["text"], 2, 1.0)
     with pytest.raises(ValueError, match="shape"):
         video.sample(params, config, key, b["clip"], b["text"], 2, 1.0)  # rank 5, not 4
-    with pytest.raises(ValueError, match="does not match"):
+    with pytest.raises(ValueError, match="batch sizes differ"):
         video.sample(params, config, key, b["first_frame"], b["text"][:1], 2, 1.0)
     with pytest.raises(ValueError, match="shape"):
         video.sample(params, config, key, b["first_frame"][:, :12], b["text"], 2, 1.0)
-    with pytest.raises(ValueError, match="max_len"):
+    with pytest.raises(ValueError, match=f"<= {config.text.max_len}"):
         long_text = jnp.ones((N, config.text.max_len + 1), jnp.int32)
         video.sample(params, config, key, b["first_frame"], long_text, 2, 1.0)
     with pytest.raises(ValueError, match="int32"):
         video.sample(params, config, key, b["first_frame"], b["text"].astype(jnp.float32), 2, 1.0)
     with pytest.raises(ValueError, match="shape"):
         video.loss(params, config, {**b, "clip": b["clip"][:, :2]}, key)  # too few frames
-    with pytest.raises(ValueError, match="shape"):
-        video.loss(params, config, {**b, "clip": b["clip"][:1]}, key)  # batch mismatch
-    with pytest.raises(ValueError, match="missing 'text'"):
+    with pytest.raises(ValueError, match="batch sizes differ"):
+        video.loss(params, config, {**b, "clip": b["clip"][:1]}, key)
+    with pytest.raises(ValueError, match=r"lacks \['text'\]"):
         video.loss(params, config, {"first_frame": b["first_frame"], "clip": b["clip"]}, key)
     with pytest.raises(ValueError, match="video_config"):
-        video.init(video.superres_config("tiny"), key)
+        video.init(superres.superres_config("tiny"), key)
 
 
 def test_metrics():
     a = jnp.full((2, 3, 16, 16, 3), 0.5)  # [N, S, H, W, 3]
-    np.testing.assert_allclose(video.psnr(a, a + 0.1), 20.0, rtol=1e-4)
-    assert video.psnr(a, a).shape == (2,)
+    np.testing.assert_allclose(metrics.psnr(a, a + 0.1), 20.0, rtol=1e-4)
+    assert metrics.psnr(a, a).shape == (2,)
     noisy = jnp.clip(a + 0.2 * jax.random.normal(jax.random.key(0), a.shape), 0, 1)
-    s_same, s_noisy = video.ssim(a, a), video.ssim(a, noisy)
+    s_same, s_noisy = metrics.ssim(a, a), metrics.ssim(a, noisy)
     assert s_same.shape == (2,)
     np.testing.assert_allclose(s_same, 1.0, atol=1e-5)
     assert bool(jnp.all(s_noisy < 0.9))
     with pytest.raises(ValueError, match="equal shapes"):
-        video.psnr(a, a[:1])
+        metrics.psnr(a, a[:1])
     with pytest.raises(ValueError, match="float"):
-        video.ssim(a.astype(jnp.uint8), a.astype(jnp.uint8))
+        metrics.ssim(a.astype(jnp.uint8), a.astype(jnp.uint8))
 
 
 def test_flops_per_sample(config):
@@ -160,6 +162,30 @@ def test_flops_per_sample(config):
     # Lower bound: the first and last 3x3 convs alone, over every pixel of every frame.
     pixels = config.frames * config.height * config.width
     assert flops > 2 * pixels * 9 * (6 * config.base_width + config.base_width * 3)
+
+
+def test_every_stage_and_architecture_traces_at_its_shapes(config):
+    """Init, loss and sampler of the U-Net and patch-transformer base stages and of the
+    super-resolution stage, evaluated abstractly (shapes only, nothing compiled); the slow tests
+    run them."""
+    key = jax.random.key(0)
+    for c in (config, _small_dit_config()):
+        b = _batch(c, batch=1)
+        params = jax.eval_shape(lambda c=c: video.init(c, key))
+        value, aux = jax.eval_shape(lambda p, c=c, b=b: video.loss(p, c, b, key), params)
+        clips = jax.eval_shape(
+            lambda p, c=c, b=b: video.sample(p, c, key, b["first_frame"], b["text"], 2, 2.0), params
+        )
+        assert value.shape == () and "v_mse" in aux and clips.shape == b["clip"].shape
+    sr = superres.superres_config("tiny")
+    low = jnp.zeros((1, sr.frames, sr.low_height, sr.low_width, 3))  # [1, S, h, w, 3]
+    high = jnp.zeros((1, sr.frames, sr.height, sr.width, 3))  # [1, S, 2h, 2w, 3]
+    text = jnp.array([[1, 5, 2]], jnp.int32)
+    params = jax.eval_shape(lambda: superres.sr_init(sr, key))
+    batch = {"low_clip": low, "clip": high, "text": text}
+    value, _ = jax.eval_shape(lambda p: superres.sr_loss(p, sr, batch, key), params)
+    out = jax.eval_shape(lambda p: superres.sr_sample(p, sr, key, low, text, 2, 1.0), params)
+    assert value.shape == () and out.shape == high.shape
 
 
 def _small_dit_config():

@@ -22,7 +22,7 @@ import ml_collections
 import numpy as np
 
 from train import common, loop
-from vlp_jax import data, viz
+from vlp_jax import data, metrics, viz
 from vlp_jax.models import video
 from vlp_jax.models.layers import to_float_images
 
@@ -68,20 +68,20 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
         )[0]
         # The trivial baseline: the first frame held for the whole clip.
         copy = jnp.broadcast_to(to_float_images(batch["first_frame"])[:, None], truth.shape)
-        metrics = {
-            "psnr": video.psnr(clips, truth).mean(),
-            "ssim": video.ssim(clips, truth).mean(),
-            "copy_first_psnr": video.psnr(copy, truth).mean(),
-            "copy_first_ssim": video.ssim(copy, truth).mean(),
+        scores = {
+            "psnr": metrics.psnr(clips, truth).mean(),
+            "ssim": metrics.ssim(clips, truth).mean(),
+            "copy_first_psnr": metrics.psnr(copy, truth).mean(),
+            "copy_first_ssim": metrics.ssim(copy, truth).mean(),
             "loss": loss,
         }
-        return clips, metrics
+        return clips, scores
 
     def eval_fn(params, ema_params, step):
         del params
-        clips, metrics = evaluate(ema_params, held, jax.random.key(config.seed))
+        clips, scores = evaluate(ema_params, held, jax.random.key(config.seed))
         _write_samples(os.path.join(workdir, "samples.gif"), held, clips, held_texts, step)
-        return {k: float(v) for k, v in metrics.items()}
+        return {k: float(v) for k, v in scores.items()}
 
     return loop.train_and_evaluate(
         config,

@@ -1,6 +1,6 @@
 """A space-time patch transformer denoiser (DiT-style) for the video model.
 
-The same contract as `video.VideoUNet` (v-prediction over clips, conditioned on images by channel
+The same contract as `unet.VideoUNet` (v-prediction over clips, conditioned on images by channel
 concatenation, on the diffusion time and on text), built from the matmuls a CPU runs near its
 peak: each frame is cut into `patch` patches, every patch of every frame is one token, and a
 stack of transformer blocks attends over the whole clip at once (space and time jointly). The
@@ -19,15 +19,7 @@ from typing import Any
 import flax.linen as nn
 import jax.numpy as jnp
 
-from vlp_jax.models.layers import MLP, Attention, film, text_condition
-
-
-def sincos(positions: jnp.ndarray, dim: int) -> jnp.ndarray:
-    """[N] positions -> [N, dim] sin/cos features at geometric frequencies (dim even)."""
-    half = dim // 2
-    freqs = jnp.exp(-jnp.log(10_000.0) * jnp.arange(half, dtype=jnp.float32) / half)  # [half]
-    args = positions.astype(jnp.float32)[:, None] * freqs[None]  # [N, half]
-    return jnp.concatenate([jnp.sin(args), jnp.cos(args)], axis=-1)  # [N, dim]
+from vlp_jax.models.layers import MLP, Attention, film, sincos, text_condition
 
 
 def clip_positions(frames: int, rows: int, cols: int, dim: int) -> jnp.ndarray:

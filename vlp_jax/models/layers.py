@@ -1,4 +1,5 @@
-"""Building blocks shared by every model: transformer blocks, the text encoder, the image encoder.
+"""Building blocks shared by every model: transformer blocks, the text encoder, the image encoder,
+and the input checks every model's public functions make.
 
 All modules are Flax linen and take float inputs; converting uint8 images to float32 in [0, 1]
 happens in each model's public functions, not here. Key masks are bool [B, L] with True = attend.
@@ -28,6 +29,14 @@ def attention_mask(
         causal_mask = nn.make_causal_mask(jnp.ones((batch, query_len), jnp.int32)).astype(bool)
         mask = causal_mask if mask is None else mask & causal_mask
     return mask
+
+
+def sincos(positions: jnp.ndarray, dim: int) -> jnp.ndarray:
+    """[N] positions -> [N, dim] sin/cos features at geometric frequencies (dim even)."""
+    half = dim // 2
+    freqs = jnp.exp(-jnp.log(10_000.0) * jnp.arange(half, dtype=jnp.float32) / half)  # [half]
+    args = positions.astype(jnp.float32)[:, None] * freqs[None]  # [N, half]
+    return jnp.concatenate([jnp.sin(args), jnp.cos(args)], axis=-1)  # [N, dim]
 
 
 def film(h: jnp.ndarray, scale_shift: jnp.ndarray | None) -> jnp.ndarray:
@@ -268,16 +277,31 @@ def to_float_images(images) -> jnp.ndarray:
 
 def check_images(images, image_size: Sequence[int], name: str = "images") -> None:
     """Raises ValueError unless `images` is float [B, H, W, 3] with (H, W) == image_size."""
-    shape, dtype = jnp.shape(images), jnp.result_type(images)
+    h, w = image_size
+    _check_float(images, (None, h, w, 3), name)
+
+
+def check_clips(clips, frames: int, image_size: Sequence[int], name: str = "clips") -> None:
+    """Raises ValueError unless `clips` is float [B, S, H, W, 3] with S == frames and (H, W) ==
+    image_size."""
+    h, w = image_size
+    _check_float(clips, (None, frames, h, w, 3), name)
+
+
+def _check_float(x, shape: tuple[int | None, ...], name: str) -> None:
+    """x must be floating with the given shape (None: any size on that axis, written B)."""
+    got, dtype = tuple(jnp.shape(x)), jnp.result_type(x)
     if dtype == jnp.uint8:
         raise ValueError(
             f"{name}: expected float32 images in [0, 1], got uint8; convert with to_float_images"
         )
     if not jnp.issubdtype(dtype, jnp.floating):
         raise ValueError(f"{name}: expected float32 images in [0, 1], got dtype {dtype}")
-    h, w = image_size
-    if len(shape) != 4 or tuple(shape[1:]) != (h, w, 3):
-        raise ValueError(f"{name}: expected shape [B, {h}, {w}, 3], got {tuple(shape)}")
+    if len(got) != len(shape) or any(
+        want is not None and want != size for want, size in zip(shape, got, strict=False)
+    ):
+        expected = ", ".join("B" if want is None else str(want) for want in shape)
+        raise ValueError(f"{name}: expected shape [{expected}], got {got}")
 
 
 def check_tokens(tokens, max_len: int, name: str = "tokens") -> None:
@@ -295,3 +319,10 @@ def check_batch(**arrays) -> int:
     if len(set(sizes.values())) != 1:
         raise ValueError(f"batch sizes differ: {sizes}")
     return next(iter(sizes.values()))
+
+
+def check_keys(batch, keys, name: str = "batch") -> None:
+    """Raises ValueError naming the `keys` that the dict `batch` lacks."""
+    missing = set(keys) - set(batch)
+    if missing:
+        raise ValueError(f"{name} lacks {sorted(missing)}; got keys {sorted(batch)}")

@@ -25,6 +25,7 @@ from vlp_jax.models.layers import (
     TransformerBlock,
     check_batch,
     check_images,
+    check_keys,
     check_tokens,
 )
 from vlp_jax.text import BOS
@@ -153,9 +154,7 @@ def loss(params, config, batch, rng, train: bool = True):
     metres. Returns (scalar, metrics).
     """
     cond_key = _condition_key(config)
-    missing = {"image", cond_key, "action"} - set(batch)
-    if missing:
-        raise ValueError(f"batch for a {config.kind!r} policy lacks {sorted(missing)}")
+    check_keys(batch, ("image", cond_key, "action"), f"batch for a {config.kind!r} policy")
     _check_inputs(config, batch["image"], batch[cond_key])
     action = batch["action"]
     if jnp.shape(action) != (jnp.shape(batch["image"])[0], config.action_dim):

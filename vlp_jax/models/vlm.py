@@ -26,6 +26,7 @@ from vlp_jax.models.layers import (
     TransformerBlock,
     check_batch,
     check_images,
+    check_keys,
     check_tokens,
 )
 from vlp_jax.text import BOS, EOS, PAD, UNK
@@ -169,9 +170,7 @@ def loss(params, config, batch, rng, train: bool = True):
     batch: image f32 [B, H, W, 3] in [0, 1], goal int32 [B, Lg], action_text int32 [B, La]
     (BOS ... EOS PAD), steps_to_go f32 [B]. Returns (scalar, metrics).
     """
-    missing = {"image", "goal", "action_text", "steps_to_go"} - set(batch)
-    if missing:
-        raise ValueError(f"batch lacks {sorted(missing)}; got keys {sorted(batch)}")
+    check_keys(batch, ("image", "goal", "action_text", "steps_to_go"))
     _check_inputs(config, batch["image"], batch["goal"])
     check_tokens(batch["action_text"], config.action_len, "action_text")
     if jnp.ndim(batch["steps_to_go"]) != 1:

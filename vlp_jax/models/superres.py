@@ -1,0 +1,95 @@
+"""The 2x super-resolution stage of the video model: low_height x low_width clips -> 2x clips.
+
+The same network as the base stage (`vlp_jax.models.video_stage`), conditioned on the
+bilinearly upsampled low-resolution clip (concatenated to every noisy frame along channels)
+instead of the first frame, and on the text. Same sampler contract as `video.sample`; its FLOPs
+come from `video.flops_per_sample` like the base stage's.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+
+from vlp_jax.models import video_stage
+from vlp_jax.models.layers import check_batch, check_clips, check_keys, check_tokens
+
+CONFIG_NAMES = ("tiny", "small", "paper")  # the super-resolution stage has no `cpu` size
+
+
+def superres_config(name: str) -> ml_collections.ConfigDict:
+    """Super-resolution stage config: low_height x low_width clips -> 2x (height x width).
+
+    tiny:  CPU tests, 4 frames, 24x40 -> 48x80, float32.
+    small: one GPU, 8 frames, 24x40 -> 48x80, base width 32, bfloat16 compute.
+    paper: 16 frames, 24x40 -> 48x80, base width 64.
+    """
+    c = video_stage.base_config(name, "superres")
+    c.low_height, c.low_width = 24, 40
+    c.height, c.width = 48, 80
+    if name == "tiny":
+        c.frames = 4
+        c.base_width, c.channel_mult, c.num_res_blocks, c.heads = 16, (1, 2), 1, 2
+        c.text.width, c.text.depth, c.text.heads = 32, 1, 2
+        c.dtype = "float32"
+        c.sample_steps, c.guidance = 8, 1.0
+    elif name == "small":
+        c.frames = 8
+        c.base_width, c.channel_mult, c.num_res_blocks, c.heads = 32, (1, 2, 3, 4), 1, 4
+        c.text.width, c.text.depth, c.text.heads = 128, 2, 4
+        c.dtype = "bfloat16"
+        c.sample_steps, c.guidance = 16, 1.0
+    elif name == "paper":
+        c.frames = 16
+        c.base_width, c.channel_mult, c.num_res_blocks, c.heads = 64, (1, 2, 4, 4), 2, 8
+        c.text.width, c.text.depth, c.text.heads = 256, 4, 8
+        c.dtype = "bfloat16"
+        c.sample_steps, c.guidance = 32, 1.0
+    else:
+        raise ValueError(f"unknown superres config {name!r}; expected one of {CONFIG_NAMES}")
+    video_stage.check_config(c)
+    return c
+
+
+def sr_init(config: ml_collections.ConfigDict, rng: jax.Array) -> dict:
+    """Float32 params of the super-resolution stage."""
+    video_stage.require_stage(config, "superres")
+    return video_stage.init(config, rng)
+
+
+def sr_loss(params, config, batch, rng, train: bool = True):
+    """Diffusion loss of the super-resolution stage -> (scalar, metrics dict).
+
+    batch: "low_clip" f32 [B, S, h, w, 3] in [0, 1] (h, w = config.low_height, low_width),
+    "clip" f32 [B, S, H, W, 3] in [0, 1] (the same frames at 2x), "text" int32 [B, L].
+    """
+    video_stage.require_stage(config, "superres")
+    check_keys(batch, ("low_clip", "clip", "text"))
+    low, clip, text = batch["low_clip"], batch["clip"], batch["text"]
+    check_clips(low, config.frames, (config.low_height, config.low_width), "low_clip")
+    check_clips(clip, config.frames, (config.height, config.width), "clip")
+    check_tokens(text, config.text.max_len, "text")
+    check_batch(low_clip=low, clip=clip, text=text)
+    x0 = clip.astype(jnp.float32) * 2.0 - 1.0  # [B, S, H, W, 3]
+    return video_stage.loss(params, config, x0, _upsample(low, config), text, rng, train)
+
+
+def sr_sample(params, config, rng, low_clips, text_tokens, num_steps: int, guidance: float):
+    """Super-resolve low_clips f32 [N, S, h, w, 3] in [0, 1] -> f32 [N, S, 2h, 2w, 3] in [0, 1].
+
+    Same sampler contract as `video.sample`.
+    """
+    video_stage.require_stage(config, "superres")
+    check_clips(low_clips, config.frames, (config.low_height, config.low_width), "low_clips")
+    check_tokens(text_tokens, config.text.max_len, "text_tokens")
+    check_batch(low_clips=low_clips, text_tokens=text_tokens)
+    cond = _upsample(low_clips, config)  # [N, S, H, W, 3]
+    x0 = video_stage.sample(params, config, rng, cond, text_tokens, num_steps, guidance)
+    return jnp.clip((x0 + 1.0) * 0.5, 0.0, 1.0)
+
+
+def _upsample(low_clips, config):
+    # [B, S, h, w, 3] in [0, 1] -> [B, S, H, W, 3] in [-1, 1]
+    shape = low_clips.shape[:2] + (config.height, config.width, 3)
+    return jax.image.resize(low_clips.astype(jnp.float32), shape, "bilinear") * 2.0 - 1.0

@@ -26,7 +26,7 @@ from plan import search, stand_in
 from plan.config import SETTINGS, PlanConfig
 from plan.reference import plan_reference
 from vlp_jax.files import save_json
-from vlp_jax.flops import best_seconds, matmul_peak
+from vlp_jax.flops import best_seconds, compiled_flops, matmul_peak
 
 PAPER = SETTINGS["video_plans"]  # B=2, A=4, D=4, H=16, 64 DDIM steps
 SWEEP = ((1, 1, 1), (1, 4, 4), (2, 4, 4), (4, 4, 4), (2, 8, 8))
@@ -92,9 +92,7 @@ def bench_config(
         tuple(jax.devices()),
     )
     arguments = (bundle.params, jnp.asarray(f32_images), jnp.asarray(goal_tokens), keys)
-    cost = program.lower(*arguments).compile().cost_analysis()
-    cost = cost[0] if isinstance(cost, list | tuple) else cost
-    xla_flops = float(cost.get("flops", float("nan"))) if cost else float("nan")
+    xla_flops = compiled_flops(program.lower(*arguments).compile())
     model_flops = matmul_flops(jax.make_jaxpr(program)(*arguments).jaxpr)
 
     clips = problems * config.horizon * config.beams * config.text_branch * config.video_branch

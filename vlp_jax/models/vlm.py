@@ -17,9 +17,9 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import ml_collections
-import numpy as np
 import optax
 
+from vlp_jax.flops import compiled_flops
 from vlp_jax.models.layers import (
     ImageEncoder,
     TextEncoder,
@@ -298,10 +298,7 @@ def value_mae(predicted_steps, steps_to_go) -> jnp.ndarray:
 
 
 def _compiled_flops(fn, *args) -> float:
-    cost = jax.jit(fn).lower(*args).compile().cost_analysis()
-    if isinstance(cost, (list, tuple)):  # some jax versions return one dict per computation
-        cost = cost[0]
-    return float(np.asarray(cost["flops"]))
+    return compiled_flops(jax.jit(fn).lower(*args).compile())
 
 
 def flops_per_sample(config, mode: str = "train", batch_size: int = 8) -> float:

@@ -1,7 +1,7 @@
 """Dataset generation: batched expert rollouts written as an RLDS dataset (tensorflow-datasets).
 
-    python -m envs.generate --config tiny  --out data/tiny     # CPU, dozens of episodes, < 1 min
-    python -m envs.generate --config small --out data/small    # one GPU (MJX), thousands, minutes
+    python -m envs.generate --config tiny  --out data/tiny     # CPU, dozens of episodes
+    python -m envs.generate --config small --out data/small    # one GPU (MJX), thousands
     python -m envs.generate --config small --storage flat      # the same, no tensorflow-datasets
 
 `--storage flat` writes the training cache that `vlp_jax.data.load_flat` reads without

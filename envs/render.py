@@ -13,8 +13,8 @@ board's. Everything is elementwise float32 math on the poses, so the image is a 
 rounding at shape boundaries).
 
 Why not a library renderer: MuJoCo's OpenGL renderer does not batch inside jit; the MJWarp batch
-renderer is GPU-only (needs warp). `mjx.ray` batches and is about 2-3x faster per frame on the CPU
-here (one ray per pixel, `make bench`), but it casts against the collision geoms, which are
+renderer is GPU-only (needs warp). `mjx.ray` batches, and is faster per frame on the CPU here
+(one ray per pixel; `make bench` times both), but it casts against the collision geoms, which are
 spheres (planar circle collision is what keeps MJX fast and robust), so it could not draw the cube
 and moon shapes, nor antialias.
 """

@@ -1,13 +1,13 @@
 """Training configs: `get_config(model, name)` for every model at sizes tiny/cpu/small/paper.
 
-    python -m train --model all   --config tiny  --workdir workdirs/tiny    # CPU, a few minutes
+    python -m train --model all   --config tiny  --workdir workdirs/tiny    # CPU
     python -m train --model all   --config small --workdir workdirs/small   # one H100/H200
     python -m train --model video --config small --workdir workdirs/small   # one model
 
 Hardware and time. `tiny`: CPU (2 cores), tens of steps per model; it trains nothing useful and
 exists so the test suite runs the real entry points. `cpu`: the shipped bundle, every model on
 2 CPU cores (`make train CONFIG=cpu`; wall times in results/train_cpu.json). `small`: one H100
-or H200 (step counts not yet tuned on one: `train_summary.json` records the timings). `paper`:
+or H200 (`train_summary.json` in the workdir records the timings). `paper`:
 the paper's model sizes and clip length (16 frames, 64 DDIM steps, guidance 5), multi-GPU.
 
 Each config holds

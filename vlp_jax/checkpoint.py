@@ -12,7 +12,7 @@ Saves are asynchronous; call `manager.wait_until_finished()` before reading what
 Arrays are written replica by replica: a replicated array goes to disk from one of its copies,
 not split into one slice per device. Orbax's replica-parallel default (on CPU) slices every
 array per device with a jitted op per shape, a compilation per distinct leaf shape and a dispatch
-per slice, which made a first save under 8 devices take ~20 s. It is already off by default on
+per slice, which dominates a first save under several devices. It is already off by default on
 GPU.
 """
 

@@ -17,15 +17,16 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import ml_collections
-import numpy as np
 import optax
 
+from vlp_jax.flops import compiled_flops
 from vlp_jax.models.layers import (
     ImageEncoder,
     TextEncoder,
     TransformerBlock,
     check_batch,
     check_images,
+    check_keys,
     check_tokens,
 )
 from vlp_jax.text import BOS, EOS, PAD, UNK
@@ -169,9 +170,7 @@ def loss(params, config, batch, rng, train: bool = True):
     batch: image f32 [B, H, W, 3] in [0, 1], goal int32 [B, Lg], action_text int32 [B, La]
     (BOS ... EOS PAD), steps_to_go f32 [B]. Returns (scalar, metrics).
     """
-    missing = {"image", "goal", "action_text", "steps_to_go"} - set(batch)
-    if missing:
-        raise ValueError(f"batch lacks {sorted(missing)}; got keys {sorted(batch)}")
+    check_keys(batch, ("image", "goal", "action_text", "steps_to_go"))
     _check_inputs(config, batch["image"], batch["goal"])
     check_tokens(batch["action_text"], config.action_len, "action_text")
     if jnp.ndim(batch["steps_to_go"]) != 1:
@@ -299,10 +298,7 @@ def value_mae(predicted_steps, steps_to_go) -> jnp.ndarray:
 
 
 def _compiled_flops(fn, *args) -> float:
-    cost = jax.jit(fn).lower(*args).compile().cost_analysis()
-    if isinstance(cost, (list, tuple)):  # some jax versions return one dict per computation
-        cost = cost[0]
-    return float(np.asarray(cost["flops"]))
+    return compiled_flops(jax.jit(fn).lower(*args).compile())
 
 
 def flops_per_sample(config, mode: str = "train", batch_size: int = 8) -> float:

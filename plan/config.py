@@ -22,6 +22,10 @@ import math
 MAX_GUIDANCE = 100.0
 
 
+# PlanConfig's integer fields (validated as ints; flags of every planner command line).
+_INT_FIELDS = ("beams", "text_branch", "video_branch", "horizon", "replace_every", "ddim_steps")
+
+
 @dataclasses.dataclass(frozen=True)
 class PlanConfig:
     """Budget and sampling settings of Algorithm 1.
@@ -55,14 +59,7 @@ class PlanConfig:
 
     def validate(self) -> PlanConfig:
         """Raises ValueError naming the first bad field; returns self."""
-        for name in (
-            "beams",
-            "text_branch",
-            "video_branch",
-            "horizon",
-            "replace_every",
-            "ddim_steps",
-        ):
+        for name in _INT_FIELDS:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool):
                 raise ValueError(f"PlanConfig.{name} must be an int, got {value!r}")
@@ -153,17 +150,7 @@ def describe(name: str, config: PlanConfig) -> str:
 
 # The PlanConfig fields a command line sets (use_value and the output-shaping fields are flags of
 # their own where a command offers them).
-PLAN_FLAGS = (
-    "beams",
-    "text_branch",
-    "video_branch",
-    "horizon",
-    "replace_every",
-    "ddim_steps",
-    "guidance",
-    "temperature",
-    "value_clip",
-)
+PLAN_FLAGS = _INT_FIELDS + ("guidance", "temperature", "value_clip")
 _HELP = {
     "beams": "B, beams of the search",
     "text_branch": "A, text actions proposed per beam",

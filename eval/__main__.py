@@ -51,6 +51,8 @@ from plan.config import PlanConfig, describe, differences, setting
 from vlp_jax import errors, files, viz
 
 TABLES = ("video_accuracy", "execution", "budget", "horizon", "extraction")
+# Each table writes OUT/<stem>.json, .md and .png; the stem is the table's name unless given here.
+STEMS = {"extraction": "action_extraction"}
 PLANNER_METHODS = ("vlp", "vlp_no_value", "text_planner", "unipi")
 # Figure 3's planning budgets (B, A, D), on make_line.
 FIGURE3_BUDGETS = ((1, 1, 1), (1, 1, 4), (1, 4, 4), (2, 4, 4))
@@ -492,10 +494,10 @@ def extraction_table(runner: Runner, tasks) -> dict:
             "frame spacing.",
         ),
     )
-    TB.write_table(runner.args.out, "extraction", data, md)
+    TB.write_table(runner.args.out, STEMS["extraction"], data, md)
     _chart(
         runner,
-        "extraction",
+        STEMS["extraction"],
         "Action extraction from VLP plans",
         TB.execution_panels(data),
         "execution",
@@ -529,7 +531,7 @@ def _run_tables(args, models: EvalModels | None) -> dict:
         out["extraction"] = extraction_table(runner, args.extraction_tasks)
     print(f"{len(runner.store)} episodes stored in {runner.store.path}; tables in {args.out}")
     for name in out:
-        with open(os.path.join(args.out, f"{name}.md")) as f:
+        with open(os.path.join(args.out, f"{STEMS.get(name, name)}.md")) as f:
             print(f.read())
     return out
 

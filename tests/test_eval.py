@@ -231,11 +231,12 @@ def test_tables_written_and_resume_does_not_recount(models, probe, tmp_path):
     assert cell["budget"]["name"] == "reduced" and cell["budget"]["setting"] == "execution"
     assert cell["budget"]["differs"]["max_steps"] == [3, 1500]
     assert "plan" not in data["expert"]["make_line"]["budget"]
-    for stem in ("video_accuracy", "execution", "budget", "horizon", "extraction"):
+    stems = ("video_accuracy", "execution", "budget", "horizon", "action_extraction")
+    for stem in stems:
         md = open(os.path.join(out, f"{stem}.md")).read()
         assert "n=3" in md and "Setting:" in md
-    assert set(json.load(open(os.path.join(out, "extraction.json")))) == set(EXTRACTIONS)
-    for stem in ("video_accuracy", "execution", "budget", "horizon", "extraction"):
+    assert set(json.load(open(os.path.join(out, "action_extraction.json")))) == set(EXTRACTIONS)
+    for stem in stems:
         with Image.open(os.path.join(out, f"{stem}.png")) as img:  # a bar chart per table
             assert img.size[0] > 100 and len(img.getcolors(1 << 16) or ()) > 3
     assert any(f.endswith(".gif") for f in os.listdir(os.path.join(out, "gifs")))

@@ -25,6 +25,7 @@ import numpy as np
 
 from envs import tasks as T
 from vlp_jax import bundle as bundle_lib
+from vlp_jax import registry
 from vlp_jax.bundle import Bundle
 from vlp_jax.models import policy as policy_model
 from vlp_jax.models import video as video_model
@@ -73,16 +74,21 @@ class Part:
         return np.asarray(self._act(self.params, _float_images(images), jnp.asarray(tokens)))
 
 
+def _trained(model: str):
+    """A part that `load_models` fills with the registry model `model` trained in the workdir."""
+    return dataclasses.field(default=None, metadata={"model": registry.get(model).name})
+
+
 @dataclasses.dataclass(frozen=True)
 class EvalModels:
     """The planner bundle, low-level policies and baselines (any may be None; see module doc)."""
 
     bundle: Bundle | None = None
-    goal_policy: Part | None = None  # pi_c(x, x_goal) -> u
-    inverse: Part | None = None  # (x_t, x_{t+1}) -> u
-    lava: Part | None = None  # (x, long-horizon goal text) -> u
-    instruction_policy: Part | None = None  # (x, short instruction text) -> u
-    unipi: Part | None = None  # video model with text = long-horizon goal
+    goal_policy: Part | None = _trained("goal_policy")  # pi_c(x, x_goal) -> u
+    inverse: Part | None = _trained("inverse")  # (x_t, x_{t+1}) -> u
+    lava: Part | None = _trained("lang_policy")  # (x, long-horizon goal text) -> u
+    instruction_policy: Part | None = _trained("lang_policy_short")  # (x, instruction text) -> u
+    unipi: Part | None = _trained("unipi")  # video model with text = long-horizon goal
     frame_stride: int = 4  # control steps between the planner's video frames
 
     def digest(self) -> str:
@@ -167,27 +173,21 @@ def load_models(workdir: str) -> EvalModels:
     except CheckpointNotFoundError as error:
         print(f"no planner bundle ({error}); vlp, vlp_no_value and text_planner will not run")
         planner = None
+    models = {f.name: f.metadata["model"] for f in dataclasses.fields(EvalModels)
+              if "model" in f.metadata}  # EvalModels field -> registry model
     try:
-        trained = bundle_module.load_policies(workdir)
+        trained = bundle_module.load_policies(workdir, tuple(models.values()))
     except CheckpointNotFoundError as error:
         print(f"no low-level policies ({error})")
         trained = {}
-    part = lambda name, **kw: (
-        Part(trained[name].params, trained[name].config, trained[name].tokenizer, **kw)
-        if name in trained
-        else None
-    )
-    # An inverse model saved before it recorded its spacing was trained on consecutive steps.
-    spacing = int(trained["inverse"].data.get("inverse_spacing", 1)) if "inverse" in trained else 1
-    return EvalModels(
-        bundle=planner,
-        goal_policy=part("goal_policy"),
-        inverse=part("inverse", spacing=spacing),
-        lava=part("lang_policy"),
-        instruction_policy=part("lang_policy_short"),
-        unipi=part("unipi"),
-        frame_stride=_video_frame_stride(workdir),
-    )
+    # Inverse dynamics records the frame spacing it was trained on; the other parts, and an
+    # inverse model saved before it recorded one, were trained on consecutive steps.
+    parts = {
+        field: Part(t.params, t.config, t.tokenizer, int(t.data.get("inverse_spacing", 1)))
+        for field, name in models.items()
+        if (t := trained.get(name)) is not None
+    }
+    return EvalModels(bundle=planner, frame_stride=_video_frame_stride(workdir), **parts)
 
 
 def _video_frame_stride(workdir: str, default: int = 4) -> int:

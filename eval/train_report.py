@@ -25,25 +25,25 @@ import numpy as np
 from eval import judge
 from train import common
 from vlp_jax import bundle as bundle_module
-from vlp_jax import data, errors
+from vlp_jax import data, errors, registry
 from vlp_jax.files import save_json
 from vlp_jax.models import video as video_model
 from vlp_jax.models.layers import to_float_images
 
 _MARGIN = 0.01  # relative margin by which a model must beat its baseline
-# model -> (metric, baseline metric, True when higher is better)
+# network family (`vlp_jax.registry`) -> [(metric, baseline metric, True when higher is better)]
 _COMPARISONS = {
     "video": [("psnr", "copy_first_psnr", True), ("ssim", "copy_first_ssim", True)],
-    "unipi": [("psnr", "copy_first_psnr", True), ("ssim", "copy_first_ssim", True)],
     "vlm": [
         ("exact_match", "majority_exact_match", True),
         ("value_mae_steps", "constant_value_mae_steps", False),
     ],
-    "goal_policy": [("action_mae_m", "zero_action_mae_m", False)],
-    "inverse": [("action_mae_m", "zero_action_mae_m", False)],
-    "lang_policy": [("action_mae_m", "zero_action_mae_m", False)],
-    "lang_policy_short": [("action_mae_m", "zero_action_mae_m", False)],
+    "policy": [("action_mae_m", "zero_action_mae_m", False)],
 }
+
+
+def _family(model: str) -> str | None:
+    return registry.MODELS[model].family if model in registry.MODELS else None
 
 
 def comparisons(model: str, held_out: dict) -> list[dict]:
@@ -52,7 +52,7 @@ def comparisons(model: str, held_out: dict) -> list[dict]:
     A model beats its baseline only by more than 1% of the baseline's value: a policy that
     learned the mean action ties with the zero action to the third digit."""
     rows = []
-    for metric, baseline, higher in _COMPARISONS.get(model, []):
+    for metric, baseline, higher in _COMPARISONS.get(_family(model), []):
         if metric in held_out and baseline in held_out:
             value, base = held_out[metric], held_out[baseline]
             rows.append({
@@ -141,7 +141,7 @@ def main(argv=None) -> None:
     for name, entry in summary.items():
         row = {"held_out": entry["held_out"], "steps": entry["steps"], "wall_s": entry["wall_s"],
                "comparisons": comparisons(name, entry["held_out"])}
-        if name in ("video", "unipi"):
+        if _family(name) == "video":
             print(f"probing {args.clips} sampled {name} clips")
             row["state_probe"] = probe_last_frames(args.workdir, name, probe, args.clips,
                                                    args.seed)

@@ -52,6 +52,15 @@ GPU_ENTRY_POINTS = (
 )
 
 
+def entry_points() -> tuple[str, ...]:
+    """GPU_ENTRY_POINTS and the trainers `python -m train` imports when it trains (the models'
+    `trainer` in vlp_jax.registry). The project must be importable (sys.path)."""
+    from vlp_jax import registry
+
+    trainers = (m.trainer for m in registry.MODELS.values())
+    return tuple(dict.fromkeys((*GPU_ENTRY_POINTS, *trainers)))
+
+
 class _Blocker(importlib.abc.MetaPathFinder):
     def find_spec(self, name, path=None, target=None):
         if any(name == m or name.startswith(m + ".") for m in OPTIONAL_IMPORTS):
@@ -135,7 +144,7 @@ def main(argv: list[str]) -> None:
     elif argv[:1] == ["modules"]:
         sys.path.insert(0, os.getcwd())
         report = {}
-        for module in argv[1:] or GPU_ENTRY_POINTS:
+        for module in argv[1:] or entry_points():
             with contextlib.redirect_stdout(sys.stderr):  # mujoco.mjx prints on import
                 importlib.import_module(module)
             report[module] = sorted(loaded_distributions(), key=canonical)
@@ -143,7 +152,7 @@ def main(argv: list[str]) -> None:
     elif argv[:1] == ["requirements"]:
         sys.path.insert(0, os.getcwd())
         with contextlib.redirect_stdout(sys.stderr):
-            for module in GPU_ENTRY_POINTS:
+            for module in entry_points():
                 importlib.import_module(module)
         loaded = loaded_distributions()
         for path in argv[1:]:

@@ -11,13 +11,14 @@ import pytest
 
 from eval import demo
 from vlp_jax import bundle as bundle_module
+from vlp_jax import registry
 from vlp_jax.checkpoint import CheckpointNotFoundError
 
 BUNDLE = os.path.join(os.path.dirname(__file__), "..", "bundles", "cpu")
 
 
 def test_every_model_loads_at_the_cpu_size():
-    for name in bundle_module.MODEL_NAMES:
+    for name in registry.MODEL_NAMES:
         model = bundle_module.load_model(BUNDLE, name)  # checks params against the code's shapes
         assert model.config.name == "cpu", name
         assert model.step > 0, name

@@ -19,9 +19,9 @@ from envs import generate, tasks
 from plan.config import PlanConfig
 from plan.search import plan
 from train import __main__ as train_main
-from train import baselines, common, configs, export, video, vlm
+from train import common, configs, export, video, vlm
 from train import policy as policy_train
-from vlp_jax import bundle, checkpoint, text
+from vlp_jax import bundle, checkpoint, registry, text
 from vlp_jax.models import policy
 from vlp_jax.models import vlm as vlm_model
 
@@ -65,8 +65,20 @@ def assert_finite(metrics, keys):
         assert math.isfinite(metrics[key]), f"{key} = {metrics[key]}"
 
 
+def test_every_registered_model_has_a_trainer_a_group_and_a_make_target():
+    makefile = open(os.path.join(os.path.dirname(__file__), "..", "Makefile")).read()
+    assert set(registry.names(group="baselines")) == {"unipi", "lang_policy", "lang_policy_short"}
+    for spec in registry.MODELS.values():
+        trainer = train_main.entry_point(spec.name)
+        assert trainer.__name__ == spec.trainer and callable(trainer.train_and_evaluate)
+        assert spec.name in train_main.GROUPS[spec.group] and spec.name in train_main.GROUPS["all"]
+        assert spec.make_target in makefile, spec.make_target
+    with pytest.raises(ValueError, match="unknown model 'diffusion'.*lang_policy_short"):
+        registry.get("diffusion")
+
+
 def test_configs_cover_every_model_and_size():
-    for model in bundle.MODEL_NAMES:
+    for model in registry.MODEL_NAMES:
         for name in configs.CONFIG_NAMES:
             c = configs.get_config(model, name)
             assert c.model_name == model and c.data.path == f"data/{name}"
@@ -108,7 +120,7 @@ def test_vlm_entry_point(vlm_metrics):
 
 
 def test_main_trains_a_baseline_policy_and_writes_the_summary(dataset, workdir):
-    # main -> train.baselines -> train.policy, the language-conditioned sampler.
+    # main -> the registry's trainer, train.policy, the language-conditioned sampler.
     train_main.main(["--model", "lang_policy_short", "--config", "tiny", "--workdir", workdir,
                      "--data", dataset, "--num_steps", str(STEPS)])
     with open(os.path.join(workdir, train_main.SUMMARY)) as f:
@@ -125,7 +137,7 @@ def test_main_trains_a_baseline_policy_and_writes_the_summary(dataset, workdir):
     action = policy.act(model.params, model.config, images, tokens)
     assert action.shape == (2, 2) and np.all(np.abs(action) <= model.config.action_scale)
     with pytest.raises(ValueError, match="unipi"):
-        baselines.train_and_evaluate(tiny("vlm", dataset), os.path.join(workdir, "x"))
+        video.train_and_evaluate(tiny("vlm", dataset), os.path.join(workdir, "x"))
 
 
 def test_inverse_dynamics_is_trained_and_applied_on_the_plan_frame_spacing(dataset, workdir):

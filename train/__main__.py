@@ -6,8 +6,8 @@
     python -m train --model policy    --config small --workdir workdirs/small   # goal, inverse
     python -m train --model baselines --config small --workdir workdirs/small   # unipi, lang
 
-MODEL is one model (video, vlm, goal_policy, inverse, unipi, lang_policy, lang_policy_short) or
-a group (policy, baselines, all). Each model trains in DIR/<model>/ and resumes there if
+MODEL is one model of `vlp_jax.registry` or a group of them (video, vlm, policy, baselines, all;
+listed below). Each model trains in DIR/<model>/ and resumes there if
 interrupted; the dataset is `data/<SIZE>` (or --data) and is generated when absent.
 DIR/train_summary.json collects every trained model's held-out metrics, wall time and device;
 trainings of different models may share DIR at the same time (each model's own folder admits one
@@ -17,29 +17,23 @@ run at a time, and the summary is merged under a lock).
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import os
 import sys
 
-from train import baselines, common, configs, policy, video, vlm
-from vlp_jax import errors, files
+from train import common, configs
+from vlp_jax import errors, files, registry
 
-ENTRY_POINTS = {
-    "video": video,
-    "vlm": vlm,
-    "goal_policy": policy,
-    "inverse": policy,
-    "unipi": baselines,
-    "lang_policy": baselines,
-    "lang_policy_short": baselines,
-}
-GROUPS = {
-    "policy": ("goal_policy", "inverse"),
-    "baselines": baselines.MODEL_NAMES,
-    "all": tuple(ENTRY_POINTS),
-}
+# `--model GROUP` trains these, in registry order; a group's make target is `train-GROUP`.
+GROUPS = {g: registry.names(group=g) for g in registry.GROUPS} | {"all": registry.MODEL_NAMES}
 SUMMARY = "train_summary.json"
 SUMMARY_LOCK = ".train_summary.lock"
+
+
+def entry_point(model: str):
+    """The module that trains `model` (its registry `trainer`), imported on first use."""
+    return importlib.import_module(registry.get(model).trainer)
 
 
 def run(
@@ -61,7 +55,7 @@ def run(
             config.data.path = data_path
         if num_steps is not None:
             config.num_steps = num_steps
-        final = ENTRY_POINTS[model].train_and_evaluate(config, os.path.join(workdir, model))
+        final = entry_point(model).train_and_evaluate(config, os.path.join(workdir, model))
         entry = {
             "held_out": {k.removeprefix("eval/"): v for k, v in final.items()
                          if k.startswith("eval/")},
@@ -108,10 +102,17 @@ def merge_summary(workdir: str, model: str, entry: dict) -> dict:
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    models = "\n".join(
+        f"  {m.name:<18} {m.group:<10} {m.summary}" for m in registry.MODELS.values()
     )
-    parser.add_argument("--model", required=True, choices=(*ENTRY_POINTS, *GROUPS))
+    parser = argparse.ArgumentParser(
+        description=__doc__,
+        epilog=f"models (name, group):\n{models}",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument(
+        "--model", required=True, choices=tuple(dict.fromkeys((*registry.MODEL_NAMES, *GROUPS)))
+    )
     parser.add_argument("--config", required=True, choices=configs.CONFIG_NAMES)
     parser.add_argument("--workdir", required=True, help="e.g. workdirs/<config>")
     parser.add_argument("--data", default=None, help="dataset directory (default data/<config>)")

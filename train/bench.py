@@ -33,14 +33,13 @@ import numpy as np
 
 from envs import tasks
 from train import common, configs, loop
-from vlp_jax import sharding
+from vlp_jax import registry, sharding
 from vlp_jax.files import save_json
 from vlp_jax.flops import best_seconds, compiled_flops, matmul_peak
-from vlp_jax.models import policy, video, vlm
+from vlp_jax.models import video, vlm
 from vlp_jax.models.layers import to_float_images
 
-MODELS = ("video", "unipi", "vlm", "goal_policy", "inverse", "lang_policy", "lang_policy_short")
-VIDEO_MODELS = ("video", "unipi")
+MODELS = registry.MODEL_NAMES
 # PlanConfig.temperature's default; train does not import plan, so the value is repeated here.
 PLANNER_TEMPERATURE = 0.3
 
@@ -68,13 +67,14 @@ def synthetic_batch(
     image_size = tuple(m.image_size) if "image_size" in m else (m.height, m.width)
     image = lambda *lead: rng.integers(0, 256, (*lead, *image_size, 3), dtype=np.uint8)  # noqa
     b = batch_size
-    if config.model_name in VIDEO_MODELS:
+    family = registry.get(config.model_name).family
+    if family == "video":
         return {
             "first_frame": image(b),  # uint8 [B, H, W, 3]
             "clip": image(b, m.frames),  # uint8 [B, S, H, W, 3]
             "text": _tokens(tokenizer, rng, texts[config.data.text], b, m.text.max_len),
         }
-    if config.model_name == "vlm":
+    if family == "vlm":
         return {
             "image": image(b),  # uint8 [B, H, W, 3]
             "goal": _tokens(tokenizer, rng, texts["goal"], b, m.goal_len),  # int32 [B, Lg]
@@ -91,13 +91,14 @@ def synthetic_batch(
 def _bind(config: ml_collections.ConfigDict):
     """(init_fn, loss_fn) of the model, bound as its entry point binds them."""
     m = config.model
-    if config.model_name in VIDEO_MODELS:
-        module, image_keys = video, ("first_frame", "clip")
-    elif config.model_name == "vlm":
-        module, image_keys = vlm, ("image",)
-    else:
-        module = policy
-        image_keys = ("image",) if m.kind == "language" else ("image", "goal_image")
+    spec = registry.get(config.model_name)
+    module = spec.module
+    if spec.family == "video":
+        image_keys = ("first_frame", "clip")
+    elif spec.kind in ("goal", "inverse"):
+        image_keys = ("image", "goal_image")
+    else:  # the VLM and the language policies see one image
+        image_keys = ("image",)
 
     def loss_fn(params, batch, rng):
         return module.loss(params, m, common.to_float(batch, image_keys), rng)
@@ -161,7 +162,8 @@ def _bench_sampler(config, tokenizer, params, batch_size: int, repeats: int) -> 
     host = synthetic_batch(config, tokenizer, np.random.default_rng(config.seed + 1), batch_size)
     params = jax.device_put(params, jax.devices()[0])
     key = jax.random.key(config.seed)
-    if config.model_name in VIDEO_MODELS:
+    family = registry.get(config.model_name).family
+    if family == "video":
         steps, guidance = config.eval.ddim_steps, config.eval.guidance
         sample = jax.jit(
             lambda p, r, first, text: video.sample(
@@ -172,7 +174,7 @@ def _bench_sampler(config, tokenizer, params, batch_size: int, repeats: int) -> 
         passes = 1 if guidance == 1.0 else 2  # CFG batches a conditional and an unconditional pass
         per_item = video.flops_per_sample(m) * steps * passes
         unit = "clips"
-    elif config.model_name == "vlm":
+    elif family == "vlm":
         sample = jax.jit(
             lambda p, r, image, goal: vlm.sample_actions(
                 p, m, r, to_float_images(image), goal, PLANNER_TEMPERATURE, m.action_len

@@ -11,7 +11,7 @@ or H200 (step counts not yet tuned on one: `train_summary.json` records the timi
 the paper's model sizes and clip length (16 frames, 64 DDIM steps, guidance 5), multi-GPU.
 
 Each config holds
-  model_name   one of `vlp_jax.bundle.MODEL_NAMES`; the loader rebuilds the model from it;
+  model_name   one of `vlp_jax.registry.MODEL_NAMES`; the loader rebuilds the model from it;
   model        the model's own config (`video_config`, `vlm_config`, `policy_config`); the
                trainer sets its vocabulary size from the tokenizer;
   data         dataset path (`data/<name>`, generated there when absent), which text
@@ -26,17 +26,16 @@ from __future__ import annotations
 
 import ml_collections
 
-from vlp_jax.bundle import MODEL_NAMES
-from vlp_jax.models.policy import policy_config
-from vlp_jax.models.video import video_config
-from vlp_jax.models.vlm import vlm_config
+from vlp_jax import registry
 
 CONFIG_NAMES = ("tiny", "cpu", "small", "paper")
 
 # Control steps between consecutive clip frames, per size.
 _FRAME_STRIDE = {"tiny": 4, "cpu": 5, "small": 4, "paper": 4}
 
-# Loop settings per (family, size): num_steps, batch_size, lr, warmup_steps, ema_decay.
+# Loop settings per (network family, size), or per (model, size) for a model that trains unlike
+# its family (UniPi, shorter than the planner's video model): num_steps, batch_size, lr,
+# warmup_steps, ema_decay.
 _LOOP = {
     "video": {
         "tiny": (20, 8, 1e-3, 2, 0.5),
@@ -109,35 +108,21 @@ def _eval(name: str, model: ml_collections.ConfigDict | None = None) -> ml_colle
 
 
 def get_config(model: str, name: str) -> ml_collections.ConfigDict:
-    """The training config of `model` (one of `MODEL_NAMES`) at size `name` (tiny/small/paper)."""
-    if model not in MODEL_NAMES:
-        raise ValueError(f"unknown model {model!r}; expected one of {', '.join(MODEL_NAMES)}")
+    """The training config of `model` (one of `registry.MODEL_NAMES`) at size `name`."""
+    spec = registry.get(model)
     if name not in CONFIG_NAMES:
         raise ValueError(f"unknown config {name!r}; expected one of {', '.join(CONFIG_NAMES)}")
-    if model in ("video", "unipi"):
-        c = _loop(model, name)
-        c.model = video_config(name)
-        text = "instruction" if model == "video" else "goal"
-        c.model.text_source = "action" if model == "video" else "goal"
+    c = _loop(model if model in _LOOP else spec.family, name)
+    c.model = spec.model_config(name)
+    if spec.family == "video":
+        # The video model names its text by its role: VLP's text actions, or UniPi's goal.
+        c.model.text_source = "action" if spec.text == "instruction" else "goal"
         c.eval = _eval(name, c.model)
-    elif model == "vlm":
-        c = _loop("vlm", name)
-        c.model = vlm_config(name)
-        text = None
-        c.eval = _eval(name)
     else:
-        c = _loop("policy", name)
-        kind, text = {
-            "goal_policy": ("goal", None),
-            "inverse": ("inverse", None),
-            "lang_policy": ("language", "goal"),
-            "lang_policy_short": ("language", "instruction"),
-        }[model]
-        c.model = policy_config(kind, name)
         c.eval = _eval(name)
-    if name == "cpu" and model in ("goal_policy", "inverse"):
+    if name == "cpu" and spec.kind in ("goal", "inverse"):
         c.num_steps = c.eval_every = 1200  # their convs find the pusher late
         c.ckpt_every = 400
     c.model_name = model
-    c.data = _data(name, text)
+    c.data = _data(name, spec.text)
     return c

@@ -17,7 +17,8 @@ import jax
 import jax.numpy as jnp
 
 from vlp_jax import checkpoint
-from vlp_jax.bundle import INFERENCE_PARAMS, MODEL_NAMES
+from vlp_jax.bundle import INFERENCE_PARAMS
+from vlp_jax.registry import MODEL_NAMES
 
 
 def export(workdir: str, out: str, dtype: str = "bfloat16") -> list[str]:

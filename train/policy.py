@@ -8,7 +8,7 @@
                      data.inverse_spacing steps apart (default data.frame_stride, the spacing of
                      plan frames, so it is trained on the spacing it is applied to; recorded in
                      the checkpoint's config for the evaluation to check);
-  lang_policy        (x_t, goal text) -> u_t, the LAVA-style baseline (see train.baselines);
+  lang_policy        (x_t, goal text) -> u_t, the LAVA-style baseline;
   lang_policy_short  (x_t, instruction text) -> u_t, for the text-only planner baseline.
 
 Held-out metrics on a fixed set of `eval.num_examples` validation steps with the EMA params:
@@ -23,10 +23,10 @@ import ml_collections
 import numpy as np
 
 from train import common, loop
-from vlp_jax import data
+from vlp_jax import data, registry
 from vlp_jax.models import policy
 
-MODEL_NAMES = ("goal_policy", "inverse", "lang_policy", "lang_policy_short")
+MODEL_NAMES = registry.names(trainer="train.policy")
 
 
 def _sampler(config: ml_collections.ConfigDict, tokenizer):

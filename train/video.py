@@ -22,11 +22,11 @@ import ml_collections
 import numpy as np
 
 from train import common, loop
-from vlp_jax import data, viz
+from vlp_jax import data, registry, viz
 from vlp_jax.models import video
 from vlp_jax.models.layers import to_float_images
 
-MODEL_NAMES = ("video", "unipi")
+MODEL_NAMES = registry.names(trainer="train.video")  # the planner's video model and UniPi
 _IMAGE_KEYS = ("first_frame", "clip")
 _GIF_CLIPS = 8  # clips shown in samples.gif
 

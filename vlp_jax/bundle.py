@@ -25,8 +25,8 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 
-from vlp_jax import checkpoint
-from vlp_jax.models import policy, video, vlm
+from vlp_jax import checkpoint, registry
+from vlp_jax.models import video, vlm
 from vlp_jax.text import Tokenizer
 
 
@@ -79,33 +79,8 @@ class Bundle:
 # ---------------------------------------------------------------------------------------------
 # Loading trained models from a training workdir (`python -m train ... --workdir WORKDIR`).
 
-# Every trainable model, by the name of its sub-directory of a training workdir.
-MODEL_NAMES = (
-    "video",
-    "vlm",
-    "goal_policy",
-    "inverse",
-    "unipi",
-    "lang_policy",
-    "lang_policy_short",
-)
-PLANNER_MODELS = ("vlm", "video")
-POLICY_MODELS = ("goal_policy", "inverse", "lang_policy", "lang_policy_short")
-_POLICY_KIND = {
-    "goal_policy": "goal",
-    "inverse": "inverse",
-    "lang_policy": "language",
-    "lang_policy_short": "language",
-}
-_MAKE_TARGET = {
-    "video": "train-video",
-    "vlm": "train-vlm",
-    "goal_policy": "train-policy",
-    "inverse": "train-policy",
-    "unipi": "train-baselines",
-    "lang_policy": "train-baselines",
-    "lang_policy_short": "train-baselines",
-}
+# Every trainable model is in `vlp_jax.registry`, by the name of its sub-directory of a workdir.
+
 # Which of the learner's param copies inference uses: the EMA, for every model.
 INFERENCE_PARAMS = "ema_params"
 
@@ -114,21 +89,12 @@ INFERENCE_PARAMS = "ema_params"
 class TrainedModel:
     """One trained model as saved by its entry point: name, model config, params, tokenizer."""
 
-    name: str  # one of MODEL_NAMES
+    name: str  # one of registry.MODEL_NAMES
     config: ml_collections.ConfigDict  # the model's config, as `video_config(...)` etc. give it
     params: Any  # the EMA params pytree
     tokenizer: Any  # vlp_jax.text.Tokenizer the model's text inputs were encoded with
     step: int  # training steps of the checkpoint
     data: dict = dataclasses.field(default_factory=dict)  # the training config's data section
-
-
-def _code_model_config(name: str, size: str):
-    """The model config the code builds today for model `name` at size `size`."""
-    if name in ("video", "unipi"):
-        return video.video_config(size)
-    if name == "vlm":
-        return vlm.vlm_config(size)
-    return policy.policy_config(_POLICY_KIND[name], size)
 
 
 def _flat_keys(tree) -> set[str]:
@@ -149,16 +115,10 @@ def _as_config(tree):
     return convert(tree)
 
 
-def _init_fn(name: str):
-    if name in ("video", "unipi"):
-        return video.init
-    return vlm.init if name == "vlm" else policy.init
-
-
 def _check_params(name: str, config, params, where: str) -> None:
     """Raises ConfigMismatchError naming the params that are missing, unexpected or of another
     shape than the model the code builds from `config`."""
-    init = _init_fn(name)
+    init = registry.get(name).module.init
     expected = jax.eval_shape(lambda: init(config, jax.random.key(0)))
 
     def shapes(tree) -> dict[str, tuple]:
@@ -185,20 +145,19 @@ def _check_params(name: str, config, params, where: str) -> None:
         )
         raise checkpoint.ConfigMismatchError(
             f"the {name} params at {where} do not fit the model the code builds from the saved "
-            f"config: {details}; retrain with `make {_MAKE_TARGET[name]}`"
+            f"config: {details}; retrain with `make {registry.get(name).make_target}`"
         )
 
 
 def load_model(workdir, name: str) -> TrainedModel:
-    """Restores model `name` (one of MODEL_NAMES) from `workdir/<name>/`: EMA params (as
+    """Restores model `name` (one of `registry.MODEL_NAMES`) from `workdir/<name>/`: EMA params (as
     float32), config, tokenizer.
 
     Raises FileNotFoundError for a missing workdir, `CheckpointNotFoundError` when the model was
     never trained there (naming the make target that trains it), and `ConfigMismatchError` when
     the saved config or params do not match what the code expects (naming the keys).
     """
-    if name not in MODEL_NAMES:
-        raise ValueError(f"unknown model {name!r}; expected one of {', '.join(MODEL_NAMES)}")
+    spec = registry.get(name)
     workdir = os.path.abspath(os.fspath(workdir))
     if not os.path.isdir(workdir):
         raise FileNotFoundError(
@@ -208,7 +167,7 @@ def load_model(workdir, name: str) -> TrainedModel:
     ckpt_dir = checkpoint.checkpoint_dir(model_dir)
     if checkpoint.latest_step(ckpt_dir) is None:
         raise checkpoint.CheckpointNotFoundError(
-            f"no trained {name} model at {model_dir}: run `make {_MAKE_TARGET[name]}`"
+            f"no trained {name} model at {model_dir}: run `make {spec.make_target}`"
         )
     restored = checkpoint.restore_params(ckpt_dir, items=(INFERENCE_PARAMS,))
     saved, where = restored.config, ckpt_dir
@@ -221,7 +180,7 @@ def load_model(workdir, name: str) -> TrainedModel:
             f"checkpoint at {where} has no model config (config key 'model' with a 'name')"
         )
     try:
-        code = _code_model_config(name, saved["model"]["name"]).to_dict()
+        code = spec.model_config(saved["model"]["name"]).to_dict()
     except ValueError as e:
         raise checkpoint.ConfigMismatchError(f"checkpoint at {where}: {e}") from e
     missing = sorted(_flat_keys(code) - _flat_keys(saved["model"]))
@@ -230,7 +189,7 @@ def load_model(workdir, name: str) -> TrainedModel:
         raise checkpoint.ConfigMismatchError(
             f"model config saved at {where} does not match the code's: keys missing "
             f"{['model.' + k for k in missing]}, unknown {['model.' + k for k in unknown]}; "
-            f"retrain with `make {_MAKE_TARGET[name]}`"
+            f"retrain with `make {spec.make_target}`"
         )
     if "tokenizer" not in restored.extras:
         raise checkpoint.ConfigMismatchError(
@@ -261,7 +220,7 @@ def load(workdir) -> Bundle:
     bundle's configs hold both model configs ("vlm", "video"). Errors as `load_model`, plus a
     ValueError when the two models were trained with different tokenizers or image sizes.
     """
-    vlm_model, video_model = (load_model(workdir, name) for name in PLANNER_MODELS)
+    vlm_model, video_model = load_model(workdir, "vlm"), load_model(workdir, "video")
     if vlm_model.tokenizer != video_model.tokenizer:
         raise ValueError(
             f"the VLM and video model in {workdir} were trained with different tokenizers "
@@ -326,7 +285,11 @@ def from_models(vlm_params, vlm_config, video_params, video_config, tokenizer) -
     ).validate()
 
 
-def load_policies(workdir, names=POLICY_MODELS + ("unipi",)) -> dict[str, TrainedModel]:
+# The low-level policies and the baselines: every model outside the planner's Bundle.
+LOW_LEVEL_MODELS = registry.names(group="policy") + registry.names(group="baselines")
+
+
+def load_policies(workdir, names=LOW_LEVEL_MODELS) -> dict[str, TrainedModel]:
     """The low-level policies and baselines among `names` that were trained in `workdir`.
 
     Models never trained there are left out; a model whose checkpoint is broken or does not
@@ -346,6 +309,7 @@ def load_policies(workdir, names=POLICY_MODELS + ("unipi",)) -> dict[str, Traine
     if not found:
         raise checkpoint.CheckpointNotFoundError(
             f"none of {list(names)} is trained in {os.path.abspath(workdir)}: run "
-            f"`make train-policy` and `make train-baselines`"
+            + " and ".join(f"`make {t}`" for t in dict.fromkeys(
+                registry.get(n).make_target for n in names))
         )
     return found

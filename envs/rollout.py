@@ -1,11 +1,11 @@
 """Batched expert rollouts on either physics route, returning whole trajectories as numpy.
 
 `rollout_expert(task, num_episodes, max_steps, seed, backend="mjx"|"cpu")` runs the scripted
-expert in `num_episodes` worlds at once. On "mjx" the whole episode (expert and physics) is one
-jitted `lax.scan` over vmapped worlds — the accelerator path. On "cpu" the same jitted expert runs
-per control step and MuJoCo's C engine does the physics. Either way the images are rendered
-afterwards, in jitted batches, from the recorded poses (rendering is a pure function of them), and
-only up to each episode's first success.
+expert in `num_episodes` worlds at once: the whole episode is one jitted `lax.scan` of the expert
+and `vmap(TabletopEnv.step)`, the environment's own step, whose physics is MJX (the accelerator
+path) or MuJoCo's C engine (a host callback). The images are rendered afterwards, in jitted
+batches, from the recorded poses (rendering is a pure function of them), and only up to each
+episode's first success.
 
 Trajectories hold max_steps + 1 observations (the last one after the final action) and max_steps
 actions; `first_success` gives, per episode, the index of the first observation at which the task
@@ -20,26 +20,18 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
-from mujoco import mjx
 
 from envs import expert as E
 from envs import tabletop_constants as C
 from envs import tasks as T
 from envs.render import render
-from envs.tabletop import (
-    CEngine,
-    clip_setpoint,
-    mj_model,
-    physics_step,
-    poses_from_qpos,
-    qpos_from,
-    sample_layout,
-)
+from envs.tabletop import BACKENDS, TabletopEnv, sample_layout
 
 
-@functools.lru_cache(maxsize=1)
-def _mjx_model():
-    return mjx.put_model(mj_model())
+@functools.cache
+def _env(backend: str) -> TabletopEnv:
+    """One environment per backend, so the jitted rollout compiles once per shape."""
+    return TabletopEnv(backend=backend)
 
 
 def _episode_init(rng, task_id):
@@ -53,16 +45,6 @@ def _task_ids(task, num_episodes, rng):
     if task is None:
         return jax.random.randint(rng, (num_episodes,), 0, len(T.TASKS)).astype(jnp.int32)
     return jnp.full((num_episodes,), T.task_index(task), jnp.int32)
-
-
-@jax.jit
-def _score_and_act(task_id, argument, expert_state, poses, pusher, setpoint, rng):
-    """Vmapped over worlds: the task score and the expert's action."""
-    reward, success = T.score(task_id, argument, poses)
-    action, expert_state, pid, _ = jax.vmap(E.act)(
-        task_id, argument, expert_state, poses, pusher, setpoint, rng
-    )
-    return reward, success, action, expert_state, pid
 
 
 def render_trajectory(block_poses, effector, image_shape=(24, 40), supersample=2, chunk=512):
@@ -117,7 +99,7 @@ def rollout_expert(
     effector_target [N, T+1, 2], reward [N, T+1], success [N, T+1], action [N, T, 2],
     primitive [N, T] (envs.tasks ids), segment [N, T], plus first_success [N], task_id [N],
     argument [N], paraphrase [N]."""
-    if backend not in ("cpu", "mjx"):
+    if backend not in BACKENDS:
         raise ValueError(f"backend must be 'cpu' or 'mjx', got {backend!r}")
     rng = jax.random.PRNGKey(seed)
     k_task, k_eps = jax.random.split(rng)
@@ -125,8 +107,10 @@ def rollout_expert(
     poses, pusher, argument, paraphrase, expert_state, k_run = jax.jit(jax.vmap(_episode_init))(
         jax.random.split(k_eps, num_episodes), task_id
     )
-    run = _rollout_mjx if backend == "mjx" else _rollout_cpu
-    traj = run(task_id, poses, pusher, argument, expert_state, k_run, max_steps=max_steps)
+    traj = _rollout(
+        _env(backend), task_id, poses, pusher, argument, paraphrase, expert_state, k_run,
+        max_steps=max_steps,
+    )
     traj = _finalise({k: np.asarray(v) for k, v in traj.items()}, task_id, argument, paraphrase)
     if not render_images:
         return traj
@@ -141,92 +125,34 @@ def rollout_expert(
     return traj
 
 
-def _rollout_cpu(task_id, poses, pusher, argument, expert_state, rng, *, max_steps):
-    engine = CEngine()
-    n = poses.shape[0]
-    qpos = np.concatenate([np.asarray(pusher), np.asarray(poses).reshape(n, -1)], axis=1)
-    qvel = np.zeros_like(qpos)
-    setpoint = np.asarray(pusher)
-    keys = jax.vmap(lambda k: jax.random.split(k, max_steps + 1))(rng)  # [N, T+1, 2]
-    record = {
-        k: []
-        for k in (
-            "block_poses",
-            "effector_translation",
-            "effector_target",
-            "reward",
-            "success",
-            "action",
-            "primitive",
-            "segment",
-        )
-    }
-    for t in range(max_steps + 1):
-        poses_t, pusher_t = poses_from_qpos(qpos)
-        reward, success, action, expert_state, pid = _score_and_act(
-            task_id,
-            argument,
-            expert_state,
-            jnp.asarray(poses_t),
-            jnp.asarray(pusher_t),
-            jnp.asarray(setpoint),
-            keys[:, t],
-        )
-        for key, value in (
-            ("block_poses", poses_t),
-            ("effector_translation", pusher_t),
-            ("effector_target", setpoint),
-            ("reward", reward),
-            ("success", success),
-        ):
-            record[key].append(np.asarray(value))
-        if t == max_steps:
-            break
-        action = np.asarray(action)
-        record["action"].append(action)
-        record["primitive"].append(np.asarray(pid))
-        record["segment"].append(np.asarray(expert_state.segment))
-        setpoint = np.asarray(clip_setpoint(setpoint, action), np.float32)
-        qpos, qvel = engine.step(qpos, qvel, setpoint)
-    return {k: np.stack(v, axis=1) for k, v in record.items()}
-
-
-@functools.partial(jax.jit, static_argnames=("max_steps",))
-def _rollout_mjx(task_id, poses, pusher, argument, expert_state, rng, *, max_steps):
-    sys = _mjx_model()
-
-    def init_data(p, e):
-        d = mjx.make_data(sys).replace(qpos=qpos_from(p, e), ctrl=e)
-        return mjx.forward(sys, d)
-
-    data = jax.vmap(init_data)(poses, pusher)
+@functools.partial(jax.jit, static_argnames=("env", "max_steps"))
+def _rollout(env, task_id, poses, pusher, argument, paraphrase, expert_state, rng, *, max_steps):
+    """The expert and `env.step` over max_steps control steps of N worlds, in one lax.scan."""
+    state = jax.vmap(env.reset_to)(poses, pusher, task_id, argument, paraphrase, rng)
     keys = jax.vmap(lambda k: jax.random.split(k, max_steps + 1))(rng).swapaxes(0, 1)  # [T+1, N, 2]
 
-    def observe(data, setpoint):
-        p, e = poses_from_qpos(data.qpos)
-        reward, success = T.score(task_id, argument, p)
-        return (
-            {
-                "block_poses": p,
-                "effector_translation": e,
-                "effector_target": setpoint,
-                "reward": reward,
-                "success": success,
-            },
-            p,
-            e,
-        )
+    def observe(state):
+        # The images are rendered afterwards: the scan leaves state.obs["image"] unused.
+        return {
+            "block_poses": state.obs["block_poses"],
+            "effector_translation": state.obs["effector_translation"],
+            "effector_target": state.info["setpoint"],
+            "reward": state.reward,
+            "success": state.done > 0,
+        }
 
     def step(carry, key):
-        data, setpoint, es = carry
-        obs, p, e = observe(data, setpoint)
-        action, es, pid, _ = jax.vmap(E.act)(task_id, argument, es, p, e, setpoint, key)
-        setpoint = clip_setpoint(setpoint, action)
-        data = jax.vmap(physics_step, in_axes=(None, 0, 0))(sys, data, setpoint)
-        return (data, setpoint, es), dict(obs, action=action, primitive=pid, segment=es.segment)
+        state, es = carry
+        obs = observe(state)
+        action, es, pid, _ = jax.vmap(E.act)(
+            task_id, argument, es, obs["block_poses"], obs["effector_translation"],
+            obs["effector_target"], key,
+        )
+        state = jax.vmap(env.step)(state, action)
+        return (state, es), dict(obs, action=action, primitive=pid, segment=es.segment)
 
-    (data, setpoint, _), traj = jax.lax.scan(step, (data, pusher, expert_state), keys[:-1])
-    last, _, _ = observe(data, setpoint)
+    (state, _), traj = jax.lax.scan(step, (state, expert_state), keys[:-1])
+    last = observe(state)
     out = {k: jnp.concatenate([traj[k], last[k][None]], axis=0) for k in last}
     out.update(action=traj["action"], primitive=traj["primitive"], segment=traj["segment"])
     return jax.tree.map(lambda x: x.swapaxes(0, 1), out)  # time-major -> [N, T(+1), ...]

@@ -1,12 +1,15 @@
-"""The tabletop pushing world: a brax-style `Env` on MJX, plus the same MJCF on MuJoCo's C engine.
+"""The tabletop pushing world: a brax-style `Env` whose physics is MJX or MuJoCo's C engine.
 
 `TabletopEnv` is pure and Brax-style (`reset(rng)`, `step(state, action)`, jit- and vmap-able; brax
-wrappers apply, though the interface comes from `envs.base` and brax itself is not imported). The
-accelerator path (data generation, closed-loop evaluation on GPU) uses it.
+wrappers apply, though the interface comes from `envs.base` and brax itself is not imported). Its
+`step` is the world's only control step: data generation (`envs.rollout`, a `lax.scan` over
+`vmap(env.step)`) and the closed loop (`BatchEnv`) both run it.
 
-`CEngine` steps the same model with MuJoCo's C engine (`mujoco.rollout`, batched over worlds and
-threads); on a 2-core CPU it is ~200x faster than MJX, so tests, `tiny` data and the CPU demo use
-it. Both consume the same setpoints; `tests/test_envs.py` checks that they agree within tolerance.
+The physics behind it is a backend: "mjx" (`MjxPhysics`, everything inside jit: the accelerator
+route) or "cpu" (`CEnginePhysics`: `CEngine` steps the same model with MuJoCo's C engine,
+`mujoco.rollout` batched over worlds and threads, called from jit as a host callback; on a 2-core
+CPU it is ~200x faster than MJX, so tests, `tiny` and `cpu` data and the CPU demo use it). Both
+consume the same setpoints; `tests/test_envs.py` checks that they agree within tolerance.
 
 qpos layout: [pusher x, pusher y, (block x, block y, block yaw) x 8]. Slide-joint values equal world
 coordinates (bodies sit at the origin of the plane).
@@ -21,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from flax import struct
 from mujoco import mjx
 
 from envs import tabletop_constants as C
@@ -29,6 +33,7 @@ from envs.base import Env, State
 from envs.render import render
 
 ASSET = os.path.join(os.path.dirname(__file__), "assets", "tabletop.xml")
+BACKENDS = ("cpu", "mjx")
 
 
 @functools.lru_cache(maxsize=1)
@@ -105,20 +110,36 @@ def observation(poses, pusher_xy, setpoint, image_shape, supersample):
 
 
 class TabletopEnv(Env):
-    """Language-Table-like block pushing on MJX.
+    """Language-Table-like block pushing.
 
     Args:
       task: a name from envs.tasks.TASKS, or None to draw one uniformly at each reset.
       image_shape: (H, W) of the rendered image (paper base: 24 x 40; 48 x 80 supported).
       supersample: sub-pixel samples per axis in the renderer.
+      backend: the physics, "mjx" (`MjxPhysics`; State.pipeline_state is `mjx.Data`) or "cpu"
+        (`CEnginePhysics`; State.pipeline_state is an `EngineState`).
     """
 
-    def __init__(self, task: str | None = None, image_shape=(24, 40), supersample: int = 2):
+    def __init__(
+        self,
+        task: str | None = None,
+        image_shape=(24, 40),
+        supersample: int = 2,
+        backend: str = "mjx",
+    ):
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         self.task_id = None if task is None else T.task_index(task)
         self.image_shape = tuple(image_shape)
         self.supersample = supersample
         self.mj_model = mj_model()
-        self.sys = mjx.put_model(self.mj_model)
+        self.physics = MjxPhysics() if backend == "mjx" else CEnginePhysics()
+        self._backend = backend
+
+    @property
+    def sys(self) -> mjx.Model:
+        """The MJX model ("mjx" backend)."""
+        return self.physics.sys
 
     # brax Env properties
     @property
@@ -137,7 +158,7 @@ class TabletopEnv(Env):
 
     @property
     def backend(self) -> str:
-        return "mjx"
+        return self._backend
 
     def reset(self, rng: jax.Array) -> State:
         rng, k_layout, k_task, k_goal = jax.random.split(rng, 4)
@@ -147,8 +168,13 @@ class TabletopEnv(Env):
         else:
             task_id = jnp.int32(self.task_id)
         argument, paraphrase = T.sample_goal_ids(k_goal, task_id)
-        data = mjx.make_data(self.sys).replace(qpos=qpos_from(poses, pusher), ctrl=pusher)
-        data = mjx.forward(self.sys, data)
+        return self.reset_to(poses, pusher, task_id, argument, paraphrase, rng)
+
+    def reset_to(self, poses, pusher, task_id, argument, paraphrase, rng) -> State:
+        """The state of a given board (block poses [8, 3], pusher xy [2]) and goal (task id,
+        argument and paraphrase ids), at rest with the setpoint on the pusher; `rng` is kept in
+        info. `reset` draws all of them from its key; the data generator draws its own."""
+        data = self.physics.reset(poses, pusher)
         reward, success = T.score(task_id, argument, poses)
         info = {
             "rng": rng,
@@ -171,7 +197,7 @@ class TabletopEnv(Env):
         finite = jnp.all(jnp.isfinite(action))
         action = jnp.where(finite, action, 0.0)  # a NaN inside jit is zeroed and counted
         setpoint = clip_setpoint(state.info["setpoint"], action)
-        data = physics_step(self.sys, state.pipeline_state, setpoint)
+        data = self.physics.step(state.pipeline_state, setpoint)
         poses, pusher = poses_from_qpos(data.qpos)
         reward, success = T.score(state.info["task_id"], state.info["argument"], poses)
         info = dict(state.info, step=state.info["step"] + 1, setpoint=setpoint)
@@ -181,6 +207,11 @@ class TabletopEnv(Env):
             "invalid_action": 1.0 - finite.astype(jnp.float32),
         }
         return State(data, obs, reward, success.astype(jnp.float32), metrics, info)
+
+
+# ---------------------------------------------------------------- the two physics backends
+# Each has `reset(poses, pusher) -> physics state` and `step(physics state, setpoint) -> physics
+# state`, pure JAX functions of one world (vmap for batches); the state has `qpos` [26].
 
 
 def physics_step(sys: mjx.Model, data: mjx.Data, setpoint: jax.Array) -> mjx.Data:
@@ -194,7 +225,60 @@ def physics_step(sys: mjx.Model, data: mjx.Data, setpoint: jax.Array) -> mjx.Dat
     return data
 
 
-# ---------------------------------------------------------------- the C-engine route (CPU)
+class MjxPhysics:
+    """MJX: the physics state is `mjx.Data`, stepped inside jit (the accelerator route)."""
+
+    def __init__(self):
+        self.sys = mjx.put_model(mj_model())
+
+    def reset(self, poses: jax.Array, pusher: jax.Array) -> mjx.Data:
+        data = mjx.make_data(self.sys).replace(qpos=qpos_from(poses, pusher), ctrl=pusher)
+        return mjx.forward(self.sys, data)
+
+    def step(self, data: mjx.Data, setpoint: jax.Array) -> mjx.Data:
+        return physics_step(self.sys, data, setpoint)
+
+
+@struct.dataclass
+class EngineState:
+    """The C engine's physics state of one world: what `CEngine.step` carries between steps."""
+
+    qpos: jax.Array  # f32 [nq]
+    qvel: jax.Array  # f32 [nv]
+
+
+class CEnginePhysics:
+    """MuJoCo's C engine behind a pure JAX function: each step is one host callback into
+    `CEngine.step`, which a vmapped step makes with every world of the batch at once."""
+
+    def __init__(self, num_threads: int | None = None):
+        self.engine = CEngine(num_threads)
+
+    def reset(self, poses: jax.Array, pusher: jax.Array) -> EngineState:
+        qpos = qpos_from(poses, pusher)
+        return EngineState(qpos, jnp.zeros(self.engine.model.nv, qpos.dtype))
+
+    def step(self, state: EngineState, setpoint: jax.Array) -> EngineState:
+        nq, nv = self.engine.model.nq, self.engine.model.nv
+
+        def host(qpos, qvel, setpoint):  # [..., nq], [..., nv], [..., 2]: every world at once
+            lead = qpos.shape[:-1]
+            qpos, qvel = self.engine.step(
+                qpos.reshape(-1, nq), qvel.reshape(-1, nv), setpoint.reshape(-1, 2)
+            )
+            return qpos.reshape(lead + (nq,)), qvel.reshape(lead + (nv,))
+
+        shapes = (
+            jax.ShapeDtypeStruct(state.qpos.shape, jnp.float32),
+            jax.ShapeDtypeStruct(state.qvel.shape, jnp.float32),
+        )
+        qpos, qvel = jax.pure_callback(
+            host, shapes, state.qpos, state.qvel, setpoint, vmap_method="broadcast_all"
+        )
+        return EngineState(qpos, qvel)
+
+
+# ---------------------------------------------------------------- the C engine (CPU)
 
 
 class CEngine:
@@ -242,9 +326,9 @@ def _positive_int(value) -> bool:
 class BatchEnv:
     """N worlds of one task stepped together, numpy in and out, on either physics route.
 
-    The closed-loop evaluation and the demo use this. backend "cpu" steps MuJoCo's C engine;
-    "mjx" steps the jitted, vmapped TabletopEnv (the accelerator path). Observations are the
-    same renderer's images either way.
+    The closed-loop evaluation and the demo use this. It steps the jitted, vmapped TabletopEnv
+    with the `backend`'s physics: "cpu" MuJoCo's C engine, "mjx" MJX (the accelerator path).
+    Observations are the same renderer's images either way.
 
         env = BatchEnv("group_by_color", num_envs=8, backend="cpu")
         obs = env.reset(seed=0)            # obs["image"]: uint8 [N, H, W, 3]
@@ -270,15 +354,9 @@ class BatchEnv:
         self.task_id = T.task_index(task)
         self.task, self.num_envs, self.backend = task, num_envs, backend
         self.image_shape, self.supersample = tuple(image_shape), supersample
-        self._env = TabletopEnv(task, image_shape, supersample)
+        self._env = TabletopEnv(task, image_shape, supersample, backend)
         self._reset = jax.jit(jax.vmap(self._env.reset))
-        if backend == "mjx":
-            self._step = jax.jit(jax.vmap(self._env.step))
-        else:
-            self._engine = CEngine()
-            h, w = self.image_shape
-            self._observe = jax.jit(lambda p, e, s: observation(p, e, s, (h, w), supersample))
-            self._score = jax.jit(lambda a, p: T.score(self.task_id, a, p))
+        self._step = jax.jit(jax.vmap(self._env.step))
 
     def reset(self, seed: int) -> dict:
         state = self._reset(jax.random.split(jax.random.PRNGKey(seed), self.num_envs))
@@ -287,12 +365,7 @@ class BatchEnv:
             T.Goal(self.task, int(a), int(p)).text
             for a, p in zip(self.argument, np.asarray(state.info["paraphrase"]), strict=True)
         ]
-        if self.backend == "mjx":
-            self._state = state
-        else:
-            self._qpos = np.asarray(state.pipeline_state.qpos, np.float32)
-            self._qvel = np.zeros_like(self._qpos)
-            self._setpoint = np.asarray(state.info["setpoint"], np.float32)
+        self._state = state
         return jax.tree.map(np.asarray, state.obs)
 
     def step(self, actions) -> tuple[dict, np.ndarray, np.ndarray]:
@@ -302,13 +375,6 @@ class BatchEnv:
         check_action(actions)
         if actions.shape != (self.num_envs, 2):
             raise ValueError(f"expected actions [{self.num_envs}, 2], got {actions.shape}")
-        if self.backend == "mjx":
-            self._state = self._step(self._state, jnp.asarray(actions))
-            s = self._state
-            return jax.tree.map(np.asarray, s.obs), np.asarray(s.reward), np.asarray(s.done) > 0
-        self._setpoint = np.asarray(clip_setpoint(self._setpoint, actions), np.float32)
-        self._qpos, self._qvel = self._engine.step(self._qpos, self._qvel, self._setpoint)
-        poses, pusher = poses_from_qpos(self._qpos)
-        obs = self._observe(jnp.asarray(poses), jnp.asarray(pusher), jnp.asarray(self._setpoint))
-        reward, success = self._score(jnp.asarray(self.argument), jnp.asarray(poses))
-        return jax.tree.map(np.asarray, obs), np.asarray(reward), np.asarray(success)
+        self._state = self._step(self._state, jnp.asarray(actions))
+        s = self._state
+        return jax.tree.map(np.asarray, s.obs), np.asarray(s.reward), np.asarray(s.done) > 0

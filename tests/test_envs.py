@@ -180,6 +180,25 @@ def test_mjx_and_c_engine_agree_on_the_same_actions():
     np.testing.assert_allclose(m_blocks[..., :2], c_blocks[..., :2], atol=5e-3)
 
 
+def test_the_c_engine_backend_steps_the_env_inside_jit_and_vmap():
+    """TabletopEnv(backend="cpu") calls CEngine.step from its jitted step (a host callback): one
+    world, or a vmapped batch, moves exactly as when the engine is stepped directly."""
+    poses, pusher = _row_layout()
+    actions = np.array([[0.03, 0.0]] * 3, np.float32)
+    expected = _run_c(poses, pusher, actions)  # [T, 26]
+    env = TabletopEnv("make_line", backend="cpu")
+    goal = (jnp.int32(T.task_index("make_line")), jnp.int32(0), jnp.int32(0))
+    one = env.reset_to(jnp.asarray(poses), jnp.asarray(pusher), *goal, jax.random.PRNGKey(0))
+    batch = jax.tree.map(lambda x: jnp.stack([x, x]), one)
+    step, batch_step = jax.jit(env.step), jax.jit(jax.vmap(env.step))
+    for t, a in enumerate(actions):
+        one, batch = step(one, jnp.asarray(a)), batch_step(batch, jnp.asarray(np.stack([a, a])))
+        np.testing.assert_array_equal(one.pipeline_state.qpos, expected[t])
+        np.testing.assert_array_equal(batch.pipeline_state.qpos, np.stack([expected[t]] * 2))
+    assert one.obs["image"].shape == (24, 40, 3) and batch.obs["image"].shape == (2, 24, 40, 3)
+    assert int(one.info["step"]) == 3
+
+
 def test_brax_wrappers_apply():
     from brax.envs.wrappers import training
 

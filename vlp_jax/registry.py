@@ -9,7 +9,8 @@ A name is also the model's sub-directory of a training workdir and its `config.m
 `trainer` is the module path of the entry point that trains the model (`train_and_evaluate(config,
 workdir)`); it is a string because this library does not import `train` (the `train` package
 resolves it). `group` is what `python -m train --model GROUP` and `make train-GROUP` train together.
-Adding a model is one entry here plus its loop settings in `train.configs`.
+Adding a model of an existing family is one entry here; its loop settings are its family's in
+`train.configs` unless it is given a row of its own there.
 """
 
 from __future__ import annotations

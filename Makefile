@@ -7,7 +7,7 @@ LOCK   := requirements.lock
 CONFIG ?= tiny
 WORKDIR ?= workdirs/$(CONFIG)
 
-.PHONY: help demo demo-expert test data expert train train-video train-vlm train-policy \
+.PHONY: help demo demo-expert test test-fast data expert train train-video train-vlm train-policy \
         train-baselines bundle train-report plan judge eval eval-cost bench bench-env bench-planner \
         gpu-wheels gpu-small lint lock clean
 
@@ -15,6 +15,7 @@ help:
 	@echo "make demo        the main job: VLP plans and acts with the shipped bundle (bundles/cpu)"
 	@echo "make demo-expert captioned scripted-expert episodes (results/demo/expert_*.gif)"
 	@echo "make test        the test suite (CPU, tiny configs)"
+	@echo "make test-fast   the fast tier: every test not marked slow"
 	@echo "make data        CONFIG=tiny|small|paper  RLDS dataset of expert episodes"
 	@echo "make expert      expert success per task -> results/expert.json"
 	@echo "make train       CONFIG=...  every model (train-video, train-vlm, train-policy, train-baselines)"
@@ -55,6 +56,9 @@ demo-expert: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q tests
+
+test-fast: $(STAMP)
+	$(PY) -m pytest -m "not slow" -q tests
 
 data: $(STAMP)
 	$(PY) -m envs.generate --config $(CONFIG)

@@ -39,6 +39,7 @@ def test_a_missing_model_is_named(tmp_path, missing):
             bundle_module.load(str(copy))
 
 
+@pytest.mark.slow
 def test_demo_plans_and_acts_at_a_tiny_budget(tmp_path, capsys):
     out = tmp_path / "demo"
     rc = demo.main([

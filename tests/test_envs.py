@@ -80,6 +80,7 @@ def test_blocks_do_not_tunnel_or_leave_the_board():
     assert np.all(order == order[0]), "no block passed through another"
 
 
+@pytest.mark.slow
 def test_random_actions_keep_every_block_on_board():
     env = BatchEnv("group_by_color", num_envs=6, backend="cpu")
     env.reset(seed=3)
@@ -137,6 +138,7 @@ _MJX_SCRIPT = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_mjx_batched_rollout_does_not_hang():
     """MJX once froze on CPU inside LAPACK (dense Cholesky); Euler + CG + sparse avoids it. A
     regression would hang, so the rollout runs in a subprocess under a timeout."""
@@ -147,6 +149,7 @@ def test_mjx_batched_rollout_does_not_hang():
     assert "MJX_OK 4" in out.stdout, out.stderr[-2000:]
 
 
+@pytest.mark.slow
 def test_mjx_and_c_engine_agree_on_the_same_actions():
     """Stated tolerance: positions within 5 mm over 16 control steps of free motion and a clean push
     (the pusher drives one block 5 cm forward, then leaves it). Contact-rich sequences (a block
@@ -180,6 +183,7 @@ def test_mjx_and_c_engine_agree_on_the_same_actions():
     np.testing.assert_allclose(m_blocks[..., :2], c_blocks[..., :2], atol=5e-3)
 
 
+@pytest.mark.slow
 def test_brax_wrappers_apply():
     from brax.envs.wrappers import training
 
@@ -333,6 +337,7 @@ def test_bad_goals_ids_and_world_settings_give_clear_errors():
 # ---------------------------------------------------------------- bad actions
 
 
+@pytest.mark.slow
 def test_bad_actions_give_clear_errors():
     env = BatchEnv("make_line", num_envs=2, backend="cpu")
     env.reset(seed=0)
@@ -350,6 +355,7 @@ def test_bad_actions_give_clear_errors():
         single.step(state, jnp.zeros((2, 2)))
 
 
+@pytest.mark.slow
 def test_nan_inside_jit_is_zeroed_and_counted():
     env = TabletopEnv("make_line")
     state = env.reset(jax.random.PRNGKey(0))
@@ -369,12 +375,14 @@ def expert_batch():
     }
 
 
+@pytest.mark.slow
 def test_expert_solves_a_seeded_batch_of_each_task(expert_batch):
     for task, traj in expert_batch.items():
         summary = success_summary(traj)[task]
         assert summary["success"] >= 0.875, (task, summary)
 
 
+@pytest.mark.slow
 def test_expert_labels_are_valid_instructions(expert_batch):
     valid = set(T.all_instruction_texts())
     for traj in expert_batch.values():
@@ -388,6 +396,7 @@ def test_expert_state_initialises_per_episode_speed():
     assert 0.02 < float(speeds.min()) < float(speeds.max()) <= 0.04
 
 
+@pytest.mark.slow
 def test_generated_dataset_round_trip(tmp_path, expert_batch):
     from envs.generate import episodes_from_rollout
     from vlp_jax.data import load_flat, open_dataset, write_dataset
@@ -421,6 +430,7 @@ def test_generated_dataset_round_trip(tmp_path, expert_batch):
     assert flat.num_steps == len(episodes[2]["action"])
 
 
+@pytest.mark.slow
 def test_mjx_rollout_path_matches_the_cpu_route_before_contact():
     """The accelerator's data path (one jitted scan of expert + MJX physics) produces the same
     trajectory layout as the CPU route, and the same poses while the pusher is still travelling."""

@@ -79,6 +79,7 @@ def test_bad_inputs_give_clear_errors(models):
         replanner("unipi", EvalModels(), LoopConfig(), PLAN)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", METHODS)
 def test_closed_loop_runs_every_method(models, method):
     env = BatchEnv("make_line", 2)
@@ -163,6 +164,7 @@ def test_judge_with_oracle_probe_matches_ground_truth():
         J.judge_plan(Oracle(), images[:1], "stack", 0)
 
 
+@pytest.mark.slow
 def test_short_trained_probe_learns_and_round_trips(probe, tmp_path):
     metrics = J.validate(probe, jax.random.PRNGKey(9), 256)
     images, poses, _, _ = jax.device_get(J.sample_frames(jax.random.PRNGKey(9), 256))
@@ -175,6 +177,7 @@ def test_short_trained_probe_learns_and_round_trips(probe, tmp_path):
         probe.predict(images[:, :12])
 
 
+@pytest.mark.slow
 def test_tables_written_and_resume_does_not_recount(models, probe, tmp_path):
     out = str(tmp_path / "results")
     probe_path = probe.save(str(tmp_path / "probe.npz"))
@@ -323,6 +326,7 @@ def _stored(out):
     return [(kind, method, settings) for kind, method, _, _, _, settings in rows]
 
 
+@pytest.mark.slow
 def test_each_table_uses_its_setting_and_sweeps_run_the_papers_points(models, probe, tmp_path):
     out = str(tmp_path / "results")
     eval_main(

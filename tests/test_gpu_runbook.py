@@ -46,6 +46,7 @@ def test_gpu_entry_points_load_only_what_the_gpu_machine_has(allowed):
     assert "mujoco==" in imports_tool("requirements")
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_runbook_smoke_runs_every_stage_on_tiny(tmp_path, allowed):
     out, log = tmp_path / "out", tmp_path / "imports.jsonl"

@@ -101,6 +101,7 @@ def test_plan_passes_only_on_a_valid_solved_frame():
     assert not J.judge_plan(_StubProbe(spread.astype(np.float32), True), video[0], "make_line", 0)
 
 
+@pytest.mark.slow
 def test_short_trained_judge_rejects_degenerate_frames_more_than_clean(judge, frames):
     clean = judge.validity(frames["clean"])
     for kind in ("blank", "blurred", "noisy", "averaged"):
@@ -112,6 +113,7 @@ def test_short_trained_judge_rejects_degenerate_frames_more_than_clean(judge, fr
     assert auc > 0.8
 
 
+@pytest.mark.slow
 def test_judge_report_and_round_trip(judge, tmp_path):
     metrics = J.validate(judge, jax.random.PRNGKey(9), 64)
     assert set(metrics["false_positive_rate"]) == set(J.DEGENERATE)
@@ -134,6 +136,7 @@ def test_judge_report_and_round_trip(judge, tmp_path):
         J.StateProbe.load(str(tmp_path / "old.npz"))
 
 
+@pytest.mark.slow
 def test_judge_command_writes_the_report(tmp_path):
     out = str(tmp_path / "judge.npz")
     J.main(["--out", out, "--steps", "2", "--batch", "8", "--validation-frames", "16"])

@@ -47,6 +47,7 @@ def test_jitted_equals_reference(jitted):
     assert_same_plan(jitted, plan_reference(BUNDLE, IMAGES, GOALS, CONFIG, KEYS))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["video_plans", "execution"])
 def test_named_settings_plan_as_the_reference(name):
     # The paper's settings, smaller in A, D and H where that keeps the test quick; video_plans
@@ -135,6 +136,7 @@ def test_best_valued_beam_is_returned(jitted):
             assert p.text[n][t] == p.tree_actions[n, t, p.path_beam[n, t], a]
 
 
+@pytest.mark.slow
 def test_batched_equals_single_plans(jitted):
     for n in range(2):
         single = plan(BUNDLE, IMAGES[n : n + 1], GOALS[n : n + 1], CONFIG, KEYS[n : n + 1])
@@ -150,6 +152,7 @@ def test_sharded_equals_single_device(jitted):
     assert_same_plan(jitted, one_device)
 
 
+@pytest.mark.slow
 def test_params_committed_to_one_device_plan_on_the_mesh():
     # As vlp_jax.checkpoint.restore_params gives them: committed, here to a device the mesh
     # also holds but not its first, so that nothing could pass by accident.
@@ -174,6 +177,7 @@ def test_params_committed_to_one_device_plan_on_the_mesh():
     assert one["video"]["k1"].sharding.device_set == {jax.devices()[0]}
 
 
+@pytest.mark.slow
 def test_chunked_video_calls_equal_one_call(jitted):
     chunked = dataclasses.replace(
         CONFIG, max_candidates_per_call=3
@@ -181,6 +185,7 @@ def test_chunked_video_calls_equal_one_call(jitted):
     assert_same_plan(jitted, plan(BUNDLE, IMAGES, GOALS, chunked, KEYS))
 
 
+@pytest.mark.slow
 def test_no_value_function():
     bundle = dataclasses.replace(BUNDLE, value_fn=None)
     config = dataclasses.replace(CONFIG, use_value=False, keep_tree_clips=False)
@@ -192,6 +197,7 @@ def test_no_value_function():
     assert_same_plan(p, plan_reference(bundle, IMAGES, GOALS, config, KEYS))
 
 
+@pytest.mark.slow
 def test_smallest_budget():
     config = PlanConfig(beams=1, text_branch=1, video_branch=1, horizon=3, replace_every=1)
     p = plan(BUNDLE, IMAGES, GOALS, config, KEYS)

@@ -41,7 +41,10 @@ def test_configs():
         policy.policy_config("goal", "huge")
 
 
-@pytest.mark.parametrize("kind", policy.KINDS)
+@pytest.mark.parametrize(
+    "kind",  # the language policy is the slowest of the three to compile and overfit
+    [pytest.param(k, marks=pytest.mark.slow) if k == "language" else k for k in policy.KINDS],
+)
 def test_overfit_and_act(kind):
     config = policy.policy_config(kind, "tiny")
     batch = make_batch(config, np.random.default_rng(0))

@@ -105,6 +105,7 @@ def test_tokenizer_knows_every_world_text(dataset):
     assert train.num_episodes == 6 and val.num_episodes == 2
 
 
+@pytest.mark.slow
 def test_video_entry_point(video_metrics, workdir):
     assert_finite(video_metrics, ["eval/psnr", "eval/ssim", "eval/loss", "train/loss"])
     assert video_metrics["step"] == STEPS
@@ -112,6 +113,7 @@ def test_video_entry_point(video_metrics, workdir):
     assert os.path.getsize(os.path.join(workdir, "video", "samples.gif")) > 0
 
 
+@pytest.mark.slow
 def test_vlm_entry_point(vlm_metrics):
     assert_finite(vlm_metrics, ["eval/exact_match", "eval/token_accuracy",
                                 "eval/value_mae_steps", "eval/loss"])
@@ -119,6 +121,7 @@ def test_vlm_entry_point(vlm_metrics):
     assert vlm_metrics["eval/value_mae_steps"] > 0.0
 
 
+@pytest.mark.slow
 def test_main_trains_a_baseline_policy_and_writes_the_summary(dataset, workdir):
     # main -> the registry's trainer, train.policy, the language-conditioned sampler.
     train_main.main(["--model", "lang_policy_short", "--config", "tiny", "--workdir", workdir,
@@ -161,6 +164,7 @@ def test_inverse_dynamics_is_trained_and_applied_on_the_plan_frame_spacing(datas
         video_chunk(video, None, models.inverse, dataclasses.replace(loop, calls_per_frame=1))
 
 
+@pytest.mark.slow
 def test_load_gives_a_bundle_the_planner_plans_with(video_metrics, vlm_metrics, workdir):
     b = bundle.load(workdir)
     assert b.image_shape == (24, 40)

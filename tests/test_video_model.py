@@ -23,6 +23,12 @@ def params(config):
     return video.init(config, jax.random.key(0))
 
 
+@pytest.fixture(scope="module")
+def param_shapes(config):
+    """The params' shapes and dtypes, traced without compiling the initialisers."""
+    return jax.eval_shape(lambda: video.init(config, jax.random.key(0)))
+
+
 def _perturbed(params, scale=0.05):
     """Params with every leaf nudged: fresh params have zero-initialised output layers, so the
     network would predict v = 0 whatever its inputs."""
@@ -42,7 +48,7 @@ def _batch(config, batch=N):
     }
 
 
-def test_configs_and_size(config, params):
+def test_configs_and_size(config, param_shapes):
     for name in video.CONFIG_NAMES:
         assert video.video_config(name).frames in (4, 8, 16)
     for name in superres.CONFIG_NAMES:
@@ -53,11 +59,12 @@ def test_configs_and_size(config, params):
         video.video_config("huge")
     with pytest.raises(ValueError, match="tiny"):
         superres.superres_config("huge")
-    n_params = sum(x.size for x in jax.tree.leaves(params))
+    n_params = sum(x.size for x in jax.tree.leaves(param_shapes))
     assert 1e5 < n_params < 1e6
-    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(params))
+    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(param_shapes))
 
 
+@pytest.mark.slow
 def test_sample_shapes_determinism_and_guidance(config, params):
     p = _perturbed(params)
     b = _batch(config)
@@ -73,6 +80,7 @@ def test_sample_shapes_determinism_and_guidance(config, params):
     assert float(jnp.abs(a - sample(jax.random.key(3), 1.5)).mean()) > 1e-4
 
 
+@pytest.mark.slow
 def test_adam_overfits_a_fixed_batch(config, params):
     batch = _batch(config)
     rng = jax.random.key(5)  # fixed t, noise and dropout: the objective is a function of params
@@ -93,6 +101,7 @@ def test_adam_overfits_a_fixed_batch(config, params):
     assert losses[-1] < 0.5 * losses[0], losses
 
 
+@pytest.mark.slow
 def test_superres_shapes(config):
     sr_config = superres.superres_config("tiny")
     sr_params = superres.sr_init(sr_config, jax.random.key(6))
@@ -115,7 +124,8 @@ def test_superres_shapes(config):
         superres.sr_init(config, jax.random.key(0))
 
 
-def test_bad_inputs_raise(config, params):
+def test_bad_inputs_raise(config, param_shapes):
+    params = param_shapes  # every check runs before the params are read
     b = _batch(config)
     key = jax.random.key(0)
     uint8_frames = (b["first_frame"] * 255).astype(jnp.uint8)
@@ -195,6 +205,7 @@ def _small_dit_config():
     return c
 
 
+@pytest.mark.slow
 def test_patch_transformer_residual_model_learns_and_samples():
     """The `cpu` architecture: patchify is invertible, the untrained network predicts v = 0, a few
     Adam steps lower its loss, and samples have the clip shape, in [0, 1]."""

@@ -119,6 +119,7 @@ def test_sampler_layout_determinism_and_temperature(params, config, batch, sampl
     np.testing.assert_array_equal(sampler(params, jax.random.key(2), x, g, 0.0), greedy)
 
 
+@pytest.mark.slow
 def test_overfit_tiny_batch(params, config, batch, sampler, value_fn):
     opt = optax.adam(3e-3)
 

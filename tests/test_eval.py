@@ -79,6 +79,7 @@ def test_bad_inputs_give_clear_errors(models):
         replanner("unipi", EvalModels(), LoopConfig(), PLAN)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", METHODS)
 def test_closed_loop_runs_every_method(models, method):
     env = BatchEnv("make_line", 2)
@@ -91,6 +92,9 @@ def test_closed_loop_runs_every_method(models, method):
     assert res.record["executed"].shape == (6, 24, 40, 3)
     expected_chunks = {"vlp": 2, "vlp_no_value": 2, "unipi": 2, "text_planner": 2}
     assert res.replans == expected_chunks.get(method, 1)
+    if method == "noop":  # the trivial baseline leaves the board as it was
+        first = T.score(env.task_id, env.argument, env.reset(0)["block_poses"])[0]
+        np.testing.assert_allclose(res.reward, np.asarray(first), atol=1e-4)
 
 
 @pytest.mark.parametrize("extraction", EXTRACTIONS)
@@ -160,6 +164,7 @@ def test_judge_with_oracle_probe_matches_ground_truth():
         J.judge_plan(Oracle(), images[:1], "stack", 0)
 
 
+@pytest.mark.slow
 def test_short_trained_probe_learns_and_round_trips(probe, tmp_path):
     metrics = J.validate(probe, jax.random.PRNGKey(9), 256)
     images, poses, _, _ = jax.device_get(J.sample_frames(jax.random.PRNGKey(9), 256))
@@ -172,6 +177,7 @@ def test_short_trained_probe_learns_and_round_trips(probe, tmp_path):
         probe.predict(images[:, :12])
 
 
+@pytest.mark.slow
 def test_tables_written_and_resume_does_not_recount(models, probe, tmp_path):
     out = str(tmp_path / "results")
     probe_path = probe.save(str(tmp_path / "probe.npz"))
@@ -228,11 +234,12 @@ def test_tables_written_and_resume_does_not_recount(models, probe, tmp_path):
     assert cell["budget"]["name"] == "reduced" and cell["budget"]["setting"] == "execution"
     assert cell["budget"]["differs"]["max_steps"] == [3, 1500]
     assert "plan" not in data["expert"]["make_line"]["budget"]
-    for stem in ("video_accuracy", "execution", "budget", "horizon", "extraction"):
+    stems = ("video_accuracy", "execution", "budget", "horizon", "action_extraction")
+    for stem in stems:
         md = open(os.path.join(out, f"{stem}.md")).read()
         assert "n=3" in md and "Setting:" in md
-    assert set(json.load(open(os.path.join(out, "extraction.json")))) == set(EXTRACTIONS)
-    for stem in ("video_accuracy", "execution", "budget", "horizon", "extraction"):
+    assert set(json.load(open(os.path.join(out, "action_extraction.json")))) == set(EXTRACTIONS)
+    for stem in stems:
         with Image.open(os.path.join(out, f"{stem}.png")) as img:  # a bar chart per table
             assert img.size[0] > 100 and len(img.getcolors(1 << 16) or ()) > 3
     assert any(f.endswith(".gif") for f in os.listdir(os.path.join(out, "gifs")))
@@ -319,6 +326,7 @@ def _stored(out):
     return [(kind, method, settings) for kind, method, _, _, _, settings in rows]
 
 
+@pytest.mark.slow
 def test_each_table_uses_its_setting_and_sweeps_run_the_papers_points(models, probe, tmp_path):
     out = str(tmp_path / "results")
     eval_main(
@@ -429,3 +437,34 @@ def test_planner_flags_are_defined_once_from_plan_config():
         PC.parse_overrides(["horizon=x"], PlanConfig)
     with pytest.raises(ValueError, match="unknown setting field 'beam'"):
         PC.parse_overrides(["beam=2"], PlanConfig)
+
+
+def test_stored_plan_verdicts_are_keyed_by_the_judge(models, probe, tmp_path):
+    from eval.__main__ import Runner, parse_args
+
+    other = J.StateProbe(jax.tree.map(lambda p: p + 0.01, probe.params), probe.image_shape, 16)
+    keys = []
+    for judge in (probe, probe, other):
+        path = judge.save(str(tmp_path / f"judge{len(keys)}.npz"))
+        args = parse_args(["--random-models", "--out", str(tmp_path), "--judge", path])
+        keys.append(Runner(args, models).settings("video", "vlp", LoopConfig(), PLAN)["judge"])
+    assert keys[0] == keys[1] != keys[2]
+
+
+def test_models_digest_is_the_same_in_every_process():
+    """The store's key must not depend on the process (a bundle's functions have addresses)."""
+    import subprocess
+    import sys
+
+    from eval.models import random_models
+
+    code = "from eval.models import random_models; print(random_models(0).digest())"
+    other = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout.split()[-1]
+    models = random_models(0)
+    assert models.digest() == other
+    rewrapped = dataclasses.replace(
+        models, bundle=dataclasses.replace(models.bundle, propose_fn=lambda *a: None)
+    )
+    assert rewrapped.digest() == other

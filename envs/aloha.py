@@ -150,41 +150,66 @@ def utensil_rest(index: int) -> tuple[float, float]:
     return r + (big - r) * half / span, pitch
 
 
-def _workspace_bounds() -> tuple[np.ndarray, np.ndarray]:
-    """Per-object [6, 2] lower and upper bounds of the centre so that the footprint stays inside."""
-    r = C.FOOTPRINT_RADIUS[:, None]
-    lo = np.array([-C.WORKSPACE_X, C.WORKSPACE_Y[0]], np.float32) + r
-    hi = np.array([C.WORKSPACE_X, C.WORKSPACE_Y[1]], np.float32) - r
-    return lo.astype(np.float32), hi.astype(np.float32)
+def reach_regions() -> tuple[np.ndarray, np.ndarray]:
+    """Per-object [6] bounds of |x| of the centre inside the object's side region (SIDE_X, shrunk
+    so that the footprint stays inside WORKSPACE_X) and per-object [6, 2] bounds of y (footprint
+    inside WORKSPACE_Y). The base bowl's region is |x| <= CENTRE_X instead (sample_layout)."""
+    r = C.FOOTPRINT_RADIUS
+    x_hi = np.minimum(C.SIDE_X[1], C.WORKSPACE_X - r)
+    x_lo = np.full_like(r, C.SIDE_X[0])
+    x_lo[list(C.BOWLS)] = C.SIDE_BOWL_X
+    x = np.stack([x_lo, x_hi], axis=-1)
+    y = np.stack([C.WORKSPACE_Y[0] + r, C.WORKSPACE_Y[1] - r], axis=-1)
+    return x.astype(np.float32), y.astype(np.float32)
+
+
+def base_bowl(poses):
+    """Index of the bowl nearer the table's middle (|x|): the one the other is stacked into."""
+    b0, b1 = C.BOWLS
+    return b0 if abs(float(poses[b0][0])) <= abs(float(poses[b1][0])) else b1
+
+
+# Largest first: the cups fit the gaps the utensils leave.
+PLACING_ORDER = (*C.BOWLS, *C.UTENSILS, *C.CUPS)
 
 
 def sample_layout(rng: jax.Array) -> jax.Array:
-    """Random upright object poses [6, 7] on the table, footprints apart (jit-able).
+    """Random upright object poses [6, 7] on the table, footprints apart, each object inside its
+    reach region (aloha_constants), jit-able: a random one of the two bowls in the middle, the other
+    on a random side, and one cup and one utensil on each side (which one where at random). One of
+    each kind per side keeps both arms busy and leaves each side room for what it holds.
 
-    Objects are placed in index order (bowls first): each takes the first of LAYOUT_CANDIDATES
-    uniform draws inside the workspace whose footprint disc clears the discs already placed. If
-    some object finds none (rare), the whole layout falls back to a permutation of a fixed grid
-    whose cells clear every pair."""
-    k_order, k_cand, k_yaw = jax.random.split(rng, 3)
-    lo, hi = _workspace_bounds()
+    Objects are placed in PLACING_ORDER: each takes the first of LAYOUT_CANDIDATES
+    uniform draws inside its region whose footprint disc clears the discs already placed. If some
+    object finds none (rare), the whole layout is FALLBACK_LAYOUT instead, mirrored at random, with
+    the two bowls, the two cups and the two utensils each swapped at random."""
+    k_base, k_cand, k_side, k_yaw, k_fall = jax.random.split(rng, 5)
+    side = jnp.where(jax.random.bernoulli(k_side, shape=(3,)), 1.0, -1.0)
+    sign = jnp.stack([side[0], side[0], side[1], -side[1], side[2], -side[2]])
+    x_side, y_bounds = (jnp.asarray(b) for b in reach_regions())
     radius = jnp.asarray(C.FOOTPRINT_RADIUS)
     n = C.NUM_OBJECTS
+    base = jnp.asarray(C.BOWLS)[jax.random.bernoulli(k_base).astype(jnp.int32)]
+    is_base = jnp.arange(n) == base
+    x_lo = jnp.where(is_base, -C.CENTRE_X, x_side[:, 0])
+    x_hi = jnp.where(is_base, C.CENTRE_X, x_side[:, 1])
 
     def place(carry, inputs):
-        xy, ok = carry
+        xy, ok, placed = carry
         i, key = inputs
-        cand = jax.random.uniform(
-            key, (C.LAYOUT_CANDIDATES, 2), minval=jnp.asarray(lo)[i], maxval=jnp.asarray(hi)[i]
-        )
+        u = jax.random.uniform(key, (C.LAYOUT_CANDIDATES, 2))
+        x = jnp.where(is_base[i], 1.0, sign[i]) * (x_lo[i] + u[:, 0] * (x_hi[i] - x_lo[i]))
+        y = y_bounds[i, 0] + u[:, 1] * (y_bounds[i, 1] - y_bounds[i, 0])
+        cand = jnp.stack([x, y], axis=-1)
         gap = jnp.linalg.norm(cand[:, None] - xy[None], axis=-1) - radius[None] - radius[i]
-        free = jnp.all((gap >= C.LAYOUT_MARGIN) | (jnp.arange(n) >= i)[None], axis=1)
+        free = jnp.all((gap >= C.LAYOUT_MARGIN) | ~placed[None], axis=1)
         pick = cand[jnp.argmax(free)]
-        return (xy.at[i].set(pick), ok & jnp.any(free)), None
+        return (xy.at[i].set(pick), ok & jnp.any(free), placed.at[i].set(True)), None
 
-    keys = jax.random.split(k_cand, n)
-    (xy, ok), _ = jax.lax.scan(place, (jnp.zeros((n, 2)), jnp.bool_(True)), (jnp.arange(n), keys))
-    grid = jnp.asarray(C.FALLBACK_GRID)[jax.random.permutation(k_order, n)]
-    xy = jnp.where(ok, xy, grid)
+    inputs = (jnp.asarray(PLACING_ORDER), jax.random.split(k_cand, n))
+    init = (jnp.zeros((n, 2)), jnp.bool_(True), jnp.zeros(n, bool))
+    (xy, ok, _), _ = jax.lax.scan(place, init, inputs)
+    xy = jnp.where(ok, xy, _fallback_layout(k_fall, base))
 
     yaw = jax.random.uniform(k_yaw, (n,), minval=-np.pi, maxval=np.pi)
     z = np.zeros(n, np.float32)
@@ -195,6 +220,19 @@ def sample_layout(rng: jax.Array) -> jax.Array:
     quat = _quat_mul(_yaw_quat(yaw), tilt)
     pos = jnp.concatenate([xy, jnp.asarray(z)[:, None]], axis=-1)
     return jnp.concatenate([pos, quat], axis=-1).astype(jnp.float32)
+
+
+def _fallback_layout(rng: jax.Array, base: jax.Array) -> jax.Array:
+    """FALLBACK_LAYOUT's centres [6, 2] with `base` on the base bowl's cell, mirrored and its cups
+    and utensils swapped at random."""
+    k_mirror, k_cups, k_utensils = jax.random.split(rng, 3)
+    cells = jnp.asarray(C.FALLBACK_LAYOUT)
+    bowls = jnp.where(base == C.BOWLS[0], jnp.array([0, 1]), jnp.array([1, 0]))
+    cups = jnp.where(jax.random.bernoulli(k_cups), jnp.array([2, 3]), jnp.array([3, 2]))
+    utensils = jnp.where(jax.random.bernoulli(k_utensils), jnp.array([4, 5]), jnp.array([5, 4]))
+    xy = cells[jnp.concatenate([bowls, cups, utensils])]
+    mirror = jnp.where(jax.random.bernoulli(k_mirror), -1.0, 1.0)
+    return xy * jnp.array([mirror, 1.0])
 
 
 def qpos_from(arm_joints, poses) -> jax.Array:

@@ -190,13 +190,27 @@ BACKGROUND_RGB = (60, 62, 70)
 
 # Layout (envs.aloha.sample_layout): footprints inside |x| <= WORKSPACE_X (clear of the arms'
 # bases) and WORKSPACE_Y, at least LAYOUT_MARGIN apart; each object takes the first free one of
-# LAYOUT_CANDIDATES uniform draws. FALLBACK_GRID: cells that clear every pair, for the rare draw
-# that finds no room.
+# LAYOUT_CANDIDATES uniform draws inside its reach region.
 WORKSPACE_X = 0.40
 WORKSPACE_Y = (-0.20, 0.25)
 LAYOUT_MARGIN = 0.01
-LAYOUT_CANDIDATES = 64
-FALLBACK_GRID = np.array([[x, y] for y in (-0.09, 0.13) for x in (-0.26, 0.0, 0.26)], np.float32)
+LAYOUT_CANDIDATES = 128
+# Reach regions, as ALOHA's kitchen scenes are laid out (the objects between the arms). An arm
+# reaches straight down to the table out to about 0.47 m from its base, that is to the table's
+# middle (x = 0) and not beyond, so: the base bowl (the one the other is stacked into, and the cups
+# into that) stands in the shared middle, |x| <= CENTRE_X, where a cup from either side lands in it
+# from above; the other bowl stands on a random side, SIDE_BOWL_X <= |x| (its outer part, which
+# leaves that side room for a cup and a utensil), and one cup and one utensil stand on each side,
+# SIDE_X[0] <= |x| <= SIDE_X[1], where that side's arm picks them from above.
+CENTRE_X = 0.03
+SIDE_BOWL_X = 0.26
+SIDE_X = (0.08, 0.34)
+# For the rare draw that finds no room: one fixed layout inside the regions (base bowl first, then
+# the other bowl, the cups and the utensils), mirrored at random, identities shuffled within kinds.
+FALLBACK_LAYOUT = np.array(
+    [(0.0, 0.13), (-0.28, 0.13), (-0.1, -0.1), (0.25, 0.15), (-0.25, -0.12), (0.24, -0.12)],
+    np.float32,
+)
 
 # ---------------------------------------------------------------- cameras
 

@@ -18,7 +18,7 @@ import numpy as np
 
 from envs import aloha_constants as C
 from envs import aloha_tasks as T
-from envs.aloha_scene import wall_plates
+from envs.aloha_scene import mj_model, wall_plates
 
 
 def arm_joint_ids(model: mujoco.MjModel, arm: str) -> np.ndarray:
@@ -144,6 +144,9 @@ def _toward_arm(arm: str, point) -> np.ndarray:
     return np.append(d / np.linalg.norm(d), 0.0)
 
 
+PAD_TABLE_CLEARANCE = 0.003  # a top-down utensil grasp keeps the pads this far above the table
+
+
 def grasp_pose(obj: int, pose, arm: str, closing=None) -> tuple[np.ndarray, np.ndarray]:
     """(tool centre point [3], gripper frame [3, 3]) that grasps object `obj` at pose [7].
 
@@ -165,8 +168,12 @@ def grasp_pose(obj: int, pose, arm: str, closing=None) -> tuple[np.ndarray, np.n
         normals = [rot @ p[1][:, 0] for p in wall_plates(C.CUP)]
         best = max(normals, key=lambda n: abs(n @ closing))
         return pos + [0.0, 0.0, C.CUP["height"] - 0.015], top_down(best)
+    # The handle's middle, with the pads' lower edges just clear of the table: pads pressed into
+    # the table drag on it as they close and the handle slips out.
     axis = rot[:, 0]
-    return pos.copy(), top_down(np.cross([0.0, 0.0, 1.0], axis))
+    point = pos.copy()
+    point[2] = max(point[2], C.PAD_HALF[0] + PAD_TABLE_CLEARANCE)
+    return point, top_down(np.cross([0.0, 0.0, 1.0], axis))
 
 
 # ---------------------------------------------------------------- pick and place
@@ -174,50 +181,131 @@ def grasp_pose(obj: int, pose, arm: str, closing=None) -> tuple[np.ndarray, np.n
 APPROACH = 0.08  # pre-grasp distance back along the approach axis
 LIFT = 0.15  # carrying height of the tool centre point above the grasp / the placing point
 DROP = 0.012  # release height of a placed object above where it would rest
-CUP_SLOT = 0.033  # cups sit this far either side of the top bowl's centre, along its y axis
+CUP_SLOT = 0.033  # cups sit this far from the top bowl's centre, either side
+LIFTED = 0.5 * LIFT  # a grasp holds if the object rose by this much with the lift
+REACH_TOL = 5e-3  # IK position error (m) below which a pose counts as reached
+RISE = 0.1  # how far the opened gripper rises straight up from a placed object
+LINE_SPACING = 0.02  # IK waypoints of a straight move are this far apart
 
 
 @dataclasses.dataclass(frozen=True)
 class SubStep:
     """One short-horizon instruction: put object `obj` into object `target` with `arm`.
-    `slot` picks the side of the bowl for a cup (-1 or +1)."""
+    `slot` is the side of the top bowl a cup goes to, a horizontal direction [2] in the world
+    (`slot_offset`)."""
 
     obj: int
     target: int
     arm: str
-    slot: int = 1
+    slot: tuple[float, float] = (0.0, 0.0)
 
     @property
     def text(self) -> str:
         return T.instruction_text(self.obj, self.target)
 
-
-def _turn(a, b) -> np.ndarray:
-    """The smallest rotation [3, 3] taking unit vector a to unit vector b."""
-    axis = np.cross(a, b)
-    sin, cos = np.linalg.norm(axis), float(a @ b)
-    if sin < 1e-9:
-        return np.eye(3) if cos > 0 else np.diag([1.0, -1.0, -1.0])  # (a is never -b along x here)
-    k = axis / sin
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + sin * kx + (1 - cos) * kx @ kx
+    @property
+    def placement(self) -> int:
+        """Index of the placement (aloha_tasks.PLACEMENTS) this sub-step makes."""
+        if self.obj in C.BOWLS:
+            return 0
+        return 1 + (C.CUPS + C.UTENSILS).index(self.obj)
 
 
-def place_pose(step: SubStep, obj_rot, target_pose) -> tuple[np.ndarray, np.ndarray]:
-    """Where the carried object's body frame should be released: (position [3], rotation [3, 3]).
-    A container keeps the rotation it is carried in (upright); a utensil goes in head down, its
-    head's centre DROP above the cup's floor."""
-    pos, rot = np.asarray(target_pose[:3], float), quat_to_mat(target_pose[3:])
-    obj_rot = np.asarray(obj_rot, float)
+def slot_offset(slot, bowl_pose) -> np.ndarray:
+    """A cup's place [2] on a bowl, from its centre: CUP_SLOT along the diagonal of the bowl's
+    square base nearest the direction `slot` [2]. The floor is that square (the walls start
+    beyond it), and along a diagonal it reaches farthest, so a cup placed a little off still
+    stands on it."""
+    rot = quat_to_mat(bowl_pose[3:])[:2, :2]
+    diagonals = np.array([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]]) / np.sqrt(2)
+    world = diagonals @ rot.T
+    return CUP_SLOT * world[np.argmax(world @ np.asarray(slot, float))]
+
+
+def _frame(x, y) -> np.ndarray:
+    """Rotation [3, 3] with columns x, y (orthogonalised against x) and x cross y."""
+    x = np.asarray(x, float) / np.linalg.norm(x)
+    y = np.asarray(y, float) - x * (x @ np.asarray(y, float))
+    y = y / np.linalg.norm(y)
+    return np.stack([x, y, np.cross(x, y)], axis=1)
+
+
+def place_tcp(step: SubStep, tcp_pos, tcp_rot, obj_pose, target_pose):
+    """Where the tool centre point goes to release the carried object: (position [3], gripper frame
+    [3, 3]), from the grasp as it is (tool centre point and frame, object pose [7]) and the target's
+    pose [7].
+
+    A container keeps the rotation it is carried in (upright) and is released DROP above its rest:
+    a bowl on the other's base, a cup on the top bowl's floor at `step.slot`. A utensil goes in head
+    down, its head's centre DROP above the cup's floor, with the gripper level and pointing away
+    from the arm's base through the cup: the handle is grasped across, so turning it upright turns
+    the gripper level, and of the level frames this is the one the arm reaches over the middle of
+    the table (a turn about the handle's normal alone can point the gripper back at the arm)."""
+    tcp_pos, tcp_rot = np.asarray(tcp_pos, float), np.asarray(tcp_rot, float)
+    obj_pos, obj_rot = np.asarray(obj_pose[:3], float), quat_to_mat(obj_pose[3:])
+    target = np.asarray(target_pose[:3], float)
+    offset = tcp_rot.T @ (obj_pos - tcp_pos)  # the object's origin in the gripper frame
     if step.obj in C.BOWLS:
-        return pos + [0.0, 0.0, C.BOWL["base_thickness"] + DROP], obj_rot
+        goal = target + [0.0, 0.0, C.BOWL["base_thickness"] + DROP]
+        return goal - tcp_rot @ offset, tcp_rot
     if step.obj in C.CUPS:
-        side = rot @ np.array([0.0, step.slot * CUP_SLOT, 0.0])
-        return pos + side + [0.0, 0.0, C.BOWL["base_thickness"] + DROP], obj_rot
-    down = _turn(obj_rot[:, 0], np.array([0.0, 0.0, -1.0])) @ obj_rot
-    head = C.HEAD_X[C.OBJECTS[step.obj]]
+        goal = target + [*slot_offset(step.slot, target_pose), C.BOWL["base_thickness"] + DROP]
+        return goal - tcp_rot @ offset, tcp_rot
+    reach = -_toward_arm(step.arm, target)  # level, away from the arm's base
+    handle = tcp_rot.T @ obj_rot[:, 0]  # the utensil's axis (handle to head) in the gripper frame
+    # The gripper frame that maps its approach axis to `reach` and `handle` straight down.
+    goal_rot = _frame(reach, [0.0, 0.0, -1.0]) @ _frame([1.0, 0.0, 0.0], handle).T
+    obj_goal_rot = goal_rot @ tcp_rot.T @ obj_rot
+    head = np.array([C.HEAD_X[C.OBJECTS[step.obj]], 0.0, 0.0])
     floor = C.CUP["base_thickness"] + C.SPOON_HEAD_RADIUS + DROP
-    return pos + [0.0, 0.0, floor + head], down
+    obj_goal = target + [0.0, 0.0, floor] - obj_goal_rot @ head
+    return obj_goal - goal_rot @ offset, goal_rot
+
+
+def _grasp(model, step: SubStep, poses, q_from):
+    """The grasp of `step.obj` at `poses` [6, 7]: (tool centre point [3], gripper frame [3, 3],
+    pre-grasp joints [6], grasp joints [6], worst IK error of the two in m)."""
+    # A cup closes across the line from the bowl's centre to its slot, so that neither finger
+    # enters the other cup's slot.
+    closing = None
+    if step.obj in C.CUPS:
+        slot = slot_offset(step.slot, poses[step.target])
+        closing = np.cross([0.0, 0.0, 1.0], [*slot, 0.0])
+    tcp, rot = grasp_pose(step.obj, poses[step.obj], step.arm, closing)
+    q_pre, pre_err, _, rot = solve_grasp_ik(
+        model, step.arm, tcp - rot[:, 0] * APPROACH, rot, q_from
+    )
+    q_grasp, grasp_err, _ = solve_ik(model, step.arm, tcp, rot, q_pre)
+    return tcp, rot, q_pre, q_grasp, max(pre_err, grasp_err)
+
+
+def reach_error(model: mujoco.MjModel, step: SubStep, poses, target_pose=None) -> float:
+    """The worst IK position error (m) of `step.arm` over the sub-step's grasp and its release
+    above and at the place, planned from object poses [6, 7] with the object as grasped (the
+    carry itself is planned again after the lift, from the grasp as it is). `target_pose` [7]
+    stands in for the target's pose where it will have moved by then (a cup in the top bowl)."""
+    poses = np.asarray(poses, float)
+    tcp, rot, _, q_grasp, err = _grasp(model, step, poses, C.HOME_ARM)
+    target = poses[step.target] if target_pose is None else target_pose
+    goal, goal_rot = place_tcp(step, tcp, rot, poses[step.obj], target)
+    solve = functools.partial(solve_ik_restarts, model, step.arm)
+    q_over, over_err, _ = solve(goal + [0, 0, LIFT], goal_rot, q_grasp)
+    _, place_err, _ = solve(goal, goal_rot, q_over)
+    return max(err, over_err, place_err)
+
+
+def straight_line(model, arm: str, start, end, rot, q_start, spacing: float = LINE_SPACING):
+    """Joint waypoints [K, 6] that move `arm`'s tool centre point along the straight segment from
+    `start` to `end` [3] with gripper frame `rot`, one IK solution every `spacing` metres, each
+    from the one before. Joint-space interpolation between two poses bends the path; near objects
+    a bend drags an open finger across a wall (and tips a cup), so moves near them are lines."""
+    start, end = np.asarray(start, float), np.asarray(end, float)
+    k = max(1, int(np.ceil(np.linalg.norm(end - start) / spacing)))
+    q, out = np.asarray(q_start, float), []
+    for f in np.arange(1, k + 1) / k:
+        q, *_ = solve_ik(model, arm, start + f * (end - start), rot, q, iters=50)
+        out.append(q)
+    return np.stack(out)
 
 
 class PickPlace:
@@ -227,8 +315,11 @@ class PickPlace:
         while not pp.done:
             action = pp.act(qpos)                    # then step the world and read qpos
 
-    Phases: open above the grasp, descend, close, lift; then, from the object's pose in the hand
-    measured after the lift, carry it above its place, lower, open, rise and return home."""
+    Phases: open above the grasp, descend, close, lift; then, if the object rose with the gripper,
+    from its pose in the hand measured after the lift: carry it above its place, lower, open, rise
+    and return home; if it did not (`failed`), open and return home. Descending, lifting, lowering
+    and rising follow straight lines (`straight_line`); the moves between, high above the table,
+    interpolate joints. The other arm holds its targets."""
 
     PHASE_STEPS = {
         "pre": 40,
@@ -250,66 +341,81 @@ class PickPlace:
         self.k = C.ARMS.index(step.arm) * 7
         self.action = np.asarray(action, np.float32).copy()
         poses = A.object_poses(np.asarray(qpos))
-        # A cup closes across the line of the bowl's two cup slots, so that neither finger enters
-        # the other slot.
-        closing = quat_to_mat(poses[step.target, 3:])[:, 0] if step.obj in C.CUPS else None
-        tcp, rot = grasp_pose(step.obj, poses[step.obj], step.arm, closing)
+        self.start_z = float(poses[step.obj, 2])
         q0 = self.action[self.k : self.k + 6]
-        q_pre, _, _, self.rot = solve_grasp_ik(model, step.arm, tcp - rot[:, 0] * APPROACH, rot, q0)
-        self.q_grasp, self.grasp_err, _ = solve_ik(model, step.arm, tcp, self.rot, q_pre)
-        q_lift, *_ = solve_ik(model, step.arm, tcp + [0, 0, LIFT], self.rot, self.q_grasp)
+        tcp, self.rot, q_pre, self.q_grasp, self.grasp_err = _grasp(model, step, poses, q0)
+        self.grasp = (tcp, self.rot, poses[step.obj].copy())  # as planned, the object at rest
+        line = functools.partial(straight_line, model, step.arm)
+        pre = tcp - self.rot[:, 0] * APPROACH
         self.plan = [
-            ("pre", q_pre, 1.0),
-            ("down", self.q_grasp, 1.0),
-            ("close", self.q_grasp, 0.0),
-            ("lift", q_lift, 0.0),
+            ("pre", q_pre[None], 1.0),
+            (
+                "down",
+                np.concatenate([line(pre, tcp, self.rot, q_pre)[:-1], self.q_grasp[None]]),
+                1.0,
+            ),
+            ("close", self.q_grasp[None], 0.0),
+            ("lift", line(tcp, tcp + [0, 0, LIFT], self.rot, self.q_grasp), 0.0),
         ]
         self.phase, self.t, self.start = 0, 0, self.action.copy()
-        self.done = False
+        self.place_err = np.nan
+        self.done = self.failed = False
 
-    def _carry_plan(self, qpos) -> None:
-        """Waypoints of the carry, from the grasp as it is after the lift."""
+    def _after_lift(self, qpos) -> None:
+        """Waypoints of the carry, from the grasp as it is after the lift; or, if the object did
+        not rise with the gripper, of letting go."""
         A = self._A
+        poses = A.object_poses(np.asarray(qpos))
+        home = C.HOME_ACTION[None, self.k : self.k + 6]
+        q_now = self.action[self.k : self.k + 6]
+        if poses[self.step.obj, 2] - self.start_z < LIFTED:
+            self.failed = True
+            self.plan += [("open", q_now[None], 1.0), ("home", home, 1.0)]
+            return
         data = mujoco.MjData(self.model)
         data.qpos[:] = qpos
         mujoco.mj_kinematics(self.model, data)
         site = tcp_site(self.model, self.step.arm)
-        tcp_pos, tcp_rot = data.site_xpos[site].copy(), data.site_xmat[site].reshape(3, 3)
-        poses = A.object_poses(np.asarray(qpos))
-        obj_pos, obj_rot = poses[self.step.obj, :3], quat_to_mat(poses[self.step.obj, 3:])
-        offset = tcp_rot.T @ (obj_pos - tcp_pos)  # the object's origin in the gripper frame
-        in_object = obj_rot.T @ tcp_rot  # the gripper frame in the object's
-        goal, goal_rot = place_pose(self.step, obj_rot, poses[self.step.target])
-        tcp_rot = goal_rot @ in_object
-        tcp_goal = goal - tcp_rot @ offset
-        q_now = self.action[self.k : self.k + 6]
-        arm = self.step.arm
-        solve = functools.partial(solve_ik_restarts, self.model, arm)
-        q_over, *_ = solve(tcp_goal + [0, 0, LIFT], tcp_rot, q_now)
-        q_place, self.place_err, _ = solve(tcp_goal, tcp_rot, q_over)
-        q_rise, *_ = solve(tcp_goal + [0, 0, 0.1], tcp_rot, q_place)
+        tcp_pos, tcp_rot = data.site_xpos[site].copy(), data.site_xmat[site].reshape(3, 3).copy()
+        # A bowl hangs from its rim in the hand, and swings back level as it lands, so it is
+        # placed from the grasp as planned (the bowl upright); a cup or utensil, from the grasp as
+        # it is.
+        held = self.grasp if self.step.obj in C.BOWLS else (tcp_pos, tcp_rot, poses[self.step.obj])
+        goal, goal_rot = place_tcp(self.step, *held, poses[self.step.target])
+        solve = functools.partial(solve_ik_restarts, self.model, self.step.arm)
+        line = functools.partial(straight_line, self.model, self.step.arm)
+        above = goal + [0, 0, LIFT]
+        q_over, *_ = solve(above, goal_rot, q_now)
+        q_place, self.place_err, _ = solve(goal, goal_rot, q_over)
+        lower = np.concatenate([line(above, goal, goal_rot, q_over)[:-1], q_place[None]])
         self.plan += [
-            ("over", q_over, 0.0),
-            ("lower", q_place, 0.0),
-            ("open", q_place, 1.0),
-            ("rise", q_rise, 1.0),
-            ("home", C.HOME_ACTION[self.k : self.k + 6], 1.0),
+            ("over", q_over[None], 0.0),
+            ("lower", lower, 0.0),
+            ("open", q_place[None], 1.0),
+            ("rise", line(goal, goal + [0, 0, RISE], goal_rot, q_place), 1.0),
+            ("home", home, 1.0),
         ]
 
     def act(self, qpos) -> np.ndarray:
         """The next action [14] given the world's qpos now."""
         if self.done:
             return self.action.copy()
-        name, q_end, g_end = self.plan[self.phase]
+        name, qs, g_end = self.plan[self.phase]
         n = self.PHASE_STEPS[name]
-        end = self.start.copy()
-        end[self.k : self.k + 6], end[self.k + 6] = q_end, g_end
         self.t += 1
-        self.action = (self.start + (end - self.start) * min(self.t / n, 1.0)).astype(np.float32)
+        # Through the phase's waypoints at an even pace, from the targets it started from.
+        path = np.concatenate([self.start[None, self.k : self.k + 6], qs])
+        f = min(self.t / n, 1.0) * (len(path) - 1)
+        i = min(int(f), len(path) - 2)
+        self.action = self.start.copy()
+        self.action[self.k : self.k + 6] = path[i] + (path[i + 1] - path[i]) * (f - i)
+        g0 = self.start[self.k + 6]
+        self.action[self.k + 6] = g0 + (g_end - g0) * min(self.t / n, 1.0)
+        self.action = self.action.astype(np.float32)
         if self.t >= n:
             self.phase, self.t, self.start = self.phase + 1, 0, self.action.copy()
             if name == "lift":
-                self._carry_plan(qpos)
+                self._after_lift(qpos)
             self.done = self.phase == len(self.plan)
         return self.action.copy()
 
@@ -322,51 +428,109 @@ def arm_for(point) -> str:
     return "left" if point[0] < 0 else "right"
 
 
-def plan_substeps(poses) -> list[SubStep]:
-    """The sub-steps that stack the kitchen from object poses [6, 7]: the bowl farther from the
-    table's middle into the nearer one, each cup into the top bowl (first cup on the bowl's +y
-    side, second on its -y side), the spoon into the first cup and the fork into the second. Each
-    object is carried by the arm on its side of the table.
+def _other(arm: str) -> str:
+    return C.ARMS[1 - C.ARMS.index(arm)]
 
-    Not yet handled: a target out of the carrying arm's reach (a bowl far on the other side needs
-    a hand-over through the middle of the table), and choosing cups for the utensils."""
-    poses = np.asarray(poses)
-    b0, b1 = C.BOWLS
-    near, far = (b0, b1) if abs(poses[b0, 0]) <= abs(poses[b1, 0]) else (b1, b0)
-    steps = [SubStep(far, near, arm_for(poses[far]))]
-    for slot, cup in zip((1, -1), C.CUPS, strict=True):
-        steps.append(SubStep(cup, far, arm_for(poses[cup]), slot))
-    for utensil, cup in zip(C.UTENSILS, C.CUPS, strict=True):
-        steps.append(SubStep(utensil, cup, arm_for(poses[utensil])))
+
+def _choose_arm(model, step: SubStep, poses, target_pose=None) -> SubStep:
+    """`step` with the arm on its object's side, or the other arm where only that one reaches
+    both the grasp and the place (reach_error)."""
+    err = reach_error(model, step, poses, target_pose)
+    if err <= REACH_TOL:
+        return step
+    other = dataclasses.replace(step, arm=_other(step.arm))
+    if reach_error(model, other, poses, target_pose) < err:
+        return other
+    return step
+
+
+def plan_substeps(poses, model: mujoco.MjModel | None = None) -> list[SubStep]:
+    """The sub-steps that stack the kitchen from object poses [6, 7]: the bowl farther from the
+    table's middle into the nearer one (the base bowl), each cup into the top bowl, each utensil
+    into a cup, in that order.
+
+    Arms: each object is carried by the arm on its side of the table, unless only the other arm
+    reaches its grasp and its place (then that one carries it; no hand-over is ever needed in
+    layouts from envs.aloha.sample_layout, whose regions keep every object and its target within
+    reach of the arm on the object's side). Slots: a cup goes to the side of the top bowl its arm
+    comes from (the left arm's toward -x), so that the two cups never cross; two cups of one arm
+    go to its front and back. Each utensil goes into the cup its own arm placed, or, where one arm
+    placed both, the two utensils into different cups."""
+    from envs import aloha as A
+
+    model = mj_model() if model is None else model
+    poses = np.asarray(poses, float)
+    near = A.base_bowl(poses)
+    far = C.BOWLS[1 - C.BOWLS.index(near)]
+    steps = [_choose_arm(model, SubStep(far, near, arm_for(poses[far])), poses)]
+    # The top bowl once stacked: on the base bowl's base.
+    top = poses[near].copy()
+    top[2] += C.BOWL["base_thickness"]
+    cup_steps = [_choose_arm(model, SubStep(c, far, arm_for(poses[c])), poses, top) for c in C.CUPS]
+    arms = [s.arm for s in cup_steps]
+    if arms[0] != arms[1]:
+        slots = [(1.0 if a == "right" else -1.0, 0.0) for a in arms]
+    else:
+        slots = [(0.0, 1.0), (0.0, -1.0)]
+    cup_steps = [
+        dataclasses.replace(s, slot=slot) for s, slot in zip(cup_steps, slots, strict=True)
+    ]
+    steps += cup_steps
+    cup_of_arm = {s.arm: s.obj for s in cup_steps}
+    utensil_arms = [arm_for(poses[u]) for u in C.UTENSILS]
+    if utensil_arms[0] != utensil_arms[1] and len(cup_of_arm) == 2:
+        cups = [cup_of_arm[a] for a in utensil_arms]
+    else:
+        cups = list(C.CUPS)
+    for utensil, cup in zip(C.UTENSILS, cups, strict=True):
+        slot = next(s.slot for s in cup_steps if s.obj == cup)
+        cup_pose = top.copy()
+        cup_pose[:2] += slot_offset(slot, top)
+        cup_pose[2] += C.BOWL["base_thickness"]
+        cup_pose[3:] = (1.0, 0.0, 0.0, 0.0)
+        steps.append(
+            _choose_arm(model, SubStep(utensil, cup, arm_for(poses[utensil])), poses, cup_pose)
+        )
     return steps
 
 
-def run_episode(poses, engine=None, steps: list[SubStep] | None = None) -> dict:
+def run_episode(poses, engine=None, steps: list[SubStep] | None = None, attempts: int = 3) -> dict:
     """One expert episode on MuJoCo's C engine from object poses [6, 7], arms at home.
 
+    Each sub-step is tried up to `attempts` times: after a try its placement is read from the
+    world (aloha_tasks.placements), and a grasp that slipped or a placement that missed is tried
+    again from where the object lies now, under the same instruction. A sub-step that fails every
+    try is left undone and the episode goes on with the next.
+
     Returns qpos [T + 1, 58] (the first is the start), action [T, 14], instruction [T] (index into
-    `texts`, the sub-step each action belongs to), texts, reward [T + 1] and ik_error (the IK's
-    position error at each sub-step's grasp and place)."""
+    `texts`, the sub-step each action belongs to), texts, reward [T + 1], tries [sub-steps] (how
+    many tries each sub-step took; 0 for those never started) and ik_error [tries, 2] (each try's IK
+    position error at the grasp and at the place; NaN for a place never planned)."""
     from envs import aloha as A
 
     engine = A.CEngine(num_threads=1) if engine is None else engine
-    steps = plan_substeps(poses) if steps is None else steps
+    steps = plan_substeps(poses, engine.model) if steps is None else steps
     action = C.HOME_ACTION.copy()
     qpos = np.asarray(A.qpos_from(action, poses))[None]
     qvel = np.zeros((1, engine.model.nv), np.float32)
     out = {"qpos": [qpos[0]], "action": [], "instruction": []}
-    ik_error = []
+    ik_error, tries = [], np.zeros(len(steps), np.int32)
     for i, step in enumerate(steps):
-        primitive = PickPlace(engine.model, step, qpos[0], action)
-        while not primitive.done:
-            action = primitive.act(qpos[0])
-            qpos, qvel = engine.step(qpos, qvel, A.ctrl_from_action(action[None]))
-            out["qpos"].append(qpos[0])
-            out["action"].append(action)
-            out["instruction"].append(i)
-        ik_error.append((primitive.grasp_err, primitive.place_err))
+        for _ in range(attempts):
+            tries[i] += 1
+            primitive = PickPlace(engine.model, step, qpos[0], action)
+            while not primitive.done:
+                action = primitive.act(qpos[0])
+                qpos, qvel = engine.step(qpos, qvel, A.ctrl_from_action(action[None]))
+                out["qpos"].append(qpos[0])
+                out["action"].append(action)
+                out["instruction"].append(i)
+            ik_error.append((primitive.grasp_err, primitive.place_err))
+            if bool(T.placements(A.object_poses(qpos[0]))[step.placement]):
+                break
     out = {k: np.stack(v) for k, v in out.items()}
     out["texts"] = [s.text for s in steps]
-    out["ik_error"] = np.array(ik_error)  # [sub-steps, 2]: grasp and place position errors (m)
+    out["tries"] = tries
+    out["ik_error"] = np.array(ik_error)
     out["reward"] = np.asarray(T.score(A.object_poses(out["qpos"]))[0])
     return out

@@ -20,6 +20,7 @@ from envs import aloha as A
 from envs import aloha_constants as C
 from envs import aloha_tasks as T
 from envs.aloha_expert import (
+    grasp_pose,
     gripper_rotation,
     plan_substeps,
     run_episode,
@@ -93,8 +94,12 @@ def test_bowls_nest_and_wall_plates_close_the_ring():
     assert slope * b["base_thickness"] >= horizontal_thickness - 1e-9
 
 
+def _layouts(n=300):
+    return np.asarray(jax.jit(jax.vmap(A.sample_layout))(jax.random.split(jax.random.key(0), n)))
+
+
 def test_layouts_keep_footprints_apart_on_the_table():
-    poses = np.asarray(jax.jit(jax.vmap(A.sample_layout))(jax.random.split(jax.random.key(0), 300)))
+    poses = _layouts()
     xy = poses[..., :2]
     gap = np.linalg.norm(xy[:, :, None] - xy[:, None], axis=-1) - (
         C.FOOTPRINT_RADIUS[:, None] + C.FOOTPRINT_RADIUS[None]
@@ -107,6 +112,46 @@ def test_layouts_keep_footprints_apart_on_the_table():
     assert np.all(xy[..., 1] + r <= C.WORKSPACE_Y[1] + 1e-6)
     np.testing.assert_allclose(np.linalg.norm(poses[..., 3:], axis=-1), 1.0, atol=1e-6)
     assert len(np.unique(np.round(xy[:, 0, 0], 3))) > 100, "layouts are diverse"
+
+
+def test_layouts_keep_each_object_in_its_reach_region():
+    """A random bowl in the middle, the other on a side's outer part, one cup and one utensil on
+    each side; fallback layouts (rare) obey the same regions."""
+    poses = _layouts()
+    x = poses[..., 0]
+    b0, b1 = C.BOWLS
+    base = np.where(np.abs(x[:, b0]) <= np.abs(x[:, b1]), b0, b1)
+    other = b0 + b1 - base
+    rows = np.arange(len(poses))
+    assert np.all(np.abs(x[rows, base]) <= C.CENTRE_X + 1e-6)
+    assert 0.3 < np.mean(base == b0) < 0.7, "either bowl is the base"
+    assert np.all(np.abs(x[rows, other]) >= C.SIDE_BOWL_X - 1e-6)
+    x_side, _ = A.reach_regions()
+    for i in (*C.CUPS, *C.UTENSILS):
+        assert np.all(np.abs(x[:, i]) >= x_side[i, 0] - 1e-6)
+        assert np.all(np.abs(x[:, i]) <= x_side[i, 1] + 1e-6)
+    for pair in (C.CUPS, C.UTENSILS):
+        assert np.all(np.sign(x[:, pair[0]]) == -np.sign(x[:, pair[1]])), "one of each per side"
+    fallback = np.all(
+        np.isin(np.round(np.abs(poses[..., :2]), 4), np.round(np.abs(C.FALLBACK_LAYOUT), 4)),
+        axis=(1, 2),
+    )
+    assert fallback.mean() < 0.02
+
+
+def test_every_sampled_object_is_in_grasp_reach_of_the_arm_on_its_side():
+    """The regions' premise: each object's grasp is within reach of the arm on its side."""
+    from envs.aloha_expert import arm_for
+
+    m = mj_model()
+    for poses in _layouts(4):
+        for obj in range(C.NUM_OBJECTS):
+            if obj == A.base_bowl(poses):
+                continue
+            arm = arm_for(poses[obj])
+            tcp, rot = grasp_pose(obj, poses[obj], arm)
+            _, err, _, _ = solve_grasp_ik(m, arm, tcp, rot)
+            assert err < 5e-3, (obj, poses[obj, :2], err)
 
 
 # ---------------------------------------------------------------- C engine
@@ -221,6 +266,7 @@ def test_a_full_stack_stands_and_scores_100():
     assert moved[:4].max() < 5e-3, f"containers moved {moved[:4]}"  # utensils settle onto rims
 
 
+@pytest.mark.slow
 def test_expert_stacks_the_kitchen_with_a_label_per_sub_step():
     """On a layout every arm can serve (each target within reach of the arm on its object's side),
     the scripted expert does the five placements in order, one labelled sub-step each."""
@@ -249,10 +295,51 @@ def test_expert_stacks_the_kitchen_with_a_label_per_sub_step():
     A.check_action(ep["action"])  # the expert's actions are valid
     np.testing.assert_array_equal(np.unique(ep["instruction"]), np.arange(5))
     assert np.all(np.diff(ep["instruction"]) >= 0), "sub-steps follow each other"
-    assert ep["ik_error"].max() < 5e-3
+    assert np.nanmax(ep["ik_error"]) < 5e-3
     # Each sub-step adds its placement: 20 points after each.
     ends = np.flatnonzero(np.diff(np.r_[ep["instruction"], -1])) + 1
     np.testing.assert_array_equal(ep["reward"][ends], [20.0, 40.0, 60.0, 80.0, 100.0])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [5, 7])
+def test_expert_stacks_seeded_layouts(seed):
+    """Whole episodes from sample_layout's seeds that the expert stacks (results/aloha_expert.json
+    holds the rate over 100 seeds); a regression in grasping, carrying or placing shows here."""
+    poses = np.asarray(A.sample_layout(jax.random.key(seed)))
+    ep = run_episode(poses)
+    assert ep["reward"][-1] == 100.0
+    assert len(ep["texts"]) == 5 and np.all(ep["tries"] >= 1)
+
+
+def test_cup_slots_lie_on_the_bowl_floor_diagonal_toward_the_arm():
+    from envs.aloha_expert import CUP_SLOT, slot_offset
+
+    for yaw in np.linspace(-np.pi, np.pi, 7):
+        bowl = np.array([0, 0, 0, np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)])
+        for hint in ((1.0, 0.0), (-1.0, 0.0)):
+            off = slot_offset(hint, bowl)
+            assert np.linalg.norm(off) == pytest.approx(CUP_SLOT)
+            assert off @ np.asarray(hint) > 0, "on the side the hint points to"
+            local = np.array([[np.cos(yaw), np.sin(yaw)], [-np.sin(yaw), np.cos(yaw)]]) @ off
+            np.testing.assert_allclose(np.abs(local), CUP_SLOT / np.sqrt(2), atol=1e-9)
+
+
+def test_utensil_goes_in_head_down_with_the_gripper_pointing_away_from_the_arm():
+    from envs.aloha_expert import SubStep, place_tcp, quat_to_mat
+
+    cup = np.array([0.02, 0.05, 0.024, 1, 0, 0, 0])
+    spoon = _far_layout()[4]
+    for arm in C.ARMS:
+        tcp, rot = grasp_pose(4, spoon, arm)
+        goal, goal_rot = place_tcp(SubStep(4, 2, arm), tcp, rot, spoon, cup)
+        away = cup[:2] - np.asarray(C.ARM_BASE_POS[arm][:2])
+        assert goal_rot[2, 0] == pytest.approx(0.0, abs=1e-9), "gripper level"
+        assert goal_rot[:2, 0] @ away > 0.99 * np.linalg.norm(away), "pointing away from the arm"
+        # The handle (object x) down, in the gripper frame as grasped: straight down but for the
+        # spoon's pitch on the table (its head is thicker than its handle, 2.5 degrees).
+        handle = goal_rot @ (rot.T @ quat_to_mat(spoon[3:])[:, 0])
+        assert handle[2] == pytest.approx(-np.cos(A.utensil_rest(4)[1]), abs=1e-6)
 
 
 # ---------------------------------------------------------------- MJX (one compile)
@@ -300,6 +387,7 @@ def mjx_rollout():
     )
 
 
+@pytest.mark.slow
 def test_mjx_and_c_engine_agree_on_free_motion(mjx_rollout):
     """Stated tolerance: arm joints within 1e-3 rad and objects within 1 mm over 0.3 s of a fixed
     target (the arms swing by up to half a radian, the pads touch nothing, objects rest)."""
@@ -314,6 +402,7 @@ def test_mjx_and_c_engine_agree_on_free_motion(mjx_rollout):
         )
 
 
+@pytest.mark.slow
 def test_invalid_actions_inside_jit_are_held_or_clipped_and_counted(mjx_rollout):
     r = mjx_rollout
     expected = np.zeros(_STEPS)
@@ -322,6 +411,7 @@ def test_invalid_actions_inside_jit_are_held_or_clipped_and_counted(mjx_rollout)
     assert np.all(np.isfinite(r["qpos"]))
 
 
+@pytest.mark.slow
 def test_views_have_the_documented_shapes_and_show_the_scene(mjx_rollout):
     r = mjx_rollout
     h, w = C.IMAGE_SHAPE

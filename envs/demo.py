@@ -9,8 +9,9 @@ from __future__ import annotations
 import argparse
 import os
 
+import configs as experiments
 from envs import tasks as T
-from envs.generate import generate, get_config
+from envs.generate import generate
 from vlp_jax.data import open_dataset
 from vlp_jax.viz import write_gif
 
@@ -24,7 +25,7 @@ def main(argv=None):
     parser.add_argument("--stride", type=int, default=2, help="keep every k-th frame in the GIF")
     args = parser.parse_args(argv)
     if not os.path.exists(args.data):
-        generate(get_config("tiny"), args.data)
+        generate(experiments.load("tiny").data, args.data)
     reader = open_dataset(args.data, "train")
     written = {}
     for i in range(len(reader)):

@@ -3,6 +3,10 @@
     python -m envs.generate --config tiny  --out data/tiny     # CPU, dozens of episodes
     python -m envs.generate --config small --out data/small    # one GPU (MJX), thousands
     python -m envs.generate --config small --storage flat      # the same, no tensorflow-datasets
+    python -m envs.generate --config cpu --config.train_episodes=100 --out data/cpu100
+
+`--config` names an experiment of `configs/` (or a config file); its `data` section is what this
+writes, and `--config.KEY=VALUE` overrides one of its keys.
 
 `--storage flat` writes the training cache that `vlp_jax.data.load_flat` reads without
 tensorflow-datasets (a bare GPU machine generates and trains in one command); the default "rlds"
@@ -17,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 from collections.abc import Iterator
 
@@ -24,33 +29,10 @@ import ml_collections
 import numpy as np
 from tqdm import tqdm
 
+import configs as experiments
 from envs import tasks as T
 from envs.rollout import instruction_texts, rollout_expert, success_summary
 from vlp_jax import errors, files
-
-
-def get_config(name: str) -> ml_collections.ConfigDict:
-    """Dataset configs. `tiny`: CPU, tests. `cpu`: the shipped `cpu` bundle's data, MuJoCo's C
-    engine on the CPU. `small`: one GPU. `paper`: the paper's scale (~10k long-horizon episodes,
-    ~400k short-horizon labelled steps)."""
-    presets = {
-        "tiny": dict(train_episodes=24, validation_episodes=8, batch_size=32, backend="cpu"),
-        "cpu": dict(train_episodes=1000, validation_episodes=64, batch_size=256, backend="cpu"),
-        "small": dict(train_episodes=2000, validation_episodes=100, batch_size=1024, backend="mjx"),
-        "paper": dict(
-            train_episodes=10000, validation_episodes=500, batch_size=2048, backend="mjx"
-        ),
-    }
-    if name not in presets:
-        raise ValueError(f"unknown data config {name!r}; known: {', '.join(presets)}")
-    c = ml_collections.ConfigDict(presets[name])
-    c.name = name
-    c.max_steps = 600  # expert step budget per episode (60 s at 10 Hz)
-    c.image_shape = (24, 40)
-    c.supersample = 2
-    c.seed = 0
-    c.task = ""  # "" = all three long-horizon tasks, uniformly; or one name from envs.tasks.TASKS
-    return c
 
 
 def episodes_from_rollout(traj: dict, seeds: np.ndarray) -> Iterator[dict]:
@@ -189,26 +171,28 @@ def main(argv=None):
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--config", default="tiny")
+    experiments.add_argument(parser, default="tiny", help_extra=" of its `data` section")
     parser.add_argument("--out", default=None, help="dataset directory (default: data/<config>)")
     parser.add_argument("--episodes", type=int, default=None, help="override train episodes")
     parser.add_argument("--backend", choices=("cpu", "mjx"), default=None)
     parser.add_argument("--storage", choices=("rlds", "flat"), default="rlds")
     parser.add_argument("--validation-episodes", type=int, default=None)
     parser.add_argument("--overwrite", action="store_true")
+    argv, overrides = experiments.split_overrides(sys.argv[1:] if argv is None else list(argv))
     args = parser.parse_args(argv)
     if args.episodes is not None and args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
     if args.validation_episodes is not None and args.validation_episodes < 1:
         raise ValueError(f"--validation-episodes must be >= 1, got {args.validation_episodes}")
-    config = get_config(args.config)
+    experiment = experiments.load(args.config)
+    config = experiments.override(experiment.data, overrides, section="data section")
     if args.episodes is not None:
         config.train_episodes = args.episodes
     if args.validation_episodes is not None:
         config.validation_episodes = args.validation_episodes
     if args.backend is not None:
         config.backend = args.backend
-    out = args.out or os.path.join("data", args.config)
+    out = args.out or os.path.join("data", experiment.name)
     stats = generate(config, out, overwrite=args.overwrite, storage=args.storage)
     for split, s in stats["splits"].items():
         print(

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+import configs as experiments
 from envs import tasks as T
 from vlp_jax import bundle as bundle_lib
 from vlp_jax import registry
@@ -151,18 +152,20 @@ def random_models(seed: int = 0, size: str = "tiny") -> EvalModels:
     tokenizer = Tokenizer.build(T.all_goal_texts() + T.all_instruction_texts())
     k_vlm, k_video, k_goal, k_text = jax.random.split(jax.random.PRNGKey(seed), 4)
 
-    def policy(kind, key):
-        c = policy_model.policy_config(kind, size)
+    networks = experiments.load(size).models
+
+    def policy(name, key):
+        c = networks[name].model
         c.vocab_size = tokenizer.vocab_size
         return Part(policy_model.init(c, key), c, tokenizer)
 
-    vc = video_model.video_config(size)
+    vc = networks.video.model
     vc.text.vocab_size = tokenizer.vocab_size
     video = Part(video_model.init(vc, k_video), vc, tokenizer)
-    mc = vlm_model.vlm_config(size)
+    mc = networks.vlm.model
     mc.vocab_size = tokenizer.vocab_size
     vlm = Part(vlm_model.init(mc, k_vlm), mc)
-    goal, language = policy("goal", k_goal), policy("language", k_text)
+    goal, language = policy("goal_policy", k_goal), policy("lang_policy", k_text)
     return EvalModels(
         bundle=vlm_bundle(vlm, video, tokenizer),
         goal_policy=goal,

@@ -66,7 +66,7 @@ step() {
 if [ "$STAGE" = smoke ]; then SIZE=tiny; fi
 if [ "$SIZE" = tiny ]; then
   GEN_ARGS=${GEN_ARGS:-"--episodes 4 --validation-episodes 2"}
-  TRAIN_ARGS=${TRAIN_ARGS:-"--num_steps 2"}
+  TRAIN_ARGS=${TRAIN_ARGS:-"--config.num_steps=2"}
   BENCH_ENV_ARGS=${BENCH_ENV_ARGS:-"--batches 1,4 --steps 2"}
   PLAN_ARGS=${PLAN_ARGS:-"--quick --repeats 1 --settings 1x2x2x2 --reference-max-horizon 2"}
   PLAN_BUNDLE_ARGS=${PLAN_BUNDLE_ARGS:-"--quick --repeats 1 --settings 1x2x2x1

@@ -36,7 +36,7 @@ def test_generate_refuses_to_overwrite_what_is_not_a_dataset(tmp_path):
 
 @pytest.mark.parametrize("argv, message", [
     (["--episodes", "0"], "--episodes must be >= 1, got 0"),
-    (["--config", "huge"], "unknown data config 'huge'"),
+    (["--config", "huge"], "unknown config 'huge'"),
 ])
 def test_generate_argument_errors_are_one_line(tmp_path, argv, message):
     assert_one_line_error(cli("envs.generate", "--out", str(tmp_path / "d"), *argv),
@@ -52,8 +52,8 @@ def test_generate_into_an_unwritable_place_is_one_line(tmp_path):
 
 def test_train_checks_num_steps_before_the_dataset(tmp_path):
     proc = cli("train", "--model", "vlm", "--config", "tiny", "--workdir", str(tmp_path / "w"),
-               "--data", str(tmp_path / "absent"), "--num_steps", "0")
-    assert_one_line_error(proc, "train", "--num_steps must be >= 1, got 0")
+               "--data", str(tmp_path / "absent"), "--config.num_steps=0")
+    assert_one_line_error(proc, "train", "num_steps must be >= 1, got 0")
     assert not os.path.exists(tmp_path / "absent")  # no dataset was generated first
 
 

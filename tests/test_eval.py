@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+import configs as experiments
 from envs import tasks as T
 from envs.tabletop import BatchEnv
 from eval import judge as J
@@ -30,10 +31,10 @@ PLAN = PlanConfig(beams=1, text_branch=1, video_branch=1, horizon=1, ddim_steps=
 def models():
     """Stand-in planner (fast, known behaviour) and tiny random policies and UniPi video model."""
     tok = Tokenizer.build(T.all_goal_texts() + T.all_instruction_texts())
-    gc = P.policy_config("goal", "tiny")
-    lc = P.policy_config("language", "tiny")
+    gc = experiments.network("tiny", "goal_policy")
+    lc = experiments.network("tiny", "lang_policy")
     lc.vocab_size = tok.vocab_size
-    vc = V.video_config("tiny")
+    vc = experiments.network("tiny", "video")
     vc.frames = 2
     vc.text.vocab_size = tok.vocab_size
     goal = Part(P.init(gc, jax.random.PRNGKey(0)), gc)

@@ -4,6 +4,7 @@ import numpy as np
 import optax
 import pytest
 
+import configs as experiments
 from vlp_jax.models import policy
 from vlp_jax.text import Tokenizer
 
@@ -26,19 +27,24 @@ def make_batch(config, rng, b=4):
     return batch
 
 
+# The registry model of each policy kind.
+MODEL = {"goal": "goal_policy", "inverse": "inverse", "language": "lang_policy"}
+
+
 def test_configs():
     for kind in policy.KINDS:
         sizes = {}
         for name in ("tiny", "small", "paper"):
-            c = policy.policy_config(kind, name)
+            c = experiments.network(name, MODEL[kind])
+            assert c.kind == kind
             shapes = jax.eval_shape(lambda c=c: policy.init(c, jax.random.key(0)))
             sizes[name] = sum(np.prod(x.shape) for x in jax.tree.leaves(shapes))
         assert sizes["tiny"] < sizes["small"] < sizes["paper"]
         assert sizes["tiny"] < 1e6
-    with pytest.raises(ValueError, match="kind"):
-        policy.policy_config("value", "tiny")
-    with pytest.raises(ValueError, match="tiny"):
-        policy.policy_config("goal", "huge")
+    bad = experiments.network("tiny", "goal_policy")
+    bad.kind = "value"
+    with pytest.raises(ValueError, match="unknown policy kind 'value'"):
+        policy.required_keys(bad)
 
 
 @pytest.mark.parametrize(
@@ -46,7 +52,7 @@ def test_configs():
     [pytest.param(k, marks=pytest.mark.slow) if k == "language" else k for k in policy.KINDS],
 )
 def test_overfit_and_act(kind):
-    config = policy.policy_config(kind, "tiny")
+    config = experiments.network("tiny", MODEL[kind])
     batch = make_batch(config, np.random.default_rng(0))
     cond = batch["text" if kind == "language" else "goal_image"]
     params = policy.init(config, jax.random.key(0))
@@ -73,7 +79,7 @@ def test_overfit_and_act(kind):
 
 
 def test_bad_inputs_raise():
-    config = policy.policy_config("goal", "tiny")
+    config = experiments.network("tiny", "goal_policy")
     batch = make_batch(config, np.random.default_rng(0))
     x, goal = batch["image"], batch["goal_image"]
     key = jax.random.key(0)
@@ -92,7 +98,7 @@ def test_bad_inputs_raise():
             "action",
         ),
     ]
-    lang = policy.policy_config("language", "tiny")
+    lang = experiments.network("tiny", "lang_policy")
     cases.append((lambda: policy.act(params, lang, x, goal), "int32"))
     for fn, message in cases:
         with pytest.raises(ValueError, match=message):

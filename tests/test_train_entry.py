@@ -15,6 +15,7 @@ import jax
 import numpy as np
 import pytest
 
+import configs as experiments
 from envs import generate, tasks
 from plan.config import PlanConfig
 from plan.search import plan
@@ -30,7 +31,7 @@ STEPS = 2
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    c = generate.get_config("tiny")  # the CPU route
+    c = experiments.load("tiny").data  # the CPU route
     c.train_episodes, c.validation_episodes, c.batch_size, c.max_steps = 6, 2, 8, 600
     path = str(tmp_path_factory.mktemp("data") / "tiny")
     generate.generate(c, path)
@@ -79,7 +80,7 @@ def test_every_registered_model_has_a_trainer_a_group_and_a_make_target():
 
 def test_configs_cover_every_model_and_size():
     for model in registry.MODEL_NAMES:
-        for name in configs.CONFIG_NAMES:
+        for name in configs.config_names():
             c = configs.get_config(model, name)
             assert c.model_name == model and c.data.path == f"data/{name}"
             assert c.batch_size % 8 == 0  # the fake-device count of the test session
@@ -88,7 +89,7 @@ def test_configs_cover_every_model_and_size():
     assert configs.get_config("lang_policy_short", "small").data.text == "instruction"
     small = configs.get_config("video", "small")
     assert small.model.frames * small.data.frame_stride == 32  # 3.2 s clips at 10 Hz
-    with pytest.raises(ValueError, match="tiny, cpu, small, paper"):
+    with pytest.raises(ValueError, match="cpu, paper, small, tiny"):
         configs.get_config("video", "huge")
     with pytest.raises(ValueError, match="goal_policy"):
         configs.get_config("diffusion", "tiny")
@@ -125,7 +126,7 @@ def test_vlm_entry_point(vlm_metrics):
 def test_main_trains_a_baseline_policy_and_writes_the_summary(dataset, workdir):
     # main -> the registry's trainer, train.policy, the language-conditioned sampler.
     train_main.main(["--model", "lang_policy_short", "--config", "tiny", "--workdir", workdir,
-                     "--data", dataset, "--num_steps", str(STEPS)])
+                     "--data", dataset, f"--config.num_steps={STEPS}"])
     with open(os.path.join(workdir, train_main.SUMMARY)) as f:
         summary = json.load(f)
     entry = summary["lang_policy_short"]
@@ -217,7 +218,7 @@ def _fake_checkpoint(model_dir, model_config, params, model_name="vlm"):
 
 def test_load_rejects_checkpoints_that_do_not_match_the_code(tmp_path):
     params = {"w": np.zeros((2, 3), np.float32)}
-    code = vlm_model.vlm_config("tiny").to_dict()
+    code = experiments.load("tiny").models.vlm.model.to_dict()
     stale = {k: v for k, v in code.items() if k != "value_scale"} | {"old_knob": 1}
     _fake_checkpoint(tmp_path / "stale" / "vlm", stale, params)
     stale_keys = r"model\.value_scale.*model\.old_knob"

@@ -7,6 +7,7 @@ import numpy as np
 import optax
 import pytest
 
+import configs as experiments
 from vlp_jax import metrics
 from vlp_jax.models import superres, video
 
@@ -15,7 +16,7 @@ N, L = 2, 6
 
 @pytest.fixture(scope="module")
 def config():
-    return video.video_config("tiny")
+    return experiments.network("tiny", "video")
 
 
 @pytest.fixture(scope="module")
@@ -49,16 +50,12 @@ def _batch(config, batch=N):
 
 
 def test_configs_and_size(config, param_shapes):
-    for name in video.CONFIG_NAMES:
-        assert video.video_config(name).frames in (4, 8, 16)
-    for name in superres.CONFIG_NAMES:
-        sr = superres.superres_config(name)
-        assert (sr.height, sr.width) == (2 * sr.low_height, 2 * sr.low_width)
-    assert video.video_config("paper").frames == 16
-    with pytest.raises(ValueError, match="tiny"):
-        video.video_config("huge")
-    with pytest.raises(ValueError, match="tiny"):
-        superres.superres_config("huge")
+    for name in experiments.names():
+        assert experiments.network(name, "video").frames in (4, 8, 16)
+        if "superres" in experiments.load(name):
+            sr = experiments.network(name, "superres")
+            assert (sr.height, sr.width) == (2 * sr.low_height, 2 * sr.low_width)
+    assert experiments.network("paper", "video").frames == 16
     n_params = sum(x.size for x in jax.tree.leaves(param_shapes))
     assert 1e5 < n_params < 1e6
     assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(param_shapes))
@@ -103,7 +100,7 @@ def test_adam_overfits_a_fixed_batch(config, params):
 
 @pytest.mark.slow
 def test_superres_shapes(config):
-    sr_config = superres.superres_config("tiny")
+    sr_config = experiments.network("tiny", "superres")
     sr_params = superres.sr_init(sr_config, jax.random.key(6))
     k1, k2 = jax.random.split(jax.random.key(7))
     s, h, w = sr_config.frames, sr_config.low_height, sr_config.low_width
@@ -120,7 +117,7 @@ def test_superres_shapes(config):
     )
     assert out.shape == (1, s, 2 * h, 2 * w, 3)
     assert float(out.min()) >= 0.0 and float(out.max()) <= 1.0
-    with pytest.raises(ValueError, match="superres_config"):
+    with pytest.raises(ValueError, match="'superres' stage config"):
         superres.sr_init(config, jax.random.key(0))
 
 
@@ -148,8 +145,8 @@ def test_bad_inputs_raise(config, param_shapes):
         video.loss(params, config, {**b, "clip": b["clip"][:1]}, key)
     with pytest.raises(ValueError, match=r"lacks \['text'\]"):
         video.loss(params, config, {"first_frame": b["first_frame"], "clip": b["clip"]}, key)
-    with pytest.raises(ValueError, match="video_config"):
-        video.init(superres.superres_config("tiny"), key)
+    with pytest.raises(ValueError, match="'video' stage config"):
+        video.init(experiments.network("tiny", "superres"), key)
 
 
 def test_metrics():
@@ -187,7 +184,7 @@ def test_every_stage_and_architecture_traces_at_its_shapes(config):
             lambda p, c=c, b=b: video.sample(p, c, key, b["first_frame"], b["text"], 2, 2.0), params
         )
         assert value.shape == () and "v_mse" in aux and clips.shape == b["clip"].shape
-    sr = superres.superres_config("tiny")
+    sr = experiments.network("tiny", "superres")
     low = jnp.zeros((1, sr.frames, sr.low_height, sr.low_width, 3))  # [1, S, h, w, 3]
     high = jnp.zeros((1, sr.frames, sr.height, sr.width, 3))  # [1, S, 2h, 2w, 3]
     text = jnp.array([[1, 5, 2]], jnp.int32)
@@ -199,7 +196,7 @@ def test_every_stage_and_architecture_traces_at_its_shapes(config):
 
 
 def _small_dit_config():
-    c = video.video_config("cpu")
+    c = experiments.network("cpu", "video")
     c.dit.width, c.dit.depth, c.dit.heads = 24, 1, 2
     c.text.width, c.text.vocab_size = 16, 16
     return c

@@ -4,6 +4,7 @@ import numpy as np
 import optax
 import pytest
 
+import configs as experiments
 from vlp_jax.models import layers, vlm
 from vlp_jax.text import BOS, EOS, PAD, Tokenizer
 
@@ -23,7 +24,7 @@ def tok():
 
 @pytest.fixture(scope="module")
 def config(tok):
-    c = vlm.vlm_config("tiny")
+    c = experiments.network("tiny", "vlm")
     c.vocab_size = tok.vocab_size
     return c
 
@@ -61,12 +62,10 @@ def value_fn(config):
 def test_configs():
     sizes = {}
     for name in ("tiny", "small", "paper"):
-        c = vlm.vlm_config(name)
+        c = experiments.network(name, "vlm")
         shapes = jax.eval_shape(lambda c=c: vlm.init(c, jax.random.key(0)))
         sizes[name] = sum(np.prod(x.shape) for x in jax.tree.leaves(shapes))
     assert sizes["tiny"] < 1e6 < sizes["small"] < sizes["paper"]
-    with pytest.raises(ValueError, match="tiny"):
-        vlm.vlm_config("huge")
 
 
 def test_text_encoder_masks_padding():

@@ -1,17 +1,19 @@
-"""Trains vlp-jax's models: `python -m train --model MODEL --config SIZE --workdir DIR`.
+"""Trains vlp-jax's models: `python -m train --model MODEL --config NAME --workdir DIR`.
 
     python -m train --model all       --config small --workdir workdirs/small   # every model
     python -m train --model video     --config small --workdir workdirs/small
     python -m train --model vlm       --config small --workdir workdirs/small
     python -m train --model policy    --config small --workdir workdirs/small   # goal, inverse
     python -m train --model baselines --config small --workdir workdirs/small   # unipi, lang
+    python -m train --model video --config configs/cpu.py --workdir w --config.num_steps=10
 
-MODEL is one model of `vlp_jax.registry` or a group of them (video, vlm, policy, baselines, all;
-listed below). Each model trains in DIR/<model>/ and resumes there if
-interrupted; the dataset is `data/<SIZE>` (or --data) and is generated when absent.
-DIR/train_summary.json collects every trained model's held-out metrics, wall time and device;
-trainings of different models may share DIR at the same time (each model's own folder admits one
-run at a time, and the summary is merged under a lock).
+NAME is an experiment of `configs/` or the path of a config file; `--config.KEY=VALUE` overrides
+a key of every trained model's config (`train.configs`). MODEL is one model of
+`vlp_jax.registry` or a group of them (video, vlm, policy, baselines, all; listed below). Each
+model trains in DIR/<model>/ and resumes there if interrupted; the dataset is `data/<NAME>` (or
+--data) and is generated when absent. DIR/train_summary.json collects every trained model's
+held-out metrics, wall time and device; trainings of different models may share DIR at the same
+time (each model's own folder admits one run at a time, and the summary is merged under a lock).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import json
 import os
 import sys
 
+import configs as experiments
 from train import common, configs
 from vlp_jax import errors, files, registry
 
@@ -36,25 +39,21 @@ def entry_point(model: str):
     return importlib.import_module(registry.get(model).trainer)
 
 
-def run(
-    models,
-    config_name: str,
-    workdir: str,
-    data_path: str | None = None,
-    num_steps: int | None = None,
-) -> dict:
+def run(models, config_name: str, workdir: str, data_path: str | None = None, overrides=()) -> dict:
     """Trains `models` in order in workdir/<model>/; merges each into workdir's summary and
     returns the summary (every model trained there, by this run or another).
 
-    `data_path` and `num_steps` override the configs' dataset path and step count. An entry's
-    `wall_s` is its training loop's (a finished model keeps the one it finished with)."""
+    `config_name` is an experiment of `configs/` or a config file; `data_path` overrides its
+    dataset path and each "KEY=VALUE" of `overrides` a key of every trained model's config
+    (`num_steps=10`). An entry's `wall_s` is its training loop's (a finished model keeps the one
+    it finished with)."""
     summary = {}
     for model in models:
-        config = configs.get_config(model, config_name)
+        config = configs.get_config(model, config_name, overrides)
         if data_path is not None:
             config.data.path = data_path
-        if num_steps is not None:
-            config.num_steps = num_steps
+        if config.num_steps < 1:
+            raise ValueError(f"num_steps must be >= 1, got {config.num_steps}")
         final = entry_point(model).train_and_evaluate(config, os.path.join(workdir, model))
         entry = {
             "held_out": {k.removeprefix("eval/"): v for k, v in final.items()
@@ -113,17 +112,13 @@ def main(argv=None) -> None:
     parser.add_argument(
         "--model", required=True, choices=tuple(dict.fromkeys((*registry.MODEL_NAMES, *GROUPS)))
     )
-    parser.add_argument("--config", required=True, choices=configs.CONFIG_NAMES)
+    experiments.add_argument(parser)
     parser.add_argument("--workdir", required=True, help="e.g. workdirs/<config>")
     parser.add_argument("--data", default=None, help="dataset directory (default data/<config>)")
-    parser.add_argument(
-        "--num_steps", type=int, default=None, help="override every model's steps (smoke runs)"
-    )
+    argv, overrides = experiments.split_overrides(sys.argv[1:] if argv is None else list(argv))
     args = parser.parse_args(argv)
-    if args.num_steps is not None and args.num_steps < 1:
-        raise ValueError(f"--num_steps must be >= 1, got {args.num_steps}")
     models = GROUPS.get(args.model, (args.model,))
-    summary = run(models, args.config, args.workdir, args.data, args.num_steps)
+    summary = run(models, args.config, args.workdir, args.data, overrides)
     for model in models:
         entry = summary[model]
         metrics = ", ".join(f"{k}={v:.4g}" for k, v in entry["held_out"].items())

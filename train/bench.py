@@ -31,6 +31,7 @@ import jax
 import ml_collections
 import numpy as np
 
+import configs as experiments
 from envs import tasks
 from train import common, configs, loop
 from vlp_jax import registry, sharding
@@ -244,7 +245,7 @@ def main(argv=None) -> list[dict]:
     parser.add_argument(
         "--models", default=",".join(MODELS), help=f"comma-separated subset of {','.join(MODELS)}"
     )
-    parser.add_argument("--config", default="small", choices=configs.CONFIG_NAMES)
+    experiments.add_argument(parser, default="small")
     parser.add_argument(
         "--batch", type=int, default=None, help="training batch size (default: the config's)"
     )

@@ -14,6 +14,7 @@ import jax
 import ml_collections
 import numpy as np
 
+import configs as experiments
 from envs import generate as envs_generate
 from envs import tasks
 from vlp_jax import data
@@ -22,7 +23,8 @@ from vlp_jax.text import Tokenizer
 
 
 def ensure_dataset(path: str, name: str) -> str:
-    """`path` if it holds a dataset; else generates dataset config `name` there first.
+    """`path` if it holds a dataset; else generates the `data` section of experiment `name` there
+    first.
 
     A path that exists but holds no finished dataset is an error, not overwritten. Trainings
     that start together generate it once: the others wait for the first's lock and then use
@@ -32,7 +34,7 @@ def ensure_dataset(path: str, name: str) -> str:
     if not os.path.exists(path):
         print(f"no dataset at {path}: generating the {name!r} dataset there")
         try:
-            envs_generate.generate(envs_generate.get_config(name), path, wait=True)
+            envs_generate.generate(experiments.load(name).data, path, wait=True)
         except FileExistsError:
             print(f"another process generated the dataset at {path} meanwhile; using it")
     return path

@@ -35,6 +35,7 @@ import math
 import jax
 import numpy as np
 
+import configs as experiments
 from plan import search, stand_in
 from plan.config import PlanConfig, add_plan_flags, plan_from_flags
 from train import bench, common, configs
@@ -127,7 +128,7 @@ def main(argv=None) -> list[dict]:
     parser.add_argument("--counts", default="1,2,4,8", help="device counts, comma-separated")
     parser.add_argument("--kinds", default="train,plan", help="train, plan or both")
     parser.add_argument("--model", default="video", choices=bench.MODELS)
-    parser.add_argument("--config", default="small", choices=configs.CONFIG_NAMES)
+    experiments.add_argument(parser, default="small")
     parser.add_argument("--per-device-batch", type=int, default=4)
     parser.add_argument("--fsdp", action="store_true", help="FSDP-shard params and moments")
     parser.add_argument("--steps", type=int, default=5, help="timed training steps per repeat")

@@ -90,7 +90,7 @@ class TrainedModel:
     """One trained model as saved by its entry point: name, model config, params, tokenizer."""
 
     name: str  # one of registry.MODEL_NAMES
-    config: ml_collections.ConfigDict  # the model's config, as `video_config(...)` etc. give it
+    config: ml_collections.ConfigDict  # its network config (models.<name>.model of an experiment)
     params: Any  # the EMA params pytree
     tokenizer: Any  # vlp_jax.text.Tokenizer the model's text inputs were encoded with
     step: int  # training steps of the checkpoint
@@ -180,11 +180,11 @@ def load_model(workdir, name: str) -> TrainedModel:
             f"checkpoint at {where} has no model config (config key 'model' with a 'name')"
         )
     try:
-        code = spec.model_config(saved["model"]["name"]).to_dict()
+        required = spec.required_keys(_as_config(saved["model"]))
     except ValueError as e:
         raise checkpoint.ConfigMismatchError(f"checkpoint at {where}: {e}") from e
-    missing = sorted(_flat_keys(code) - _flat_keys(saved["model"]))
-    unknown = sorted(_flat_keys(saved["model"]) - _flat_keys(code))
+    missing = sorted(required - _flat_keys(saved["model"]))
+    unknown = sorted(_flat_keys(saved["model"]) - required)
     if missing or unknown:
         raise checkpoint.ConfigMismatchError(
             f"model config saved at {where} does not match the code's: keys missing "

@@ -2,15 +2,15 @@
 
     from vlp_jax import registry
     spec = registry.get("lang_policy")    # a Model: module, kind, text, trainer, make target
-    spec.model_config("small")             # the model's config, as its module builds it
+    spec.required_keys(config.model)       # the keys its network reads
     registry.names(group="baselines")      # ("unipi", "lang_policy", "lang_policy_short")
 
 A name is also the model's sub-directory of a training workdir and its `config.model_name`.
 `trainer` is the module path of the entry point that trains the model (`train_and_evaluate(config,
 workdir)`); it is a string because this library does not import `train` (the `train` package
 resolves it). `group` is what `python -m train --model GROUP` and `make train-GROUP` train together.
-Adding a model of an existing family is one entry here; its loop settings are its family's in
-`train.configs` unless it is given a row of its own there.
+Adding a model of an existing family is one entry here and one in `models` of each experiment file
+in `configs/`.
 """
 
 from __future__ import annotations
@@ -53,13 +53,10 @@ class Model:
         if self.text not in (None, "instruction", "goal"):
             raise ValueError(f"model {self.name!r}: text must be None, 'instruction' or 'goal'")
 
-    def model_config(self, size: str) -> ml_collections.ConfigDict:
-        """The model's config at `size` (tiny/cpu/small/paper), as its module builds it."""
-        if self.module is policy:
-            return policy.policy_config(self.kind, size)
-        if self.module is video:
-            return video.video_config(size)
-        return vlm.vlm_config(size)
+    def required_keys(self, config: ml_collections.ConfigDict) -> set[str]:
+        """The dotted keys the model's network reads from `config` (its experiment's
+        `models.<name>.model`); the loaders compare a saved config against them."""
+        return self.module.required_keys(config)
 
 
 _MODELS = (

@@ -33,41 +33,20 @@ from vlp_jax.text import BOS
 KINDS = ("goal", "inverse", "language")
 
 
-def policy_config(kind: str, name: str) -> ml_collections.ConfigDict:
-    """Config for a policy `kind` in {"goal", "inverse", "language"} at size tiny/cpu/small/paper.
+# The config keys a policy reads; each experiment's sizes are in `configs/` (models.<name>.model).
+# For "language", `vocab_size` is set from the tokenizer before `init`.
+CONFIG_KEYS = (
+    "kind", "name", "image_size", "action_dim", "action_scale", "mlp_ratio", "dropout",
+    "vocab_size", "text_len", "width", "heads", "depth", "text_depth", "stage_channels",
+    "blocks_per_stage",
+)
 
-    For "language", `vocab_size` must be set from the tokenizer before `init`.
-    """
-    if kind not in KINDS:
-        raise ValueError(f"unknown policy kind {kind!r}; expected one of {KINDS}")
-    c = ml_collections.ConfigDict()
-    c.kind = kind
-    c.name = name
-    c.image_size = (24, 40)
-    c.action_dim = 2
-    c.action_scale = 0.1  # metres per unit of normalised action; also the per-axis bound
-    c.mlp_ratio = 4
-    c.dropout = 0.0
-    c.vocab_size = 128
-    c.text_len = 16
-    if name == "tiny":
-        c.width, c.heads, c.depth, c.text_depth = 32, 2, 1, 1
-        c.stage_channels, c.blocks_per_stage = (16, 32), 1
-    elif name == "cpu":  # the shipped `cpu` bundle, trained on 2 CPU cores
-        c.width, c.heads, c.depth, c.text_depth = 64, 4, 2, 1
-        c.stage_channels, c.blocks_per_stage = (32, 64), 1
-    elif name == "small":
-        c.width, c.heads, c.depth, c.text_depth = 128, 4, 2, 2
-        c.stage_channels, c.blocks_per_stage = (32, 64, 128), 2
-    elif name == "paper":
-        c.width, c.heads, c.depth, c.text_depth = 256, 8, 4, 4
-        c.stage_channels, c.blocks_per_stage = (64, 128, 256), 3
-        c.dropout = 0.1
-    else:
-        raise ValueError(
-            f"unknown policy config {name!r}; expected one of 'tiny', 'cpu', 'small', 'paper'"
-        )
-    return c
+
+def required_keys(config: ml_collections.ConfigDict) -> set[str]:
+    """The dotted keys a policy config must hold; raises ValueError for an unknown kind."""
+    if config.get("kind") not in KINDS:
+        raise ValueError(f"unknown policy kind {config.get('kind')!r}; expected one of {KINDS}")
+    return set(CONFIG_KEYS)
 
 
 class Policy(nn.Module):

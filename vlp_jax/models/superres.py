@@ -15,42 +15,6 @@ import ml_collections
 from vlp_jax.models import video_stage
 from vlp_jax.models.layers import check_batch, check_clips, check_keys, check_tokens
 
-CONFIG_NAMES = ("tiny", "small", "paper")  # the super-resolution stage has no `cpu` size
-
-
-def superres_config(name: str) -> ml_collections.ConfigDict:
-    """Super-resolution stage config: low_height x low_width clips -> 2x (height x width).
-
-    tiny:  CPU tests, 4 frames, 24x40 -> 48x80, float32.
-    small: one GPU, 8 frames, 24x40 -> 48x80, base width 32, bfloat16 compute.
-    paper: 16 frames, 24x40 -> 48x80, base width 64.
-    """
-    c = video_stage.base_config(name, "superres")
-    c.low_height, c.low_width = 24, 40
-    c.height, c.width = 48, 80
-    if name == "tiny":
-        c.frames = 4
-        c.base_width, c.channel_mult, c.num_res_blocks, c.heads = 16, (1, 2), 1, 2
-        c.text.width, c.text.depth, c.text.heads = 32, 1, 2
-        c.dtype = "float32"
-        c.sample_steps, c.guidance = 8, 1.0
-    elif name == "small":
-        c.frames = 8
-        c.base_width, c.channel_mult, c.num_res_blocks, c.heads = 32, (1, 2, 3, 4), 1, 4
-        c.text.width, c.text.depth, c.text.heads = 128, 2, 4
-        c.dtype = "bfloat16"
-        c.sample_steps, c.guidance = 16, 1.0
-    elif name == "paper":
-        c.frames = 16
-        c.base_width, c.channel_mult, c.num_res_blocks, c.heads = 64, (1, 2, 4, 4), 2, 8
-        c.text.width, c.text.depth, c.text.heads = 256, 4, 8
-        c.dtype = "bfloat16"
-        c.sample_steps, c.guidance = 32, 1.0
-    else:
-        raise ValueError(f"unknown superres config {name!r}; expected one of {CONFIG_NAMES}")
-    video_stage.check_config(c)
-    return c
-
 
 def sr_init(config: ml_collections.ConfigDict, rng: jax.Array) -> dict:
     """Float32 params of the super-resolution stage."""

@@ -1,6 +1,6 @@
 """The video model f(x, a) -> x_{1:S}: text- and first-frame-conditioned video diffusion.
 
-The public functions of the base stage: `video_config`, `init`, `loss`, `sample`, and
+The public functions of the base stage: `required_keys`, `init`, `loss`, `sample`, and
 `flops_per_sample` (either stage). The first frame is concatenated to every noisy frame along
 channels; the denoiser is the space-time U-Net of `vlp_jax.models.unet`, or for the `cpu` config
 the patch transformer of `vlp_jax.models.dit` (config.arch), same contract. The 2x
@@ -24,51 +24,11 @@ from vlp_jax.flops import compiled_flops
 from vlp_jax.models import video_stage
 from vlp_jax.models.layers import check_batch, check_clips, check_images, check_keys, check_tokens
 
-CONFIG_NAMES = ("tiny", "cpu", "small", "paper")
 
-
-def video_config(name: str) -> ml_collections.ConfigDict:
-    """Base-stage config: S frames after the first, at height x width.
-
-    tiny:  CPU tests, 4 frames at 24x40, float32.
-    cpu:   the shipped `cpu` bundle (2 CPU cores): a patch transformer (4x4 patches, width 192,
-           depth 4), residual clips, 8 DDIM steps; sized by `python -m train.bench --config cpu`.
-    small: one GPU, 8 frames at 24x40, base width 64, bfloat16 compute.
-    paper: the paper's clip length, 16 frames at 24x40 (super-resolved to 48x80 by the
-           `superres.superres_config("paper")` stage), base width 128.
-    """
-    c = video_stage.base_config(name, "video")
-    if name == "tiny":
-        c.frames, c.height, c.width = 4, 24, 40
-        c.base_width, c.channel_mult, c.num_res_blocks, c.heads = 16, (1, 2), 1, 2
-        c.text.width, c.text.depth, c.text.heads = 32, 1, 2
-        c.dtype = "float32"
-        c.sample_steps, c.guidance = 16, 2.0
-    elif name == "cpu":
-        c.frames, c.height, c.width = 4, 24, 40
-        c.arch, c.residual = "dit", True
-        c.dit = ml_collections.ConfigDict(
-            dict(width=192, depth=4, heads=4, patch=(4, 4), mlp_ratio=4)
-        )
-        c.text.width, c.text.depth, c.text.heads = 64, 1, 2
-        c.dtype = "float32"  # bfloat16 is not faster through XLA on a CPU
-        c.sample_steps, c.guidance = 8, 2.0
-    elif name == "small":
-        c.frames, c.height, c.width = 8, 24, 40
-        c.base_width, c.channel_mult, c.num_res_blocks, c.heads = 64, (1, 2, 3), 2, 4
-        c.text.width, c.text.depth, c.text.heads = 128, 2, 4
-        c.dtype = "bfloat16"
-        c.sample_steps, c.guidance = 32, 3.0
-    elif name == "paper":
-        c.frames, c.height, c.width = 16, 24, 40
-        c.base_width, c.channel_mult, c.num_res_blocks, c.heads = 128, (1, 2, 4), 3, 8
-        c.text.width, c.text.depth, c.text.heads = 256, 4, 8
-        c.dtype = "bfloat16"
-        c.sample_steps, c.guidance = 64, 5.0  # the paper's DDIM steps and CFG scale
-    else:
-        raise ValueError(f"unknown video config {name!r}; expected one of {CONFIG_NAMES}")
-    video_stage.check_config(c)
-    return c
+def required_keys(config: ml_collections.ConfigDict) -> set[str]:
+    """The dotted config keys the base stage reads (its architecture's among them); the sizes of
+    each experiment are in `configs/`."""
+    return video_stage.required_keys(config)
 
 
 def init(config: ml_collections.ConfigDict, rng: jax.Array) -> dict:

@@ -22,26 +22,25 @@ from vlp_jax.models.unet import VideoUNet
 STAGES = ("video", "superres")
 
 
-def base_config(name: str, stage: str) -> ml_collections.ConfigDict:
-    """The fields both stages share; each stage's config function adds its sizes."""
-    c = ml_collections.ConfigDict()
-    c.name = name
-    c.stage = stage  # "video" (first frame -> clip) or "superres" (clip -> 2x clip)
-    c.text_source = "action"  # "action": VLP's short text actions; "goal": the UniPi baseline
-    c.text = ml_collections.ConfigDict()
-    c.text.vocab_size = 512  # the trainer sets this to the tokenizer's vocab_size
-    c.text.max_len = 48  # long enough for long-horizon goal texts (UniPi)
-    c.cond_drop = 0.1  # probability that the text is replaced by the null text (for CFG)
-    c.min_snr_gamma = 5.0  # None: plain v-MSE
-    c.logsnr_min = diffusion.LOGSNR_MIN
-    c.logsnr_max = diffusion.LOGSNR_MAX
-    c.norm_groups = 8
-    c.cross_attention = True
-    c.arch = "unet"  # "unet" (vlp_jax.models.unet) or "dit" (vlp_jax.models.dit)
-    # True: diffuse the clip's difference from the first frame, so the untrained model (and a
-    # few-step sampler) keeps the static board exact and spends its capacity on what moves.
-    c.residual = False
-    return c
+# The config keys each stage reads: the shared ones, its denoiser's, its stage's.
+COMMON_KEYS = (
+    "name", "stage", "text_source", "text.vocab_size", "text.max_len", "text.width", "text.depth",
+    "text.heads", "cond_drop", "min_snr_gamma", "logsnr_min", "logsnr_max", "norm_groups",
+    "cross_attention", "arch", "residual", "frames", "height", "width", "dtype", "sample_steps",
+    "guidance",
+)
+ARCH_KEYS = {
+    "unet": ("base_width", "channel_mult", "num_res_blocks", "heads"),
+    "dit": ("dit.width", "dit.depth", "dit.heads", "dit.patch", "dit.mlp_ratio"),
+}
+STAGE_KEYS = {"video": (), "superres": ("low_height", "low_width")}
+
+
+def required_keys(c: ml_collections.ConfigDict) -> set[str]:
+    """The dotted keys a stage's config must hold (for its `arch` and `stage`)."""
+    return set(COMMON_KEYS) | set(ARCH_KEYS.get(c.get("arch"), ())) | set(
+        STAGE_KEYS.get(c.get("stage"), ())
+    )
 
 
 def check_config(c: ml_collections.ConfigDict) -> None:
@@ -88,8 +87,10 @@ def check_config(c: ml_collections.ConfigDict) -> None:
 def require_stage(config: ml_collections.ConfigDict, stage: str) -> None:
     """Raises ValueError unless `config` was made for `stage`."""
     if config.stage != stage:
-        maker = "video_config" if stage == "video" else "superres_config"
-        raise ValueError(f"expected a {maker}(...) config (stage {stage!r}), got {config.stage!r}")
+        section = "models.video.model" if stage == "video" else "superres"
+        raise ValueError(
+            f"expected a {stage!r} stage config (an experiment's {section}), got {config.stage!r}"
+        )
 
 
 def networks(config: ml_collections.ConfigDict) -> tuple[TextEncoder, VideoUNet | VideoDiT]:

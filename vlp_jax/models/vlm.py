@@ -35,46 +35,19 @@ from vlp_jax.text import BOS, EOS, PAD, UNK
 _FORBIDDEN_OUTPUTS = (PAD, BOS, UNK)
 
 
-def vlm_config(name: str) -> ml_collections.ConfigDict:
-    """Model config by size: "tiny" (CPU tests), "cpu" (the shipped bundle), "small" (one GPU),
-    "paper" (bigger).
+# The config keys the VLM reads; each experiment's sizes are in `configs/` (models.vlm.model).
+# `vocab_size` is set from the tokenizer before `init`.
+CONFIG_KEYS = (
+    "name", "vocab_size", "image_size", "goal_len", "action_len", "mlp_ratio", "dropout",
+    "value_scale", "value_loss_weight", "width", "heads", "text_depth", "fusion_depth",
+    "decoder_depth", "stage_channels", "blocks_per_stage",
+)
 
-    `vocab_size` must be set from the tokenizer (`config.vocab_size = tokenizer.vocab_size`)
-    before `init`; the default only leaves room for small test vocabularies.
-    """
-    c = ml_collections.ConfigDict()
-    c.name = name
-    c.vocab_size = 128
-    c.image_size = (24, 40)
-    c.goal_len = 16  # max long-horizon goal tokens (with BOS/EOS)
-    c.action_len = 12  # max short-horizon instruction tokens (with BOS/EOS)
-    c.mlp_ratio = 4
-    c.dropout = 0.0
-    c.value_scale = 100.0  # steps-to-go are regressed as steps / value_scale
-    c.value_loss_weight = 1.0
-    if name == "tiny":
-        c.width, c.heads = 32, 2
-        c.text_depth, c.fusion_depth, c.decoder_depth = 1, 1, 1
-        c.stage_channels, c.blocks_per_stage = (16, 32), 1
-    elif name == "cpu":  # the shipped `cpu` bundle, trained on 2 CPU cores
-        c.width, c.heads = 96, 4
-        c.text_depth, c.fusion_depth, c.decoder_depth = 1, 2, 1
-        c.stage_channels, c.blocks_per_stage = (32, 64), 1
-    elif name == "small":
-        c.width, c.heads = 128, 4
-        c.text_depth, c.fusion_depth, c.decoder_depth = 2, 2, 2
-        c.stage_channels, c.blocks_per_stage = (64, 128), 2
-        c.dropout = 0.1
-    elif name == "paper":
-        c.width, c.heads = 512, 8
-        c.text_depth, c.fusion_depth, c.decoder_depth = 4, 6, 6
-        c.stage_channels, c.blocks_per_stage = (128, 256), 3
-        c.dropout = 0.1
-    else:
-        raise ValueError(
-            f"unknown VLM config {name!r}; expected one of 'tiny', 'cpu', 'small', 'paper'"
-        )
-    return c
+
+def required_keys(config: ml_collections.ConfigDict) -> set[str]:
+    """The dotted keys a VLM config must hold."""
+    del config
+    return set(CONFIG_KEYS)
 
 
 class VLM(nn.Module):

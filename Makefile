@@ -4,6 +4,8 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 LOCK   := requirements.lock
+# The experiment (configs/<CONFIG>.py, or a path to a config file) of the data, train, bundle,
+# train-report and plan targets.
 CONFIG ?= tiny
 WORKDIR ?= workdirs/$(CONFIG)
 
@@ -16,14 +18,14 @@ help:
 	@echo "make demo-expert captioned scripted-expert episodes (results/demo/expert_*.gif)"
 	@echo "make test        the test suite (CPU, tiny configs)"
 	@echo "make test-fast   the fast tier: every test not marked slow"
-	@echo "make data        CONFIG=tiny|small|paper  RLDS dataset of expert episodes"
+	@echo "make data        CONFIG=tiny|cpu|small|paper (configs/<CONFIG>.py)  RLDS dataset of expert episodes"
 	@echo "make expert      expert success per task -> results/expert.json"
 	@echo "make train       CONFIG=...  every model (train-video, train-vlm, train-policy, train-baselines)"
 	@echo "make bundle      CONFIG=cpu  export workdirs/<config> as bundles/<config> (EMA, bf16)"
 	@echo "make train-report CONFIG=cpu held-out metrics vs trivial baselines -> results/train_<config>.json"
 	@echo "make plan        plan for a fresh board with a trained bundle (WORKDIR=...)"
 	@echo "make judge       train the video-plan judge -> results/judge.npz, results/judge.json"
-	@echo "make eval        the tables from bundles/cpu -> results/ (EVAL_BUDGET=cpu|paper, resumable)"
+	@echo "make eval        the tables from bundles/cpu -> results/ (EVAL_CONFIG=cpu|paper, resumable)"
 	@echo "make eval-cost   what one replan costs here -> results/replan_cost.json"
 	@echo "make bench       environment and planner throughput tables"
 	@echo "make gpu-wheels  .whl1/: the wheels a bare GPU machine needs (scripts/gpu_wheels.sh)"
@@ -49,7 +51,7 @@ lock:
 	rm -rf .cache/lock-venv
 
 demo: $(STAMP)
-	$(PY) -m eval.demo --bundle bundles/cpu --out results/demo
+	$(PY) -m eval.demo --config cpu --bundle bundles/cpu --out results/demo
 
 demo-expert: $(STAMP)
 	$(PY) -m envs.demo --data data/tiny --out results/demo
@@ -80,38 +82,26 @@ train-video train-vlm train-policy train-baselines: train-%: $(STAMP)
 	$(PY) -m train --model $* --config $(CONFIG) --workdir $(WORKDIR)
 
 plan: $(STAMP)
-	$(PY) -m plan --bundle $(WORKDIR) --reset-seed 0 --goal "group the blocks by color" --out results/plan
+	$(PY) -m plan --config $(CONFIG) --bundle $(WORKDIR) --reset-seed 0 \
+	    --goal "group the blocks by color" --out results/plan
 
 judge: $(STAMP)
 	$(PY) -m eval.judge --out results/judge.npz
 
-# The tables from the shipped bundle. EVAL_BUDGET=cpu (default) is the budget that fits 2 CPU
-# cores in about 2 hours (sized from `make eval-cost`, results/replan_cost.json: one board at a
-# time plans faster per board there than ten); EVAL_BUDGET=paper runs the paper's settings
-# unchanged (a GPU). Resumable: a stopped run continues where it stopped.
+# The tables from the shipped bundle at the evaluation budget of an experiment file
+# (configs/<EVAL_CONFIG>.py, its `tables` section): EVAL_CONFIG=cpu (default) is the budget that
+# fits 2 CPU cores in about 2 hours; EVAL_CONFIG=paper runs the paper's settings unchanged (a
+# GPU). Resumable: a stopped run continues where it stopped.
 EVAL_BUNDLE ?= bundles/cpu
-EVAL_BUDGET ?= cpu
+EVAL_CONFIG ?= cpu
 EVAL_OUT    ?= results
-CPU_SEARCH  := beams=2 text_branch=2 video_branch=2 ddim_steps=8 guidance=2
-EVAL_ARGS_cpu   := --budget-name cpu --num-envs 1 --video-plans horizon=4 $(CPU_SEARCH) \
-                   --execution $(CPU_SEARCH) max_steps=200
-EVAL_ARGS_paper :=
-EVAL_EPISODES_cpu   := 10 50 20
-EVAL_EPISODES_paper := 50 50 50
-EVAL_HORIZONS_cpu   := 1 2 4
-EVAL_HORIZONS_paper := 1 2 4 16
-EVAL_N = $(word $(1),$(EVAL_EPISODES_$(EVAL_BUDGET)))
-EVAL = $(PY) -m eval --workdir $(EVAL_BUNDLE) --out $(EVAL_OUT) $(EVAL_ARGS_$(EVAL_BUDGET))
 
 eval: $(STAMP)
-	$(EVAL) --episodes $(call EVAL_N,1) --tables execution extraction
-	$(EVAL) --episodes $(call EVAL_N,2) --tables video_accuracy
-	$(EVAL) --episodes $(call EVAL_N,3) --tables budget horizon --sweep-measures video \
-	    --horizons $(EVAL_HORIZONS_$(EVAL_BUDGET))
+	$(PY) -m eval --config $(EVAL_CONFIG) --workdir $(EVAL_BUNDLE) --out $(EVAL_OUT)
 
 eval-cost: $(STAMP)
-	$(PY) -m eval.cost --workdir $(EVAL_BUNDLE) --out $(EVAL_OUT)/replan_cost.json \
-	    --max-steps 200 --cpu-execution $(CPU_SEARCH) --cpu-video-plans horizon=4 $(CPU_SEARCH)
+	$(PY) -m eval.cost --config $(EVAL_CONFIG) --workdir $(EVAL_BUNDLE) \
+	    --out $(EVAL_OUT)/replan_cost.json
 
 bench: bench-env bench-planner
 

@@ -70,6 +70,7 @@ def get_config():
             video_plans=dict(horizon=4),
             execution=dict(max_steps=200),
             episodes=dict(execution=10, extraction=10, video_accuracy=50, budget=10, horizon=10),
-            horizons=(1, 2, 4),
+            horizons=(1, 2, 4),  # H 16 costs four times H 4 per plan
+            sweep_measures=("video",),  # the sweeps' execution rows are left out at this budget
         ),
     )

@@ -1,7 +1,8 @@
 """The benchmark tables: video-plan accuracy (Table 1), closed-loop execution (Table 2), the
 planning-budget sweep (Figure 3), the horizon sweep (Table 3) and action extraction (Table 4).
 
-python -m eval --workdir workdirs/small --episodes 50 --out results/
+python -m eval --config cpu --workdir bundles/cpu --out results/     (`make eval`: the cpu budget)
+python -m eval --workdir workdirs/small --episodes 50 --out results/  (the paper's settings)
 python -m eval --workdir workdirs/small --episodes 10 --out results/ --methods expert vlp \
     --tasks make_line --tables execution extraction --backend mjx --seed 0
 python -m eval --workdir bundles/cpu --budget-name cpu --video-plans horizon=4 ddim_steps=16 \
@@ -14,8 +15,11 @@ sweeps with "execution" (H 2) inside `closed_loop.execution_loop`, sized by the 
 (frames per plan = the video model's clip length, policy calls per frame = its frame stride).
 --video-plans / --execution override fields of either (PlanConfig fields; for --execution also
 LoopConfig fields); every table then names the budget (--budget-name) and what differs from the
-paper. The sweeps vary B, A, D (--budgets, default Figure 3's points on make_line) and H
-(--horizons) from those settings.
+paper. `--config NAME` reads a budget from the experiment's `tables` section (search fields of
+both settings, each setting's own, episodes per table, sweep points), and the flags above win
+over it; `--config.KEY=VALUE` overrides one of its keys (`--config.episodes.execution=20`). The
+sweeps vary B, A, D (--budgets, default Figure 3's points on make_line) and H (--horizons) from
+those settings.
 
 Per-episode results go to OUT/episodes.jsonl, keyed by the settings and a digest of the models'
 params; rerunning the same command (or one with more episodes) on the same models skips every
@@ -39,6 +43,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
+import configs as experiments
 from envs import tasks as T
 from envs.tabletop import BatchEnv
 from eval import judge as J
@@ -93,14 +98,18 @@ def parse_args(argv=None) -> argparse.Namespace:
         action="store_true",
         help="untrained tiny models (tests the machinery, not the method)",
     )
-    p.add_argument("--episodes", type=int, default=50, help="episodes per (method, task) cell")
+    experiments.add_argument(
+        p, default="", help_extra=" of its `tables` section; sets the defaults of the budget, "
+        "episode and sweep flags (no config: the paper's settings, 50 episodes)"
+    )
+    p.add_argument("--episodes", type=int, help="episodes per (method, task) cell, every table")
     p.add_argument("--out", default="results")
     p.add_argument("--methods", nargs="+", default=list(METHODS))
     p.add_argument("--tasks", nargs="+", default=list(T.TASKS))
     p.add_argument("--tables", nargs="+", default=list(TABLES))
     p.add_argument("--backend", choices=("cpu", "mjx"), default="cpu")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--num-envs", type=int, default=10, help="worlds stepped together")
+    p.add_argument("--num-envs", type=int, help="worlds stepped together (default 10)")
     settings = p.add_argument_group("planner settings (default: the paper's)")
     settings.add_argument(
         "--video-plans",
@@ -127,11 +136,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="BxAxD points of the budget sweep (default Figure 3's)",
     )
     sweeps.add_argument(
-        "--horizons",
-        nargs="+",
-        type=int,
-        default=list(TABLE3_HORIZONS),
-        help="H points of the horizon sweep (default Table 3's)",
+        "--horizons", nargs="+", type=int, help="H points of the horizon sweep (default Table 3's)"
     )
     sweeps.add_argument(
         "--sweep-tasks", nargs="+", default=list(SWEEP_TASKS), help="tasks of both sweeps"
@@ -143,18 +148,18 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="tasks of the action-extraction table (default Table 4's)",
     )
     sweeps.add_argument(
-        "--sweep-measures",
-        nargs="+",
-        choices=MEASURES,
-        default=list(MEASURES),
-        help="video-plan accuracy and/or execution rows in the sweeps",
+        "--sweep-measures", nargs="+", choices=MEASURES,
+        help="video-plan accuracy and/or execution rows in the sweeps (default both)",
     )
     judge = p.add_argument_group("judge")
     judge.add_argument("--judge", help="judge .npz (default OUT/judge.npz; trained if absent)")
     judge.add_argument("--judge-steps", type=int, default=3000)
     p.add_argument("--gifs", type=int, default=1, help="GIFs per (video method, task); 0: none")
-    args = p.parse_args(argv)
-    args.argv = list(sys.argv[1:] if argv is None else argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    rest, overrides = experiments.split_overrides(argv)
+    args = p.parse_args(rest)
+    args.argv = argv
+    _apply_budget(args, overrides)
     for m in args.methods:
         check_method(m)
     for t in list(args.tasks) + list(args.sweep_tasks) + list(args.extraction_tasks):
@@ -162,7 +167,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     for t in args.tables:
         if t not in TABLES:
             raise ValueError(f"unknown table {t!r}; known tables: {', '.join(TABLES)}")
-    if args.episodes < 1 or args.num_envs < 1:
+    if min(args.episodes_by_table.values()) < 1 or args.num_envs < 1:
         raise ValueError("--episodes and --num-envs must be >= 1")
     args.video_plans_plan, _ = parse_overrides(args.video_plans, loop_allowed=False)
     args.execution_plan, args.execution_loop = parse_overrides(args.execution, loop_allowed=True)
@@ -170,6 +175,46 @@ def parse_args(argv=None) -> argparse.Namespace:
         changed = args.video_plans_plan or args.execution_plan or args.execution_loop
         args.budget_name = "reduced" if changed else "paper"
     return args
+
+
+# Without a config: the paper's budget (its planner settings unchanged).
+PAPER_BUDGET = dict(
+    budget_name=None, num_envs=10, search={}, video_plans={}, execution={},
+    episodes={t: 50 for t in TABLES}, horizons=TABLE3_HORIZONS, sweep_measures=MEASURES,
+)
+
+
+def _apply_budget(args, overrides) -> None:
+    """Fills the flags left unset from the `tables` section of --config (with its
+    --config.KEY=VALUE overrides), else from PAPER_BUDGET; flags given win."""
+    if args.config:
+        experiment = experiments.load(args.config)
+        if "tables" not in experiment:
+            have = [n for n in experiments.names() if "tables" in experiments.load(n)]
+            raise ValueError(f"config {experiment.name!r} has no evaluation budget (`tables`); "
+                             f"these have one: {', '.join(have)}")
+        budget = experiments.override(experiment.tables, overrides, section="tables section")
+        budget = PAPER_BUDGET | budget.to_dict()
+    elif overrides:
+        raise ValueError("--config.KEY=VALUE overrides need --config")
+    else:
+        budget = PAPER_BUDGET
+    unknown = sorted(set(budget["episodes"]) - set(TABLES))
+    if unknown:
+        raise ValueError(f"tables.episodes names unknown tables {unknown}; known: {TABLES}")
+    n = args.episodes
+    args.episodes_by_table = {t: budget["episodes"].get(t, 50) if n is None else n for t in TABLES}
+    args.episodes = args.episodes_by_table["execution"]  # _run_tables sets it per table
+    if args.num_envs is None:
+        args.num_envs = budget["num_envs"]
+    if args.horizons is None:
+        args.horizons = list(budget["horizons"])
+    if args.sweep_measures is None:
+        args.sweep_measures = list(budget["sweep_measures"])
+    if args.budget_name is None:
+        args.budget_name = budget["budget_name"]
+    args.video_plans = TB.budget_items(budget, "video_plans") + list(args.video_plans or [])
+    args.execution = TB.budget_items(budget, "execution") + list(args.execution or [])
 
 
 class Runner:
@@ -519,16 +564,18 @@ def _run_tables(args, models: EvalModels | None) -> dict:
         models = random_models(args.seed) if args.random_models else load_models(args.workdir)
     runner = Runner(args, models)
     out = {}
-    if "video_accuracy" in args.tables:
-        out["video_accuracy"] = video_accuracy_table(runner, args.methods, args.tasks)
-    if "execution" in args.tables:
-        out["execution"] = execution_table(runner, args.methods, args.tasks)
-    if "budget" in args.tables and "vlp" in args.methods:
-        out["budget"] = budget_table(runner)
-    if "horizon" in args.tables and "vlp" in args.methods:
-        out["horizon"] = horizon_table(runner)
-    if "extraction" in args.tables and "vlp" in args.methods:
-        out["extraction"] = extraction_table(runner, args.extraction_tasks)
+    tables = {
+        "video_accuracy": lambda: video_accuracy_table(runner, args.methods, args.tasks),
+        "execution": lambda: execution_table(runner, args.methods, args.tasks),
+        "budget": lambda: budget_table(runner),
+        "horizon": lambda: horizon_table(runner),
+        "extraction": lambda: extraction_table(runner, args.extraction_tasks),
+    }
+    vlp_only = ("budget", "horizon", "extraction")  # the sweeps and extraction: VLP's rows
+    for name, make in tables.items():
+        if name in args.tables and (name not in vlp_only or "vlp" in args.methods):
+            args.episodes = args.episodes_by_table[name]
+            out[name] = make()
     print(f"{len(runner.store)} episodes stored in {runner.store.path}; tables in {args.out}")
     for name in out:
         with open(os.path.join(args.out, f"{STEMS.get(name, name)}.md")) as f:

@@ -1,8 +1,12 @@
 """What one replan costs, measured, and what the tables cost at that rate.
 
-    python -m eval.cost --workdir bundles/cpu --out results/replan_cost.json \
+    python -m eval.cost --config cpu --workdir bundles/cpu --out results/replan_cost.json
+    python -m eval.cost --workdir bundles/cpu --max-steps 200 \
         --cpu-execution beams=2 text_branch=2 video_branch=2 ddim_steps=8 guidance=2 \
         --cpu-video-plans horizon=4 beams=2 text_branch=2 video_branch=2 ddim_steps=8 guidance=2
+
+`--config NAME` takes the smaller settings and the step budget from the experiment's evaluation
+budget (`tables`, as `python -m eval --config NAME` runs them); flags given win.
 
 For the paper's two settings (`plan.config.SETTINGS`) and the smaller ones given (PlanConfig
 overrides, as `python -m eval --execution / --video-plans` take them), it times one VLP replan (the
@@ -24,7 +28,9 @@ import time
 
 import jax
 
+import configs as experiments
 from envs.tabletop import BatchEnv
+from eval import tables as TB
 from eval.closed_loop import execution_loop
 from eval.methods import replanner
 from eval.models import load_models
@@ -53,12 +59,30 @@ def main(argv=None) -> dict:
     p.add_argument("--workdir", default="bundles/cpu")
     p.add_argument("--out", default="results/replan_cost.json")
     p.add_argument("--boards", type=int, default=10, help="boards planned together (--num-envs)")
-    p.add_argument("--max-steps", type=int, default=400, help="the smaller execution budget")
+    experiments.add_argument(p, default="", help_extra=" of its `tables` section")
+    p.add_argument("--max-steps", type=int, help="the smaller execution budget (default 400)")
     p.add_argument("--episodes", type=int, default=10, help="episodes per task to cost")
-    p.add_argument("--cpu-execution", nargs="+", metavar="KEY=VALUE", default=[])
-    p.add_argument("--cpu-video-plans", nargs="+", metavar="KEY=VALUE", default=[])
+    p.add_argument("--cpu-execution", nargs="+", metavar="KEY=VALUE")
+    p.add_argument("--cpu-video-plans", nargs="+", metavar="KEY=VALUE")
     p.add_argument("--skip-paper", action="store_true", help="do not time the paper's settings")
-    args = p.parse_args(argv)
+    rest, overrides = experiments.split_overrides(sys.argv[1:] if argv is None else list(argv))
+    args = p.parse_args(rest)
+    budget = {}
+    if args.config:
+        experiment = experiments.load(args.config)
+        if "tables" not in experiment:
+            raise ValueError(f"config {experiment.name!r} has no evaluation budget (`tables`)")
+        budget = experiments.override(experiment.tables, overrides, "tables section").to_dict()
+    elif overrides:
+        raise ValueError("--config.KEY=VALUE overrides need --config")
+    execution = {**budget.get("search", {}), **budget.get("execution", {})}
+    if args.max_steps is None:
+        args.max_steps = int(execution.pop("max_steps", 400))
+    execution.pop("max_steps", None)
+    if args.cpu_execution is None:
+        args.cpu_execution = [f"{k}={v}" for k, v in execution.items()] if budget else []
+    if args.cpu_video_plans is None:
+        args.cpu_video_plans = TB.budget_items(budget, "video_plans") if budget else []
     if args.boards < 1 or args.max_steps < 1 or args.episodes < 1:
         raise ValueError("--boards, --max-steps and --episodes must be >= 1")
     if not os.path.isdir(args.workdir):

@@ -23,6 +23,7 @@ import time
 import jax
 import numpy as np
 
+import configs as experiments
 from envs import tasks as T
 from envs.tabletop import BatchEnv
 from eval.closed_loop import LoopConfig, video_chunk
@@ -134,7 +135,8 @@ def write_board_gif(path: str, run: BoardRun, stride: int = 1) -> str:
 
 
 # The demo's first plan (B, A, D, H); its ddim steps and guidance are the bundle's.
-DEMO_PLAN = {"beams": 2, "text_branch": 2, "video_branch": 2, "horizon": 4}
+# The first plan's search fields a demo command line sets.
+DEMO_FLAGS = ("beams", "text_branch", "video_branch", "horizon", "ddim_steps", "guidance")
 
 
 def main(argv=None) -> int:
@@ -146,12 +148,9 @@ def main(argv=None) -> int:
     parser.add_argument("--tasks", default=",".join(T.TASKS), help="comma-separated task names")
     parser.add_argument("--seed", type=int, default=0, help="board seed (task i uses seed + i)")
     parser.add_argument("--plan-seed", type=int, default=0, help="planner rng seed")
-    # The first plan's search; ddim steps and guidance default to the bundle's.
-    add_plan_flags(
-        parser,
-        defaults=DEMO_PLAN,
-        fields=("beams", "text_branch", "video_branch", "horizon", "ddim_steps", "guidance"),
-    )
+    # The first plan's search: the experiment's `plan` section, the flags win.
+    experiments.add_argument(parser, default="cpu", help_extra=" of its `plan` section")
+    add_plan_flags(parser, fields=DEMO_FLAGS)
     parser.add_argument("--replan-horizon", type=int, default=2, help="horizon of replans")
     parser.add_argument("--frames-per-plan", type=int, default=8)
     parser.add_argument(
@@ -161,7 +160,12 @@ def main(argv=None) -> int:
         help="control steps per plan frame (default: the clips' frame stride)",
     )
     parser.add_argument("--max-steps", type=int, default=200)
-    args = parser.parse_args(argv)
+    rest, overrides = experiments.split_overrides(sys.argv[1:] if argv is None else list(argv))
+    args = parser.parse_args(rest)
+    experiment = experiments.load(args.config)
+    if "plan" not in experiment:
+        raise ValueError(f"config {experiment.name!r} has no planner settings (`plan`)")
+    search = experiments.override(experiment.plan, overrides, "plan section").to_dict()
     task_names = [t for t in args.tasks.split(",") if t]
     unknown = [t for t in task_names if t not in T.TASKS]
     if unknown or not task_names:
@@ -175,12 +179,8 @@ def main(argv=None) -> int:
     models = load_models(args.bundle)
     if models.bundle is None or models.goal_policy is None:
         raise FileNotFoundError(f"{args.bundle} lacks the planner or the goal-conditioned policy")
-    video_config = models.bundle.configs["video"]
     stride = models.frame_stride
-    bundle_sampling = PlanConfig(
-        ddim_steps=int(video_config.sample_steps), guidance=float(video_config.guidance)
-    )
-    first = plan_from_flags(args, bundle_sampling)
+    first = plan_from_flags(args, PlanConfig(**search), fields=DEMO_FLAGS)
     replan_config = dataclasses.replace(first, horizon=args.replan_horizon, keep_tree_clips=False)
     loop = LoopConfig(
         max_steps=args.max_steps,

@@ -32,6 +32,14 @@ SETTING_NOTE = (
 )
 
 
+def budget_items(budget: Mapping, setting: str) -> list[str]:
+    """The KEY=VALUE overrides of planner `setting` ("video_plans" or "execution") in an
+    experiment's evaluation budget (its `tables` section): the shared search fields, then the
+    setting's own (for "execution" also the loop's, such as max_steps)."""
+    fields = dict(budget.get("search", {})) | dict(budget.get(setting, {}))
+    return [f"{k}={v}" for k, v in fields.items()]
+
+
 def wilson(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
     """Wilson score interval (lo, hi) of a success rate; (0, 1) when n == 0."""
     if n < 0 or not 0 <= successes <= n:

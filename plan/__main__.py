@@ -17,6 +17,7 @@ import jax
 import numpy as np
 from PIL import Image
 
+import configs as experiments
 from plan import viz
 from plan.config import SETTINGS, PlanConfig, add_plan_flags, plan_from_flags, setting
 from plan.search import plan
@@ -122,12 +123,25 @@ def main(argv=None) -> None:
         default="video_plans",
         help="the paper's named setting the flags below override (default video_plans)",
     )
+    experiments.add_argument(
+        parser, default="", help_extra=" of its `plan` section, the search the flags below override"
+    )
     add_plan_flags(parser)
     parser.add_argument("--no-value", action="store_true", help="VLP without the value function")
     parser.add_argument("--seed", type=int, default=0, help="planner rng seed")
-    args = parser.parse_args(argv)
+    rest, overrides = experiments.split_overrides(sys.argv[1:] if argv is None else list(argv))
+    args = parser.parse_args(rest)
 
-    config = plan_from_flags(args, setting(args.setting, use_value=not args.no_value))
+    search = {}
+    if args.config:
+        experiment = experiments.load(args.config)
+        if "plan" not in experiment:
+            raise ValueError(f"config {experiment.name!r} has no planner settings (`plan`)")
+        search = experiments.override(experiment.plan, overrides, "plan section").to_dict()
+    elif overrides:
+        raise ValueError("--config.KEY=VALUE overrides need --config")
+    base = setting(args.setting, use_value=not args.no_value, **search)
+    config = plan_from_flags(args, base)
     bundle = _load_bundle(args)
     for note in goal_notes(bundle, args.goal):
         print(note, file=sys.stderr)

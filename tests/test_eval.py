@@ -469,3 +469,29 @@ def test_models_digest_is_the_same_in_every_process():
         models, bundle=dataclasses.replace(models.bundle, propose_fn=lambda *a: None)
     )
     assert rewrapped.digest() == other
+
+
+def test_a_config_sets_the_budget_and_the_flags_win():
+    from eval.__main__ import parse_args
+
+    args = parse_args(["--random-models", "--config", "cpu", "--config.episodes.budget=3"])
+    assert args.budget_name == "cpu" and args.num_envs == 1 and args.horizons == [1, 2, 4]
+    assert args.episodes_by_table == {
+        "video_accuracy": 50, "execution": 10, "budget": 3, "horizon": 10, "extraction": 10
+    }
+    assert args.sweep_measures == ["video"]
+    assert args.video_plans_plan == {
+        "beams": 2, "text_branch": 2, "video_branch": 2, "ddim_steps": 8, "guidance": 2.0,
+        "horizon": 4,
+    }
+    assert args.execution_plan["beams"] == 2 and args.execution_loop == {"max_steps": 200}
+    flags = parse_args(["--random-models", "--config", "cpu", "--episodes", "2", "--num-envs",
+                        "3", "--execution", "max_steps=9", "--horizons", "1"])
+    assert set(flags.episodes_by_table.values()) == {2} and flags.num_envs == 3
+    assert flags.execution_loop == {"max_steps": 9} and flags.horizons == [1]
+    paper = parse_args(["--random-models"])
+    assert paper.budget_name == "paper" and paper.num_envs == 10 and paper.horizons == [1, 2, 4, 16]
+    with pytest.raises(ValueError, match="no evaluation budget.*cpu, paper"):
+        parse_args(["--random-models", "--config", "tiny"])
+    with pytest.raises(ValueError, match="need --config"):
+        parse_args(["--random-models", "--config.num_envs=2"])

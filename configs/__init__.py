@@ -181,3 +181,19 @@ def network(spec: str, model: str) -> ml_collections.ConfigDict:
         raise ValueError(f"experiment {config.name!r} has no model {model!r}; it has "
                          f"{', '.join(config.models)}")
     return config.models[model].model
+
+
+def section(spec: str, key: str, overrides=()) -> ml_collections.ConfigDict | None:
+    """Section `key` of experiment `spec` with "KEY=VALUE" `overrides` applied; None when `spec`
+    is empty (a command run without --config, where overrides are an error). Raises ValueError
+    for an experiment without that section, naming the experiments that have it."""
+    if not spec:
+        if overrides:
+            raise ValueError("--config.KEY=VALUE overrides need --config")
+        return None
+    config = load(spec)
+    if key not in config:
+        have = [n for n in names() if key in load(n)]
+        raise ValueError(f"config {config.name!r} has no {key!r} section; these have one: "
+                         f"{', '.join(have)}")
+    return override(config[key], overrides, section=f"{key} section of {config.name!r}")

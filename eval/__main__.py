@@ -187,18 +187,8 @@ PAPER_BUDGET = dict(
 def _apply_budget(args, overrides) -> None:
     """Fills the flags left unset from the `tables` section of --config (with its
     --config.KEY=VALUE overrides), else from PAPER_BUDGET; flags given win."""
-    if args.config:
-        experiment = experiments.load(args.config)
-        if "tables" not in experiment:
-            have = [n for n in experiments.names() if "tables" in experiments.load(n)]
-            raise ValueError(f"config {experiment.name!r} has no evaluation budget (`tables`); "
-                             f"these have one: {', '.join(have)}")
-        budget = experiments.override(experiment.tables, overrides, section="tables section")
-        budget = PAPER_BUDGET | budget.to_dict()
-    elif overrides:
-        raise ValueError("--config.KEY=VALUE overrides need --config")
-    else:
-        budget = PAPER_BUDGET
+    budget = experiments.section(args.config, "tables", overrides)
+    budget = PAPER_BUDGET if budget is None else PAPER_BUDGET | budget.to_dict()
     unknown = sorted(set(budget["episodes"]) - set(TABLES))
     if unknown:
         raise ValueError(f"tables.episodes names unknown tables {unknown}; known: {TABLES}")
@@ -412,46 +402,39 @@ def _short(c: PlanConfig) -> str:
     )
 
 
-def video_accuracy_table(runner: Runner, methods, tasks) -> dict:
-    data = {
-        m: {t: runner.summary("video", m, t) for t in tasks} for m in methods if m in VIDEO_METHODS
-    }
+def _method_table(runner, kind: str, stem: str, methods, tasks, title: str, chart: str, note: str):
+    """One cell per (method, task) of episodes of `kind` ("video" or "execution"): writes
+    `stem`.json/.md and its bar chart, and returns the cells."""
+    data = {m: {t: runner.summary(kind, m, t) for t in tasks} for m in methods}
+    cell, panels = {
+        "video": (TB.accuracy_cell, TB.accuracy_panels),
+        "execution": (TB.execution_cell, TB.execution_panels),
+    }[kind]
     md = TB.markdown_table(
-        f"Video-plan accuracy (judge), budget {runner.args.budget_name}",
-        data,
-        TB.accuracy_cell,
-        "method",
-        _about(
-            runner.args,
-            runner,
-            "video",
-            "Accuracy: a valid plan frame satisfies the goal by the judge's probed block poses; "
-            "Wilson interval.",
-        ),
+        f"{title}, budget {runner.args.budget_name}", data, cell, "method",
+        _about(runner.args, runner, kind, note),
     )
-    TB.write_table(runner.args.out, "video_accuracy", data, md)
-    _chart(runner, "video_accuracy", "Video-plan accuracy", TB.accuracy_panels(data), "video")
+    TB.write_table(runner.args.out, stem, data, md)
+    _chart(runner, stem, chart, panels(data), kind)
     return data
+
+
+def video_accuracy_table(runner: Runner, methods, tasks) -> dict:
+    return _method_table(
+        runner, "video", "video_accuracy", [m for m in methods if m in VIDEO_METHODS], tasks,
+        "Video-plan accuracy (judge)", "Video-plan accuracy",
+        "Accuracy: a valid plan frame satisfies the goal by the judge's probed block poses; "
+        "Wilson interval.",
+    )
 
 
 def execution_table(runner: Runner, methods, tasks) -> dict:
-    data = {m: {t: runner.summary("execution", m, t) for t in tasks} for m in methods}
-    md = TB.markdown_table(
-        f"Execution: reward / completion, budget {runner.args.budget_name}",
-        data,
-        TB.execution_cell,
-        "method",
-        _about(
-            runner.args,
-            runner,
-            "execution",
-            "Reward 0-100 at the end (mean +- 1.96 s.e.); completion = success share (Wilson "
-            "interval).",
-        ),
+    return _method_table(
+        runner, "execution", "execution", methods, tasks,
+        "Execution: reward / completion", "Execution",
+        "Reward 0-100 at the end (mean +- 1.96 s.e.); completion = success share (Wilson "
+        "interval).",
     )
-    TB.write_table(runner.args.out, "execution", data, md)
-    _chart(runner, "execution", "Execution", TB.execution_panels(data), "execution")
-    return data
 
 
 def sweep_table(runner: Runner, stem: str, title: str, points) -> dict:

@@ -67,14 +67,8 @@ def main(argv=None) -> dict:
     p.add_argument("--skip-paper", action="store_true", help="do not time the paper's settings")
     rest, overrides = experiments.split_overrides(sys.argv[1:] if argv is None else list(argv))
     args = p.parse_args(rest)
-    budget = {}
-    if args.config:
-        experiment = experiments.load(args.config)
-        if "tables" not in experiment:
-            raise ValueError(f"config {experiment.name!r} has no evaluation budget (`tables`)")
-        budget = experiments.override(experiment.tables, overrides, "tables section").to_dict()
-    elif overrides:
-        raise ValueError("--config.KEY=VALUE overrides need --config")
+    budget = experiments.section(args.config, "tables", overrides)
+    budget = {} if budget is None else budget.to_dict()
     execution = {**budget.get("search", {}), **budget.get("execution", {})}
     if args.max_steps is None:
         args.max_steps = int(execution.pop("max_steps", 400))

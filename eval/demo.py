@@ -162,10 +162,7 @@ def main(argv=None) -> int:
     parser.add_argument("--max-steps", type=int, default=200)
     rest, overrides = experiments.split_overrides(sys.argv[1:] if argv is None else list(argv))
     args = parser.parse_args(rest)
-    experiment = experiments.load(args.config)
-    if "plan" not in experiment:
-        raise ValueError(f"config {experiment.name!r} has no planner settings (`plan`)")
-    search = experiments.override(experiment.plan, overrides, "plan section").to_dict()
+    search = experiments.section(args.config, "plan", overrides).to_dict()
     task_names = [t for t in args.tasks.split(",") if t]
     unknown = [t for t in task_names if t not in T.TASKS]
     if unknown or not task_names:

@@ -132,14 +132,8 @@ def main(argv=None) -> None:
     rest, overrides = experiments.split_overrides(sys.argv[1:] if argv is None else list(argv))
     args = parser.parse_args(rest)
 
-    search = {}
-    if args.config:
-        experiment = experiments.load(args.config)
-        if "plan" not in experiment:
-            raise ValueError(f"config {experiment.name!r} has no planner settings (`plan`)")
-        search = experiments.override(experiment.plan, overrides, "plan section").to_dict()
-    elif overrides:
-        raise ValueError("--config.KEY=VALUE overrides need --config")
+    search = experiments.section(args.config, "plan", overrides)
+    search = {} if search is None else search.to_dict()
     base = setting(args.setting, use_value=not args.no_value, **search)
     config = plan_from_flags(args, base)
     bundle = _load_bundle(args)

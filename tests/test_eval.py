@@ -491,7 +491,7 @@ def test_a_config_sets_the_budget_and_the_flags_win():
     assert flags.execution_loop == {"max_steps": 9} and flags.horizons == [1]
     paper = parse_args(["--random-models"])
     assert paper.budget_name == "paper" and paper.num_envs == 10 and paper.horizons == [1, 2, 4, 16]
-    with pytest.raises(ValueError, match="no evaluation budget.*cpu, paper"):
+    with pytest.raises(ValueError, match="no .tables. section; these have one: cpu, paper"):
         parse_args(["--random-models", "--config", "tiny"])
     with pytest.raises(ValueError, match="need --config"):
         parse_args(["--random-models", "--config.num_envs=2"])

@@ -19,15 +19,7 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 
-from vlp_jax.models.layers import (
-    ImageEncoder,
-    TextEncoder,
-    TransformerBlock,
-    check_batch,
-    check_images,
-    check_keys,
-    check_tokens,
-)
+from vlp_jax.models import layers
 from vlp_jax.text import BOS
 
 KINDS = ("goal", "inverse", "language")
@@ -58,10 +50,10 @@ class Policy(nn.Module):
     def __call__(self, images, condition, train: bool = False):
         c = self.config
         if c.kind == "language":
-            obs, _ = ImageEncoder(
+            obs, _ = layers.ImageEncoder(
                 c.width, tuple(c.stage_channels), c.blocks_per_stage, name="obs_encoder"
             )(images)  # [B, N, D]
-            text, text_mask = TextEncoder(
+            text, text_mask = layers.TextEncoder(
                 c.vocab_size,
                 c.width,
                 c.text_depth,
@@ -88,7 +80,7 @@ class Policy(nn.Module):
             h = nn.gelu(nn.Dense(c.width * c.mlp_ratio)(pooled))
             return jnp.tanh(nn.Dense(c.action_dim)(h))  # [B, action_dim]
         for _ in range(c.depth):
-            x = TransformerBlock(c.width, c.heads, c.mlp_ratio, c.dropout)(
+            x = layers.TransformerBlock(c.width, c.heads, c.mlp_ratio, c.dropout)(
                 x, key_mask=mask, train=train
             )
         w = mask[..., None].astype(x.dtype)
@@ -104,12 +96,12 @@ def _condition_key(config) -> str:
 def _check_inputs(config, images, condition) -> int:
     if config.kind not in KINDS:
         raise ValueError(f"config.kind must be one of {KINDS}, got {config.kind!r}")
-    check_images(images, config.image_size, "image")
+    layers.check_images(images, config.image_size, "image")
     if config.kind == "language":
-        check_tokens(condition, config.text_len, "text")
+        layers.check_tokens(condition, config.text_len, "text")
     else:
-        check_images(condition, config.image_size, "goal_image")
-    return check_batch(image=images, condition=condition)
+        layers.check_images(condition, config.image_size, "goal_image")
+    return layers.check_batch(image=images, condition=condition)
 
 
 def init(config, rng) -> dict:
@@ -133,7 +125,7 @@ def loss(params, config, batch, rng, train: bool = True):
     metres. Returns (scalar, metrics).
     """
     cond_key = _condition_key(config)
-    check_keys(batch, ("image", cond_key, "action"), f"batch for a {config.kind!r} policy")
+    layers.check_keys(batch, ("image", cond_key, "action"), f"batch for a {config.kind!r} policy")
     _check_inputs(config, batch["image"], batch[cond_key])
     action = batch["action"]
     if jnp.shape(action) != (jnp.shape(batch["image"])[0], config.action_dim):

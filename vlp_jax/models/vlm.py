@@ -20,15 +20,7 @@ import ml_collections
 import optax
 
 from vlp_jax.flops import compiled_flops
-from vlp_jax.models.layers import (
-    ImageEncoder,
-    TextEncoder,
-    TransformerBlock,
-    check_batch,
-    check_images,
-    check_keys,
-    check_tokens,
-)
+from vlp_jax.models import layers
 from vlp_jax.text import BOS, EOS, PAD, UNK
 
 # Ids the decoder may never emit.
@@ -57,8 +49,10 @@ class VLM(nn.Module):
 
     def setup(self):
         c = self.config
-        self.image_encoder = ImageEncoder(c.width, tuple(c.stage_channels), c.blocks_per_stage)
-        self.goal_encoder = TextEncoder(
+        self.image_encoder = layers.ImageEncoder(
+            c.width, tuple(c.stage_channels), c.blocks_per_stage
+        )
+        self.goal_encoder = layers.TextEncoder(
             c.vocab_size, c.width, c.text_depth, c.heads, c.goal_len, c.mlp_ratio, c.dropout
         )
         # Tells the fusion layers which tokens are image and which are text.
@@ -66,7 +60,7 @@ class VLM(nn.Module):
             "type_embedding", nn.initializers.normal(0.02), (2, c.width)
         )
         self.fusion = [
-            TransformerBlock(c.width, c.heads, c.mlp_ratio, c.dropout)
+            layers.TransformerBlock(c.width, c.heads, c.mlp_ratio, c.dropout)
             for _ in range(c.fusion_depth)
         ]
         self.fusion_norm = nn.LayerNorm()
@@ -75,7 +69,7 @@ class VLM(nn.Module):
             "action_pos_embedding", nn.initializers.normal(0.02), (c.action_len, c.width)
         )
         self.decoder = [
-            TransformerBlock(c.width, c.heads, c.mlp_ratio, c.dropout)
+            layers.TransformerBlock(c.width, c.heads, c.mlp_ratio, c.dropout)
             for _ in range(c.decoder_depth)
         ]
         self.decoder_norm = nn.LayerNorm()
@@ -121,9 +115,9 @@ def _check_config(config) -> None:
 
 
 def _check_inputs(config, images, goal_tokens) -> int:
-    check_images(images, config.image_size, "images")
-    check_tokens(goal_tokens, config.goal_len, "goal_tokens")
-    return check_batch(images=images, goal_tokens=goal_tokens)
+    layers.check_images(images, config.image_size, "images")
+    layers.check_tokens(goal_tokens, config.goal_len, "goal_tokens")
+    return layers.check_batch(images=images, goal_tokens=goal_tokens)
 
 
 def init(config, rng) -> dict:
@@ -143,12 +137,14 @@ def loss(params, config, batch, rng, train: bool = True):
     batch: image f32 [B, H, W, 3] in [0, 1], goal int32 [B, Lg], action_text int32 [B, La]
     (BOS ... EOS PAD), steps_to_go f32 [B]. Returns (scalar, metrics).
     """
-    check_keys(batch, ("image", "goal", "action_text", "steps_to_go"))
+    layers.check_keys(batch, ("image", "goal", "action_text", "steps_to_go"))
     _check_inputs(config, batch["image"], batch["goal"])
-    check_tokens(batch["action_text"], config.action_len, "action_text")
+    layers.check_tokens(batch["action_text"], config.action_len, "action_text")
     if jnp.ndim(batch["steps_to_go"]) != 1:
         raise ValueError(f"steps_to_go: expected [B], got shape {jnp.shape(batch['steps_to_go'])}")
-    check_batch(image=batch["image"], action_text=batch["action_text"], steps=batch["steps_to_go"])
+    layers.check_batch(
+        image=batch["image"], action_text=batch["action_text"], steps=batch["steps_to_go"]
+    )
     if batch["action_text"].shape[1] < 2:
         raise ValueError("action_text needs at least BOS and EOS (length >= 2)")
 

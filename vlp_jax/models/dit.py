@@ -68,12 +68,7 @@ class VideoDiT(nn.Module):
 
         temb = sincos(t * 1000.0, d)  # [B, D]
         temb = dense(d)(nn.swish(dense(d)(temb)))  # [B, D]
-        text_dim = text_emb.shape[-1]
-        null_pooled = self.param("null_text_pooled", nn.initializers.normal(0.02), (text_dim,))
-        null_token = self.param("null_text_token", nn.initializers.normal(0.02), (text_dim,))
-        pooled, context, context_mask = text_condition(
-            text_emb, text_mask, cond_mask, null_pooled, null_token
-        )
+        pooled, context, context_mask = text_condition(self, text_emb, text_mask, cond_mask)
         cond = nn.swish(temb + dense(d)(pooled))  # [B, D]
 
         x = jnp.concatenate([x_t, cond_frames], axis=-1).astype(self.dtype)  # [B, S, H, W, 3+Cc]

@@ -49,15 +49,18 @@ def film(h: jnp.ndarray, scale_shift: jnp.ndarray | None) -> jnp.ndarray:
     return h * (1.0 + scale) + shift
 
 
-def text_condition(text_emb, text_mask, cond_mask, null_pooled, null_token):
+def text_condition(module: nn.Module, text_emb, text_mask, cond_mask):
     """The two text conditions of a denoiser, with classifier-free dropping of whole texts.
 
-    text_emb [B, L, Dt], text_mask [B, L] bool, cond_mask [B] bool (False: text dropped),
-    null_pooled and null_token [Dt] learned -> pooled [B, Dt] (masked mean of the real tokens,
-    null_pooled where dropped), context [B, L + 1, Dt] and its mask [B, L + 1]: a null token that
-    is always attendable first, so a dropped text is a valid empty context.
+    Called from `module`'s compact `__call__`, it declares the learned null texts there as the
+    params `null_text_pooled` and `null_text_token` [Dt]. text_emb [B, L, Dt], text_mask [B, L]
+    bool, cond_mask [B] bool (False: text dropped) -> pooled [B, Dt] (masked mean of the real
+    tokens, null_text_pooled where dropped), context [B, L + 1, Dt] and its mask [B, L + 1]: the
+    null token first and always attendable, so a dropped text is a valid empty context.
     """
     b, _, text_dim = text_emb.shape
+    null_pooled = module.param("null_text_pooled", nn.initializers.normal(0.02), (text_dim,))
+    null_token = module.param("null_text_token", nn.initializers.normal(0.02), (text_dim,))
     keep = text_mask & cond_mask[:, None]  # [B, L]: real tokens of conditioned rows
     counts = jnp.maximum(keep.sum(axis=1, keepdims=True), 1)  # [B, 1]
     pooled = (text_emb * keep[..., None]).sum(axis=1) / counts  # [B, Dt]

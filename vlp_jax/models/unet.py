@@ -98,12 +98,7 @@ class VideoUNet(nn.Module):
         temb = sincos(t * 1000.0, self.base_width)  # [B, base_width]
         temb = dense(emb_dim)(nn.swish(dense(emb_dim)(temb)))  # [B, E]
 
-        text_dim = text_emb.shape[-1]
-        null_pooled = self.param("null_text_pooled", nn.initializers.normal(0.02), (text_dim,))
-        null_token = self.param("null_text_token", nn.initializers.normal(0.02), (text_dim,))
-        pooled, context, context_mask = text_condition(
-            text_emb, text_mask, cond_mask, null_pooled, null_token
-        )
+        pooled, context, context_mask = text_condition(self, text_emb, text_mask, cond_mask)
         cond = temb + dense(emb_dim)(pooled)  # [B, E]
         cond = jnp.repeat(cond, frames, axis=0)  # [B*S, E], frame-major within each clip
 

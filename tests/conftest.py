@@ -1,4 +1,5 @@
-"""Test-session set-up: CPU only, 8 fake devices for sharding tests, a persistent compile cache."""
+"""Test-session set-up: CPU only, 8 fake devices for sharding tests, a persistent compile cache;
+and the Adam loop the models' overfit tests share."""
 
 import os
 
@@ -10,7 +11,34 @@ if "xla_force_host_platform_device_count" not in flags:
 os.environ.setdefault("MUJOCO_GL", "disable")
 
 import jax  # noqa: E402
+import optax  # noqa: E402
+import pytest  # noqa: E402
 
 _CACHE = os.path.join(os.path.dirname(os.path.dirname(__file__)), ".cache", "jax")
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+@pytest.fixture(scope="session")
+def adam_on_one_batch():
+    """`fit(loss, params, steps)` runs `steps` jitted Adam steps (lr 3e-3) on
+    `loss(params, rng) -> (scalar, metrics)`, step i with rng `jax.random.key(i)`, and returns
+    (params after the last step, metrics of the first step, metrics of the last step); a step's
+    metrics are those of the params it starts from."""
+    opt = optax.adam(3e-3)
+
+    def fit(loss, params, steps: int):
+        @jax.jit
+        def update(p, state, rng):
+            (_, metrics), grads = jax.value_and_grad(loss, has_aux=True)(p, rng)
+            updates, state = opt.update(grads, state, p)
+            return optax.apply_updates(p, updates), state, metrics
+
+        state = opt.init(params)
+        first = None
+        for i in range(steps):
+            params, state, metrics = update(params, state, jax.random.key(i))
+            first = metrics if first is None else first
+        return params, first, metrics
+
+    return fit

@@ -1,7 +1,6 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 import pytest
 
 import configs as experiments
@@ -51,24 +50,14 @@ def test_configs():
     "kind",  # the language policy is the slowest of the three to compile and overfit
     [pytest.param(k, marks=pytest.mark.slow) if k == "language" else k for k in policy.KINDS],
 )
-def test_overfit_and_act(kind):
+def test_overfit_and_act(kind, adam_on_one_batch):
     config = experiments.network("tiny", MODEL[kind])
     batch = make_batch(config, np.random.default_rng(0))
     cond = batch["text" if kind == "language" else "goal_image"]
     params = policy.init(config, jax.random.key(0))
-    opt = optax.adam(3e-3)
-
-    @jax.jit
-    def update(p, state, rng):
-        (_, m), grads = jax.value_and_grad(policy.loss, has_aux=True)(p, config, batch, rng)
-        updates, state = opt.update(grads, state, p)
-        return optax.apply_updates(p, updates), state, m
-
-    state = opt.init(params)
-    first = None
-    for i in range(80):
-        params, state, m = update(params, state, jax.random.key(i))
-        first = m if first is None else first
+    params, first, m = adam_on_one_batch(
+        lambda p, rng: policy.loss(p, config, batch, rng), params, 80
+    )
     assert m["loss"] < 0.2 * first["loss"]
 
     u = jax.jit(lambda p, x, c: policy.act(p, config, x, c))(params, batch["image"], cond)

@@ -1,7 +1,6 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 import pytest
 
 import configs as experiments
@@ -119,20 +118,8 @@ def test_sampler_layout_determinism_and_temperature(params, config, batch, sampl
 
 
 @pytest.mark.slow
-def test_overfit_tiny_batch(params, config, batch, sampler, value_fn):
-    opt = optax.adam(3e-3)
-
-    @jax.jit
-    def update(p, state, rng):
-        (_, m), grads = jax.value_and_grad(vlm.loss, has_aux=True)(p, config, batch, rng)
-        updates, state = opt.update(grads, state, p)
-        return optax.apply_updates(p, updates), state, m
-
-    p, state = params, opt.init(params)
-    first = None
-    for i in range(50):
-        p, state, m = update(p, state, jax.random.key(i))
-        first = m if first is None else first
+def test_overfit_tiny_batch(params, config, batch, sampler, value_fn, adam_on_one_batch):
+    p, first, m = adam_on_one_batch(lambda p, rng: vlm.loss(p, config, batch, rng), params, 50)
     assert m["text_loss"] < 0.25 * first["text_loss"]
     assert m["value_loss"] < 0.25 * first["value_loss"]
     greedy = sampler(p, jax.random.key(0), batch["image"], batch["goal"], 0.0)

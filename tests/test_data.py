@@ -260,16 +260,22 @@ def test_write_rejects_bad_episodes_and_existing_path(dataset, episodes, tmp_pat
         data.write_episodes(dataset, [], image_shape=(H, W))
 
 
+def _episode_source(height: int, width: int) -> str:
+    """Python source binding `ep` to a two-step episode of black [height, width] images, for the
+    scripts run in a subprocess (which import numpy as np)."""
+    return f"""ep = dict(image=np.zeros((2, {height}, {width}, 3), np.uint8),
+          effector_translation=np.zeros((2, 2)), effector_target=np.zeros((2, 2)),
+          block_poses=np.zeros((2, 8, 3)), action=np.zeros((2, 2)), reward=np.zeros(2),
+          instruction=["a", "b"], goal="g", segment_index=np.zeros(2, np.int32),
+          steps_to_go_segment=np.zeros(2, np.int32), steps_to_go_episode=np.zeros(2, np.int32),
+          is_terminal=np.zeros(2, bool), task="t", seed=0, success=True)"""
+
+
 def test_no_tensorflow_import(tmp_path):
     script = f"""
 import sys, numpy as np
 from vlp_jax import data, files
-ep = dict(image=np.zeros((2, 4, 6, 3), np.uint8), effector_translation=np.zeros((2, 2)),
-          effector_target=np.zeros((2, 2)), block_poses=np.zeros((2, 8, 3)),
-          action=np.zeros((2, 2)), reward=np.zeros(2), instruction=["a", "b"], goal="g",
-          segment_index=np.zeros(2, np.int32), steps_to_go_segment=np.zeros(2, np.int32),
-          steps_to_go_episode=np.zeros(2, np.int32), is_terminal=np.zeros(2, bool),
-          task="t", seed=0, success=True)
+{_episode_source(4, 6)}
 data.write_episodes({str(tmp_path / "d")!r}, [ep], image_shape=(4, 6))
 flat = data.load_flat({str(tmp_path / "d")!r}, progress=False)
 assert flat.instructions == ("a", "b")
@@ -314,15 +320,10 @@ def test_leftovers_of_killed_writers_go_and_datasets_are_readable_by_others(epis
 
 
 # Writes a one-episode dataset to argv[1], pausing after its first episode until stdin closes.
-SLOW_WRITER = """
+SLOW_WRITER = f"""
 import sys, numpy as np
 from vlp_jax import data
-ep = dict(image=np.zeros((2, 24, 40, 3), np.uint8), effector_translation=np.zeros((2, 2)),
-          effector_target=np.zeros((2, 2)), block_poses=np.zeros((2, 8, 3)),
-          action=np.zeros((2, 2)), reward=np.zeros(2), instruction=["a", "b"], goal="g",
-          segment_index=np.zeros(2, np.int32), steps_to_go_segment=np.zeros(2, np.int32),
-          steps_to_go_episode=np.zeros(2, np.int32), is_terminal=np.zeros(2, bool),
-          task="t", seed=0, success=True)
+{_episode_source(24, 40)}
 def episodes():
     yield ep
     print("writing", file=sys.stderr, flush=True)

@@ -25,8 +25,7 @@ import numpy as np
 from plan import search, stand_in
 from plan.config import SETTINGS, PlanConfig
 from plan.reference import plan_reference
-from vlp_jax.files import save_json
-from vlp_jax.flops import best_seconds, compiled_flops, matmul_peak
+from vlp_jax.flops import best_seconds, compiled_flops, matmul_peak, record_row
 
 PAPER = SETTINGS["video_plans"]  # B=2, A=4, D=4, H=16, 64 DDIM steps
 SWEEP = ((1, 1, 1), (1, 4, 4), (2, 4, 4), (4, 4, 4), (2, 8, 8))
@@ -189,18 +188,15 @@ def main(argv=None) -> None:
         row = {"device": device} | bench_config(
             bundle, config, args.problems, args.repeats, peak, reference
         )
-        rows.append(row)
-        print(
+        line = (
             f"{config.beams:>2} {config.text_branch:>2} {config.video_branch:>2} "
             f"{config.horizon:>3} "
             f"{config.ddim_steps:>5} {row['plan_seconds']:>8.3f} {row['compile_seconds']:>9.1f} "
             f"{row['clips_per_second']:>9.1f} {row['model_flops'] / 1e9:>11.2f} "
             f"{100 * row['matmul_peak_fraction']:>7.2f} {row['reference_seconds']:>8.2f} "
-            f"{row['speedup_vs_reference']:>8.1f}",
-            flush=True,
+            f"{row['speedup_vs_reference']:>8.1f}"
         )
-        if args.out:  # after every row, so a run stopped early keeps what it measured
-            save_json(args.out, rows)
+        record_row(rows, row, line, args.out)
     if args.out:
         print(f"wrote {args.out}")
 

@@ -35,8 +35,7 @@ import configs as experiments
 from envs import tasks
 from train import common, configs, loop
 from vlp_jax import registry, sharding
-from vlp_jax.files import save_json
-from vlp_jax.flops import best_seconds, compiled_flops, matmul_peak
+from vlp_jax.flops import best_seconds, compiled_flops, matmul_peak, record_row
 from vlp_jax.models import video, vlm
 from vlp_jax.models.layers import to_float_images
 
@@ -293,10 +292,7 @@ def main(argv=None) -> list[dict]:
             args.repeats,
             peak,
         )
-        rows.append(row)
-        print(_format(row), flush=True)
-        if args.out:  # after every row, so a run stopped early keeps what it measured
-            save_json(args.out, rows)
+        record_row(rows, row, _format(row), args.out)
     if args.out:
         print(f"wrote {args.out}")
     return rows

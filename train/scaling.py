@@ -39,8 +39,7 @@ import configs as experiments
 from plan import search, stand_in
 from plan.config import PlanConfig, add_plan_flags, plan_from_flags
 from train import bench, common, configs
-from vlp_jax.files import save_json
-from vlp_jax.flops import best_seconds
+from vlp_jax.flops import best_seconds, record_row
 
 
 def train_row(config, tokenizer, k: int, per_device_batch: int, steps: int, repeats: int) -> dict:
@@ -197,10 +196,7 @@ def main(argv=None) -> list[dict]:
             row["efficiency"] = efficiency(row, rows + [row])
             if not (math.isfinite(throughput(row)) and throughput(row) > 0):
                 raise FloatingPointError(f"{what} on {k} devices: throughput {throughput(row)}")
-            rows.append(row)
-            print(_format(row), flush=True)
-            if args.out:  # after every row, so a run stopped early keeps what it measured
-                save_json(args.out, rows)
+            record_row(rows, row, _format(row), args.out)
     if args.out:
         print(f"wrote {args.out}")
     return rows

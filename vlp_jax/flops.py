@@ -1,7 +1,7 @@
 """FLOP accounting shared by the benchmarks: a measured matmul peak to compare against, the
-FLOPs XLA's cost analysis assigns to a compiled program, and best-of-n wall-clock timing.
-Benchmarks rewrite their JSON after every measured row (so a run stopped early keeps them) with
-`vlp_jax.files.save_json`, atomically.
+FLOPs XLA's cost analysis assigns to a compiled program, best-of-n wall-clock timing, and
+`record_row`, which prints each measured row at once and rewrites the benchmark's JSON
+(atomically, with `vlp_jax.files.save_json`) after it.
 
 XLA counts the body of a loop (scan, while) once, whatever its trip count; a caller that times a
 looping program multiplies by the trip count itself.
@@ -14,6 +14,8 @@ import time
 
 import jax
 import jax.numpy as jnp
+
+from vlp_jax.files import save_json
 
 
 def best_seconds(fn, repeats: int) -> float:
@@ -50,3 +52,10 @@ def compiled_flops(compiled) -> float:
     return float(cost["flops"])
 
 
+def record_row(rows: list[dict], row: dict, line: str, out: str | None) -> None:
+    """Appends `row` to `rows`, prints `line` at once and, when `out` is given, rewrites `out` as
+    the JSON list of all `rows`, so a run stopped early keeps what it measured."""
+    rows.append(row)
+    print(line, flush=True)
+    if out:
+        save_json(out, rows)

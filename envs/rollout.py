@@ -25,7 +25,7 @@ from envs import expert as E
 from envs import tabletop_constants as C
 from envs import tasks as T
 from envs.render import render
-from envs.tabletop import BACKENDS, TabletopEnv, sample_layout
+from envs.tabletop import TabletopEnv, check_backend, sample_layout
 
 
 @functools.cache
@@ -99,8 +99,7 @@ def rollout_expert(
     effector_target [N, T+1, 2], reward [N, T+1], success [N, T+1], action [N, T, 2],
     primitive [N, T] (envs.tasks ids), segment [N, T], plus first_success [N], task_id [N],
     argument [N], paraphrase [N]."""
-    if backend not in BACKENDS:
-        raise ValueError(f"backend must be 'cpu' or 'mjx', got {backend!r}")
+    check_backend(backend)
     rng = jax.random.PRNGKey(seed)
     k_task, k_eps = jax.random.split(rng)
     task_id = _task_ids(task, num_episodes, k_task)

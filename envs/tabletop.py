@@ -36,6 +36,12 @@ ASSET = os.path.join(os.path.dirname(__file__), "assets", "tabletop.xml")
 BACKENDS = ("cpu", "mjx")
 
 
+def check_backend(backend: str) -> None:
+    """Raises ValueError unless `backend` names a physics route (one of `BACKENDS`)."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+
+
 @functools.lru_cache(maxsize=1)
 def mj_model() -> mujoco.MjModel:
     return mujoco.MjModel.from_xml_path(ASSET)
@@ -127,8 +133,7 @@ class TabletopEnv(Env):
         supersample: int = 2,
         backend: str = "mjx",
     ):
-        if backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        check_backend(backend)
         self.task_id = None if task is None else T.task_index(task)
         self.image_shape = tuple(image_shape)
         self.supersample = supersample
@@ -347,8 +352,7 @@ class BatchEnv:
         supersample: int = 2,
         held_out_goals: bool = False,
     ):
-        if backend not in ("cpu", "mjx"):
-            raise ValueError(f"backend must be 'cpu' or 'mjx', got {backend!r}")
+        check_backend(backend)
         if not _positive_int(num_envs):
             raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
         if len(tuple(image_shape)) != 2 or not all(map(_positive_int, image_shape)):

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 import time
 
 import jax
@@ -209,9 +210,12 @@ def bench_model(
     sample_batch: int,
     repeats: int,
     peak: float,
+    overrides=(),
 ) -> dict:
-    """One row of the table: training throughput and FLOPs, and the sampler's where it has one."""
-    config = _with_vocab(configs.get_config(model, config_name), tokenizer.vocab_size)
+    """One row of the table: training throughput and FLOPs, and the sampler's where it has one.
+    `overrides` are "KEY=VALUE" settings of the model's config (`--config.KEY=VALUE`)."""
+    config = configs.get_config(model, config_name, overrides)
+    config = _with_vocab(config, tokenizer.vocab_size)
     batch_size = batch_size or config.batch_size
     train, params = _bench_train(config, tokenizer, batch_size, steps, repeats)
     row = {"model": model, "batch": batch_size, **train}
@@ -257,7 +261,8 @@ def main(argv=None) -> list[dict]:
         help="clips or actions sampled at once (default 32; 2 on CPU)",
     )
     parser.add_argument("--out", help="write the rows as JSON here")
-    args = parser.parse_args(argv)
+    rest, overrides = experiments.split_overrides(sys.argv[1:] if argv is None else list(argv))
+    args = parser.parse_args(rest)
     models = [m for m in args.models.split(",") if m]
     unknown = sorted(set(models) - set(MODELS))
     if unknown:
@@ -291,6 +296,7 @@ def main(argv=None) -> list[dict]:
             sample_batch,
             args.repeats,
             peak,
+            overrides,
         )
         record_row(rows, row, _format(row), args.out)
     if args.out:

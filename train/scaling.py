@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import sys
 
 import jax
 import numpy as np
@@ -138,7 +139,8 @@ def main(argv=None) -> list[dict]:
     parser.add_argument("--problems-per-device", type=int, default=1)
     add_plan_flags(parser, defaults=SCALING_PLAN, fields=tuple(SCALING_PLAN))
     parser.add_argument("--out", help="write the rows as JSON here")
-    args = parser.parse_args(argv)
+    rest, overrides = experiments.split_overrides(sys.argv[1:] if argv is None else list(argv))
+    args = parser.parse_args(rest)
     for name in (
         "per_device_batch", "steps", "repeats", "width", "clip_len", "problems_per_device",
     ):  # fmt: skip
@@ -159,7 +161,7 @@ def main(argv=None) -> list[dict]:
     if "train" in kinds:
         tokenizer = common.build_tokenizer()
         config = bench._with_vocab(
-            configs.get_config(args.model, args.config), tokenizer.vocab_size
+            configs.get_config(args.model, args.config, overrides), tokenizer.vocab_size
         )
         with config.unlocked():
             config.fsdp = args.fsdp

@@ -440,6 +440,7 @@ def test_planner_flags_are_defined_once_from_plan_config():
         PC.parse_overrides(["beam=2"], PlanConfig)
 
 
+@pytest.mark.slow
 def test_stored_plan_verdicts_are_keyed_by_the_judge(models, probe, tmp_path):
     from eval.__main__ import Runner, parse_args
 
@@ -452,6 +453,7 @@ def test_stored_plan_verdicts_are_keyed_by_the_judge(models, probe, tmp_path):
     assert keys[0] == keys[1] != keys[2]
 
 
+@pytest.mark.slow
 def test_models_digest_is_the_same_in_every_process():
     """The store's key must not depend on the process (a bundle's functions have addresses)."""
     import subprocess

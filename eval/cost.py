@@ -51,7 +51,7 @@ def time_replan(models, plan, boards: int, task: str = "make_line", seed: int = 
         chunk = replan(env, obs, jax.random.PRNGKey(i))
         jax.block_until_ready(chunk.video)
         times.append(time.perf_counter() - start)
-    return {"boards": boards, "first_s": round(times[0], 2), "replan_s": round(times[1], 2)}
+    return {"boards": boards, "first_s": round(times[0], 4), "replan_s": round(times[1], 4)}
 
 
 def main(argv=None) -> dict:

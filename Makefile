@@ -66,7 +66,7 @@ data: $(STAMP)
 	$(PY) -m envs.generate --config $(CONFIG)
 
 expert: $(STAMP)
-	$(PY) -m envs.measure_expert --episodes 200 --out results/expert.json
+	$(PY) -m envs.measure_expert --config cpu --episodes 200 --out results/expert.json
 
 train: $(STAMP)
 	$(PY) -m train --model all --config $(CONFIG) --workdir $(WORKDIR)

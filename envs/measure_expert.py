@@ -3,7 +3,8 @@
     python -m envs.measure_expert --episodes 200 --backend cpu --out results/expert.json
 
 Each task runs `--episodes` seeded episodes (seed = --seed + task index) within the step budget of
-the dataset config (600 control steps = 60 s at 10 Hz). JSON layout:
+an experiment's dataset (`--config`, its `data.max_steps`: 600 control steps = 60 s at 10 Hz;
+`--max-steps` wins), on its physics (`data.backend`; `--backend` wins). JSON layout:
 task -> {"success": fraction 0-1, "episodes": n, "mean_steps": mean steps of solved episodes},
 plus "_meta" with the command, backend, seed, budget and hardware.
 """
@@ -17,8 +18,10 @@ import time
 
 import jax
 
+import configs as experiments
 from envs import tasks as T
 from envs.rollout import rollout_expert, success_summary
+from vlp_jax import errors
 from vlp_jax.files import save_json
 
 
@@ -27,11 +30,16 @@ def main(argv=None):
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--episodes", type=int, default=200)
-    parser.add_argument("--max-steps", type=int, default=600)
-    parser.add_argument("--backend", choices=("cpu", "mjx"), default="cpu")
+    experiments.add_argument(parser, default="cpu", help_extra=" of its `data` section")
+    parser.add_argument("--max-steps", type=int, help="step budget (default: the config's)")
+    parser.add_argument("--backend", choices=("cpu", "mjx"), help="default: the config's")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="results/expert.json")
-    args = parser.parse_args(argv)
+    rest, overrides = experiments.split_overrides(sys.argv[1:] if argv is None else list(argv))
+    args = parser.parse_args(rest)
+    data = experiments.section(args.config, "data", overrides)
+    args.max_steps = args.max_steps or int(data.max_steps)
+    args.backend = args.backend or data.backend
     results = {}
     start = time.time()
     for i, task in enumerate(T.TASKS):
@@ -66,4 +74,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    errors.run_main(main)

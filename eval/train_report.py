@@ -85,7 +85,7 @@ def probe_last_frames(workdir: str, name: str, probe, num_clips: int, seed: int)
                                        to_float_images(batch["first_frame"][sl]), tokens[sl])))
     clips = np.concatenate(clips)  # [N, S, H, W, 3] in [0, 1]
     last = (clips[:, -1] * 255.0 + 0.5).astype(np.uint8)
-    truth = val.block_poses[batch["index"][:, -1], :, :2]  # [N, 8, 2]
+    truth = val.state["block_poses"][batch["index"][:, -1], :, :2]  # [N, 8, 2]
     error = lambda images: float(
         np.linalg.norm(probe.predict(images) - truth, axis=-1).mean()
     )

@@ -125,6 +125,23 @@ def test_flat_indices(flat, episodes):
     assert texts == sorted({s for ep in eps for s in ep["instruction"]} | {"goal 0", "goal 1"})
 
 
+def assert_same_flat(got, want):
+    """Every field of two FlatDatasets is equal, arrays in dtype and value, the state arrays
+    key by key."""
+    for field in want.__dataclass_fields__:
+        expected, value = getattr(want, field), getattr(got, field)
+        arrays = {field: (expected, value)}
+        if isinstance(expected, dict):
+            assert value.keys() == expected.keys(), field
+            arrays = {f"{field}.{k}": (expected[k], value[k]) for k in expected}
+        if isinstance(expected, (np.ndarray, dict)):
+            for name, (a, b) in arrays.items():
+                assert b.dtype == a.dtype, name
+                np.testing.assert_array_equal(b, a, err_msg=name)
+        else:
+            assert value == expected, field
+
+
 def _episode_of(flat, index):
     return flat.episode_index[index]
 
@@ -388,13 +405,7 @@ def test_flat_storage_loads_what_rlds_loads_without_tensorflow_datasets(
     assert int(out.stdout) == sum(LENGTHS)
     in_memory = data.flat_from_episodes(episodes["train"], (H, W), progress=False)
     for got in (data.load_flat(path, progress=False), in_memory):
-        for field in got.__dataclass_fields__:
-            want, value = getattr(flat, field), getattr(got, field)
-            if isinstance(want, np.ndarray):
-                assert value.dtype == want.dtype, field
-                np.testing.assert_array_equal(value, want, err_msg=field)
-            else:
-                assert value == want, field
+        assert_same_flat(got, flat)
     with pytest.raises(FileExistsError):
         data.write_flat(path, splits, image_shape=(H, W))
 

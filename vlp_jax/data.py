@@ -1,8 +1,18 @@
 """Episode dataset (RLDS layout, tensorflow-datasets array_record files) and training samplers.
 
+Domains. What a step holds beyond what every scene shares is described by a `Domain`: the number
+of camera views (0: one image uint8 [H, W, 3] per step; V: uint8 [V, H, W, 3]), the scene's state
+arrays (key -> path inside the RLDS step, dtype, per-step shape) and the action size. `TABLETOP`
+(views 0, effector_translation / effector_target / block_poses, 2-dim actions) is the default of
+every function here; another scene declares its own `Domain` in the code that writes its episodes
+(this library imports no environment) and passes it to the writers. Readers need no declaration:
+the marker records the domain.
+
 Layout on disk. A dataset is one directory written atomically by `write_dataset`:
 
-    <path>/COMPLETE.json             completion marker: name, version, image shape, split sizes
+    <path>/COMPLETE.json             completion marker: name, version, image shape, split sizes,
+                                     and "domain" (`Domain.to_json`); a marker without one is
+                                     `TABLETOP` (every dataset written before domains existed)
     <path>/<name>/1.0.0/             a tensorflow-datasets builder directory (dataset_info.json,
                                      features.json, <name>-<split>.array_record-NNNNN-of-MMMMM)
 
@@ -12,11 +22,14 @@ RLDS tooling opens it with `tfds.builder_from_directory("<path>/<name>/1.0.0")`.
 A second layout, "flat", holds what `load_flat` returns and nothing else:
 
     <path>/COMPLETE.json             the same marker, with "storage": "flat"
-    <path>/flat-<split>.npz          the `FlatDataset` arrays of each split (uncompressed)
+    <path>/flat-<split>.npz          the `FlatDataset` arrays of each split (uncompressed), the
+                                     domain's state arrays under "state.<key>"
 
 `write_flat` writes it and `load_flat` reads either layout. It needs neither tensorflow-datasets
 nor array_record, so a bare accelerator machine generates its training set, stores it and trains
-on it with only NumPy; RLDS tooling cannot read it, so it is a training cache, not an export.
+on it with only NumPy; RLDS tooling cannot read it, so it is a training cache, not an export. A
+flat dataset whose marker records no domain predates the "state.<key>" names; `load_flat` refuses
+it with the command that regenerates it.
 
 Nothing here imports TensorFlow, and tensorflow-datasets and array_record are imported only by the
 functions that write or read the RLDS layout (`write_dataset`, `open_dataset`, `load_flat` on an
@@ -30,8 +43,9 @@ Splits. "train" is for training; "validation" (`EVAL_SPLIT`) holds the held-out 
 evaluation and validation losses use. Write both in one `write_dataset` call.
 
 Samplers draw training examples from a `FlatDataset` (every step in memory) with a
-`np.random.Generator`; they never pair frames of two different episodes. Text stays as Python
-strings; tokenisation belongs to the trainer.
+`np.random.Generator`; they never pair frames of two different episodes. They index steps, so
+they serve every domain alike: an image is uint8 [..., H, W, 3] with the domain's view axis, if
+any, before H. Text stays as Python strings; tokenisation belongs to the trainer.
 """
 
 from __future__ import annotations
@@ -61,53 +75,226 @@ MARKER = "COMPLETE.json"
 _FORMAT = 1
 STORAGES = ("rlds", "flat")  # the marker's "storage"; a marker without one is "rlds"
 _READ_CHUNK = 64  # records read from a shard at once by load_flat
+_FLAT_STATE = "state."  # prefix of the state arrays' names in a flat .npz
 
-# Per-step numeric arrays of the flat episode dict: key -> (path inside an RLDS step, dtype,
-# per-step shape). Images and text are handled separately.
-_STEP_ARRAYS = {
-    "effector_translation": (("observation", "effector_translation"), np.float32, (2,)),
-    "effector_target": (("observation", "effector_target"), np.float32, (2,)),
-    "block_poses": (("observation", "block_poses"), np.float32, (NUM_BLOCKS, 3)),
-    "action": (("action",), np.float32, (2,)),
+# Per-step numeric arrays every domain has, beside its image, its state arrays and its action
+# (float32 [action_dim] at ("action",)): key -> (path inside an RLDS step, dtype, per-step shape).
+_COMMON_STEP_ARRAYS = {
     "reward": (("reward",), np.float32, ()),
     "segment_index": (("segment_index",), np.int32, ()),
     "steps_to_go_segment": (("steps_to_go_segment",), np.int32, ()),
     "steps_to_go_episode": (("steps_to_go_episode",), np.int32, ()),
     "is_terminal": (("is_terminal",), np.bool_, ()),
 }
-_EPISODE_KEYS = ("image", "instruction", "goal", "task", "seed", "success", *_STEP_ARRAYS)
+# What a state array may not be called (keys of the flat episode dict, as written or as read)...
+_RESERVED_KEYS = frozenset(
+    {"image", "action", "instruction", "goal", "task", "seed", "success", "num_steps"}
+    | {"discount", "is_first", "is_last", *_COMMON_STEP_ARRAYS}
+)
+# ... and the paths of an RLDS step that are taken.
+_RESERVED_PATHS = (
+    ("observation", "image"),
+    ("action",),
+    ("discount",),
+    ("is_first",),
+    ("is_last",),
+    ("instruction",),
+    ("goal",),
+    *(path for path, _, _ in _COMMON_STEP_ARRAYS.values()),
+)
+
+StateSpec = tuple[tuple[str, ...], np.dtype, tuple[int, ...]]  # (path, dtype, per-step shape)
 
 
-def _image_hw3(image_shape: Sequence[int]) -> tuple[int, int, int]:
-    shape = tuple(int(s) for s in image_shape)
-    if len(shape) == 2:
-        shape = (*shape, 3)
-    if len(shape) != 3 or shape[2] != 3 or min(shape) <= 0:
-        raise ValueError(f"image_shape must be (H, W) or (H, W, 3), got {tuple(image_shape)}")
-    return shape
+@dataclasses.dataclass(frozen=True)
+class Domain:
+    """What one scene's episodes hold per step beyond what every scene shares.
+
+    name: lower_snake_case; the default RLDS builder name of its datasets.
+    views: 0 for one image uint8 [H, W, 3] per step, V >= 1 for V views uint8 [V, H, W, 3].
+    state: each scene-specific per-step array: key in the flat episode dict (a Python identifier)
+      -> (path inside the RLDS step, dtype, per-step shape), e.g.
+      `{"qpos": (("observation", "qpos"), np.float32, (14,))}`. Stored as given, normalised to
+      (tuple of str, np.dtype, tuple of int).
+    action_dim: the per-step action is float32 [action_dim].
+    description: the RLDS dataset's description (its dataset_info.json).
+
+    Frozen, hashable and JSON-serialisable (`to_json`, `from_json`), so a marker records it and a
+    reader rebuilds it without importing the code that declared it.
+    """
+
+    name: str
+    views: int
+    state: Mapping[str, StateSpec]
+    action_dim: int
+    description: str = ""
+
+    def __post_init__(self):
+        what = f"domain {self.name!r}"
+        if not isinstance(self.name, str) or not re.fullmatch(r"[a-z][a-z0-9_]*", self.name):
+            raise ValueError(f"domain name must be lower_snake_case, got {self.name!r}")
+        for field in ("views", "action_dim"):
+            value = getattr(self, field)
+            low = 0 if field == "views" else 1
+            if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < low:
+                raise ValueError(f"{what}: {field} must be an int >= {low}, got {value!r}")
+            object.__setattr__(self, field, int(value))
+        if not isinstance(self.state, Mapping):
+            raise ValueError(f"{what}: state must map keys to (path, dtype, shape)")
+        state = {}
+        for key, spec in self.state.items():
+            state[key] = _state_spec(what, key, spec)
+        paths = [path for path, _, _ in state.values()] + list(_RESERVED_PATHS)
+        for i, (key, (path, _, _)) in enumerate(state.items()):
+            # Two paths collide when one is a prefix of the other (or they are equal).
+            others = paths[:i] + paths[i + 1 :]
+            clash = [p for p in others if p[: len(path)] == path[: len(p)]]
+            if clash:
+                raise ValueError(
+                    f"{what}: state {key!r} at path {'/'.join(path)} collides with "
+                    f"{'/'.join(clash[0])} of the RLDS step"
+                )
+        object.__setattr__(self, "state", state)
+        if not isinstance(self.description, str):
+            raise ValueError(f"{what}: description must be a str, got {self.description!r}")
+
+    def __hash__(self) -> int:
+        return hash(
+            (self.name, self.views, tuple(self.state.items()), self.action_dim, self.description)
+        )
+
+    def check_image_shape(self, image_shape: Sequence[int]) -> tuple[int, ...]:
+        """The per-step image shape, (H, W, 3) or (V, H, W, 3), of (H, W), (H, W, 3) or (for a
+        domain of V views) (V, H, W, 3); ValueError for one that does not fit the domain."""
+        shape = tuple(int(s) for s in image_shape)
+        if len(shape) == 2:
+            shape = (*shape, 3)
+        if self.views and len(shape) == 3:
+            shape = (self.views, *shape)
+        ndim = 4 if self.views else 3
+        if (
+            len(shape) != ndim
+            or shape[-1] != 3
+            or min(shape) <= 0
+            or shape[:-3]
+            not in (
+                (),
+                (self.views,),
+            )
+        ):
+            allowed = "(H, W) or (H, W, 3)"
+            if self.views:
+                allowed = f"(H, W), (H, W, 3) or ({self.views}, H, W, 3)"
+            raise ValueError(
+                f"image_shape must be {allowed} (domain {self.name!r}, {self.views} views), "
+                f"got {tuple(image_shape)}"
+            )
+        return shape
+
+    def to_json(self) -> dict:
+        """The marker's "domain": plain JSON types only."""
+        return {
+            "name": self.name,
+            "views": self.views,
+            "state": {
+                key: {"path": list(path), "dtype": dtype.name, "shape": list(shape)}
+                for key, (path, dtype, shape) in self.state.items()
+            },
+            "action_dim": self.action_dim,
+            "description": self.description,
+        }
+
+    @classmethod
+    def from_json(cls, value: Mapping) -> Domain:
+        """The domain `to_json` described."""
+        state = {
+            key: (tuple(spec["path"]), spec["dtype"], tuple(spec["shape"]))
+            for key, spec in value["state"].items()
+        }
+        return cls(
+            name=value["name"],
+            views=value["views"],
+            state=state,
+            action_dim=value["action_dim"],
+            description=value.get("description", ""),
+        )
 
 
-def episode_features(image_shape: Sequence[int]):
-    """The RLDS feature spec of one episode (a `tfds.features.FeaturesDict`), images
-    `uint8 [H, W, 3]` stored zlib-compressed.
+def _state_spec(what: str, key, spec) -> StateSpec:
+    """One state entry, normalised to (tuple of str, np.dtype, tuple of int)."""
+    if not isinstance(key, str) or not key.isidentifier() or key in _RESERVED_KEYS:
+        raise ValueError(
+            f"{what}: state key {key!r} must be an identifier other than {sorted(_RESERVED_KEYS)}"
+        )
+    try:
+        path, dtype, shape = spec
+        path = (path,) if isinstance(path, str) else tuple(path)
+        dtype = np.dtype(dtype)
+        shape = tuple(shape)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{what}: state {key!r} must be (path, dtype, shape), got {spec!r}") from e
+    if not path or not all(isinstance(p, str) and re.fullmatch(r"\w+", p) for p in path):
+        raise ValueError(f"{what}: state {key!r} path must be names of word characters, got {path}")
+    if dtype.kind not in "biuf":
+        raise ValueError(f"{what}: state {key!r} dtype must be bool, int or float, got {dtype}")
+    if not all(isinstance(s, (int, np.integer)) and s >= 0 for s in shape):
+        raise ValueError(f"{what}: state {key!r} shape must be ints >= 0, got {shape}")
+    return path, dtype, tuple(int(s) for s in shape)
+
+
+TABLETOP = Domain(
+    name="tabletop",
+    views=0,
+    state={
+        "effector_translation": (("observation", "effector_translation"), np.float32, (2,)),
+        "effector_target": (("observation", "effector_target"), np.float32, (2,)),
+        "block_poses": (("observation", "block_poses"), np.float32, (NUM_BLOCKS, 3)),
+    },
+    action_dim=2,
+    description="Scripted-expert pushing episodes for Video Language Planning.",
+)
+
+
+@functools.cache
+def _step_arrays(domain: Domain) -> dict[str, StateSpec]:
+    """Every per-step numeric array of the domain's flat episode dict: key -> (path inside an
+    RLDS step, dtype, per-step shape). Images and text are handled separately."""
+    action = {"action": (("action",), np.dtype(np.float32), (domain.action_dim,))}
+    return {**domain.state, **action, **_COMMON_STEP_ARRAYS}
+
+
+@functools.cache
+def _episode_keys(domain: Domain) -> tuple[str, ...]:
+    return ("image", "instruction", "goal", "task", "seed", "success", *_step_arrays(domain))
+
+
+def _put(tree: dict, path: Sequence[str], value) -> None:
+    for part in path[:-1]:
+        tree = tree.setdefault(part, {})
+    tree[path[-1]] = value
+
+
+def episode_features(image_shape: Sequence[int], domain: Domain = TABLETOP):
+    """The RLDS feature spec of one episode of `domain` (a `tfds.features.FeaturesDict`), images
+    `uint8 [H, W, 3]` (or `[V, H, W, 3]`, V views) stored zlib-compressed, the domain's state
+    arrays at their paths, the action float32 [action_dim].
 
     Images use `tfds.features.Tensor`, not `tfds.features.Image`, whose encoder needs TensorFlow.
     `tfds.features.Dataset` (RLDS's steps feature) writes and reads without TensorFlow.
     """
     import tensorflow_datasets as tfds
 
-    h, w, c = _image_hw3(image_shape)
+    image_shape = domain.check_image_shape(image_shape)
     tensor = tfds.features.Tensor
     scalar = tfds.features.Scalar
-    observation = {
-        "image": tensor(shape=(h, w, c), dtype=np.uint8, encoding=tfds.features.Encoding.ZLIB),
-        "effector_translation": tensor(shape=(2,), dtype=np.float32),
-        "effector_target": tensor(shape=(2,), dtype=np.float32),
-        "block_poses": tensor(shape=(NUM_BLOCKS, 3), dtype=np.float32),
-    }
+    zlib_encoding = tfds.features.Encoding.ZLIB
     steps = {
-        "observation": observation,
-        "action": tensor(shape=(2,), dtype=np.float32),
+        "observation": {"image": tensor(shape=image_shape, dtype=np.uint8, encoding=zlib_encoding)}
+    }
+    for path, dtype, shape in domain.state.values():
+        _put(steps, path, tensor(shape=shape, dtype=dtype))
+    steps |= {
+        "action": tensor(shape=(domain.action_dim,), dtype=np.float32),
         "reward": scalar(dtype=np.float32, doc="task reward in [0, 100] after this step"),
         "discount": scalar(dtype=np.float32, doc="0 at terminal steps, else 1"),
         "is_first": scalar(dtype=np.bool_),
@@ -131,24 +318,29 @@ def episode_features(image_shape: Sequence[int]):
     )
 
 
-def _check_episode(ep: Mapping, index: int, image_shape: tuple[int, int, int]) -> int:
-    """Validates one flat episode dict; returns its length T."""
+def _check_episode(ep: Mapping, index: int, image_shape: tuple[int, ...], domain: Domain) -> int:
+    """Validates one flat episode dict of `domain` (images `image_shape`, checked by
+    `domain.check_image_shape`); returns its length T."""
     where = f"episode {index}"
     if not isinstance(ep, Mapping):
         raise ValueError(f"{where}: expected a dict, got {type(ep).__name__}")
-    missing = [k for k in _EPISODE_KEYS if k not in ep]
+    keys = _episode_keys(domain)
+    missing = [k for k in keys if k not in ep]
     if missing:
-        raise ValueError(f"{where}: missing keys {missing}; expected {list(_EPISODE_KEYS)}")
-    image = np.asarray(ep["image"])
-    if image.dtype != np.uint8 or image.ndim != 4 or image.shape[1:] != image_shape:
         raise ValueError(
-            f"{where}: image must be uint8 [T, {', '.join(map(str, image_shape))}], "
+            f"{where}: missing keys {missing}; domain {domain.name!r} expects {list(keys)}"
+        )
+    image = np.asarray(ep["image"])
+    if image.dtype != np.uint8 or image.shape[1:] != image_shape:
+        views = f" ({domain.views} views)" if domain.views else ""
+        raise ValueError(
+            f"{where}: image must be uint8 [T, {', '.join(map(str, image_shape))}]{views}, "
             f"got {image.dtype} {list(image.shape)}"
         )
     length = image.shape[0]
     if length == 0:
         raise ValueError(f"{where}: an episode needs at least one step, got T=0")
-    for key, (_, dtype, shape) in _STEP_ARRAYS.items():
+    for key, (_, dtype, shape) in _step_arrays(domain).items():
         value = np.asarray(ep[key])
         if value.shape != (length, *shape):
             raise ValueError(
@@ -168,14 +360,11 @@ def _check_episode(ep: Mapping, index: int, image_shape: tuple[int, int, int]) -
     return length
 
 
-def _to_rlds(ep: Mapping, length: int) -> dict:
+def _to_rlds(ep: Mapping, length: int, domain: Domain) -> dict:
     """Flat episode dict -> nested RLDS example (arrays with a leading T axis)."""
-    steps = {"observation": {"image": np.asarray(ep["image"])}}  # [T, H, W, 3]
-    for key, (path, dtype, _) in _STEP_ARRAYS.items():
-        node = steps
-        for part in path[:-1]:
-            node = node.setdefault(part, {})
-        node[path[-1]] = np.asarray(ep[key], dtype=dtype)
+    steps = {"observation": {"image": np.asarray(ep["image"])}}  # [T, H, W, 3] or [T, V, H, W, 3]
+    for key, (path, dtype, _) in _step_arrays(domain).items():
+        _put(steps, path, np.asarray(ep[key], dtype=dtype))
     is_terminal = steps["is_terminal"]  # [T]
     steps["discount"] = (~is_terminal).astype(np.float32)  # [T]
     steps["is_first"] = np.arange(length) == 0  # [T]
@@ -206,9 +395,18 @@ def _episode_builder():
         # package's resources, which fails for some installs (e.g. editable namespace packages).
         url_infos = None
 
-        def __init__(self, *, name: str, image_shape, splits: Mapping[str, Iterable], **kwargs):
+        def __init__(
+            self,
+            *,
+            name: str,
+            domain: Domain,
+            image_shape,
+            splits: Mapping[str, Iterable],
+            **kwargs,
+        ):
             self.name = name
-            self._image_shape = _image_hw3(image_shape)
+            self._domain = domain
+            self._image_shape = domain.check_image_shape(image_shape)
             self._splits = splits
             self.counts: dict[str, dict[str, int]] = {}
             super().__init__(file_format="array_record", **kwargs)
@@ -216,8 +414,8 @@ def _episode_builder():
         def _info(self) -> tfds.core.DatasetInfo:
             return tfds.core.DatasetInfo(
                 builder=self,
-                description="Scripted-expert pushing episodes for Video Language Planning.",
-                features=episode_features(self._image_shape),
+                description=self._domain.description,
+                features=episode_features(self._image_shape, self._domain),
                 disable_shuffling=True,  # episode i of a split is the i-th episode written
             )
 
@@ -230,10 +428,10 @@ def _episode_builder():
             total = len(episodes) if isinstance(episodes, collections.abc.Sized) else None
             counts = self.counts.setdefault(split, {"episodes": 0, "steps": 0})
             for index, ep in enumerate(tqdm(episodes, desc=f"{split} episodes", total=total)):
-                length = _check_episode(ep, index, self._image_shape)
+                length = _check_episode(ep, index, self._image_shape, self._domain)
                 counts["episodes"] += 1
                 counts["steps"] += length
-                yield index, _to_rlds(ep, length)
+                yield index, _to_rlds(ep, length, self._domain)
             if not counts["episodes"]:
                 # tensorflow-datasets would stop on an anonymous assertion about an empty split.
                 raise ValueError(f"split {split!r} holds no episodes; a dataset needs at least one")
@@ -246,13 +444,16 @@ def _check_split_names(splits: Mapping) -> None:
         raise ValueError(f"splits must map split names to episode iterables, got {list(splits)}")
 
 
-def _write_marker(directory: str, name: str, storage: str, image_shape, counts: Mapping) -> None:
+def _write_marker(
+    directory: str, name: str, storage: str, image_shape, domain: Domain, counts: Mapping
+) -> None:
     marker = {
         "format": _FORMAT,
         "storage": storage,
         "name": name,
         "version": VERSION,
         "image_shape": list(image_shape),
+        "domain": domain.to_json(),
         "splits": counts,
     }
     files.save_json(os.path.join(directory, MARKER), marker)
@@ -300,19 +501,24 @@ def write_dataset(
     splits: Mapping[str, Iterable[Mapping]],
     *,
     image_shape: Sequence[int],
-    name: str = "tabletop",
+    domain: Domain = TABLETOP,
+    name: str | None = None,
     num_shards: int | None = None,
     overwrite: bool = False,
     wait: bool = False,
 ) -> str:
-    """Writes every split of a dataset at once, e.g. `{"train": eps, "validation": eps}`.
+    """Writes every split of a dataset of `domain` at once, e.g. `{"train": eps, "validation":
+    eps}`; `name` (the RLDS builder's) defaults to the domain's, `image_shape` is one that
+    `domain.check_image_shape` takes.
 
     Each episode is a flat dict of numpy arrays with a leading T axis: "image" uint8
-    [T, H, W, 3], "effector_translation" / "effector_target" / "action" float32 [T, 2],
-    "block_poses" float32 [T, 8, 3], "reward" float32 [T], "segment_index" /
+    [T, H, W, 3] (or [T, V, H, W, 3] for a domain of V views), "action" float32 [T, action_dim],
+    each of the domain's state arrays (tabletop: "effector_translation" / "effector_target"
+    float32 [T, 2], "block_poses" float32 [T, 8, 3]), "reward" float32 [T], "segment_index" /
     "steps_to_go_segment" / "steps_to_go_episode" int32 [T], "is_terminal" bool [T],
     "instruction" list of T str, and "goal" (str), "task" (str), "seed" (int), "success" (bool).
-    is_first, is_last, discount (0 where terminal) and num_steps are derived.
+    Other keys are ignored. is_first, is_last, discount (0 where terminal) and num_steps are
+    derived. A bad episode raises ValueError naming the episode, the key and what it must be.
 
     The data is written to a temporary sibling directory and renamed to `path` only after every
     split is complete and the completion marker is in place, so a crash never leaves a dataset
@@ -329,15 +535,16 @@ def write_dataset(
     """
     import tensorflow_datasets as tfds
 
+    name = _check_domain_and_name(domain, name)
     if not re.fullmatch(r"[a-z][a-z0-9_]*", name):
         raise ValueError(f"name must be lower_snake_case, got {name!r}")
     _check_split_names(splits)
     if num_shards is not None and num_shards < 1:
         raise ValueError(f"num_shards must be >= 1 or None, got {num_shards}")
-    image_shape = _image_hw3(image_shape)
+    image_shape = domain.check_image_shape(image_shape)
     with _atomic_directory(path, overwrite, wait) as (path, tmp):
         builder = _episode_builder()(
-            name=name, image_shape=image_shape, splits=splits, data_dir=tmp
+            name=name, domain=domain, image_shape=image_shape, splits=splits, data_dir=tmp
         )
         downloads = os.path.join(tmp, "downloads")
         builder.download_and_prepare(
@@ -345,7 +552,7 @@ def write_dataset(
             download_config=tfds.download.DownloadConfig(num_shards=num_shards),
         )
         shutil.rmtree(downloads, ignore_errors=True)
-        _write_marker(tmp, name, "rlds", image_shape, builder.counts)
+        _write_marker(tmp, name, "rlds", image_shape, domain, builder.counts)
     return path
 
 
@@ -354,35 +561,56 @@ def write_flat(
     splits: Mapping[str, Iterable[Mapping]],
     *,
     image_shape: Sequence[int],
-    name: str = "tabletop",
+    domain: Domain = TABLETOP,
+    name: str | None = None,
     overwrite: bool = False,
     wait: bool = False,
 ) -> str:
     """Writes every split in the "flat" layout (see the module docstring); same episode dicts,
-    checks, writer lock and atomic replacement as `write_dataset`, without tensorflow-datasets.
+    domain, checks, writer lock and atomic replacement as `write_dataset`, without
+    tensorflow-datasets.
 
     Each split is flattened in memory (`flat_from_episodes`) and saved as one uncompressed .npz,
     so `load_flat` reads it back without per-episode work. Returns `path` (absolute).
     """
+    name = _check_domain_and_name(domain, name)
     _check_split_names(splits)
-    image_shape = _image_hw3(image_shape)
+    image_shape = domain.check_image_shape(image_shape)
     with _atomic_directory(path, overwrite, wait) as (path, tmp):
         counts = {}
         for split, episodes in splits.items():
-            flat = flat_from_episodes(episodes, image_shape, desc=f"{split} episodes")
+            flat = flat_from_episodes(
+                episodes, image_shape, domain=domain, desc=f"{split} episodes"
+            )
             if flat.num_episodes == 0:
                 raise ValueError(f"split {split!r} holds no episodes; a dataset needs at least one")
-            arrays = {
-                f.name: np.asarray(getattr(flat, f.name), dtype=str)
-                if isinstance(getattr(flat, f.name), tuple)
-                else getattr(flat, f.name)
-                for f in dataclasses.fields(FlatDataset)
-            }
             with files.open_atomic(os.path.join(tmp, f"flat-{split}.npz"), "wb") as f:
-                np.savez(f, **arrays)
+                np.savez(f, **_flat_arrays(flat))
             counts[split] = {"episodes": flat.num_episodes, "steps": flat.num_steps}
-        _write_marker(tmp, name, "flat", image_shape, counts)
+        _write_marker(tmp, name, "flat", image_shape, domain, counts)
     return path
+
+
+def _check_domain_and_name(domain: Domain, name: str | None) -> str:
+    """The dataset's name (the domain's unless given), once `domain` is known to be a Domain."""
+    if not isinstance(domain, Domain):
+        raise ValueError(f"domain must be a vlp_jax.data.Domain, got {type(domain).__name__}")
+    return domain.name if name is None else name
+
+
+def _flat_arrays(flat: FlatDataset) -> dict[str, np.ndarray]:
+    """The arrays of a flat .npz: each field by name, the state arrays as "state.<key>", the
+    string tuples as str arrays; the domain is the marker's."""
+    arrays = {}
+    for f in dataclasses.fields(FlatDataset):
+        value = getattr(flat, f.name)
+        if f.name == "state":
+            arrays |= {_FLAT_STATE + key: array for key, array in value.items()}
+        elif isinstance(value, tuple):
+            arrays[f.name] = np.asarray(value, dtype=str)
+        elif f.name != "domain":
+            arrays[f.name] = value
+    return arrays
 
 
 def check_writable(path: str | os.PathLike, overwrite: bool = False) -> None:
@@ -414,7 +642,8 @@ def write_episodes(
     episodes: Iterable[Mapping],
     *,
     image_shape: Sequence[int],
-    name: str = "tabletop",
+    domain: Domain = TABLETOP,
+    name: str | None = None,
     split: str = TRAIN_SPLIT,
     num_shards: int | None = None,
     overwrite: bool = False,
@@ -424,6 +653,7 @@ def write_episodes(
         path,
         {split: episodes},
         image_shape=image_shape,
+        domain=domain,
         name=name,
         num_shards=num_shards,
         overwrite=overwrite,
@@ -431,6 +661,9 @@ def write_episodes(
 
 
 def _read_marker(path: str) -> dict:
+    """The marker of the dataset at `path`, checked; "image_shape" a tuple, "domain" a `Domain`
+    (`TABLETOP` where none is recorded; "domain_recorded" says which), "splits" a dict of
+    (episodes, steps)."""
     if not os.path.exists(path):
         raise FileNotFoundError(f"no dataset at {path}: the path does not exist")
     marker_path = os.path.join(path, MARKER)
@@ -443,13 +676,15 @@ def _read_marker(path: str) -> dict:
             marker = json.load(f)
         if marker["format"] != _FORMAT:
             raise ValueError(f"format {marker['format']}, expected {_FORMAT}")
-        marker["image_shape"] = _image_hw3(marker["image_shape"])
+        marker["domain_recorded"] = "domain" in marker
+        marker["domain"] = Domain.from_json(marker["domain"]) if "domain" in marker else TABLETOP
+        marker["image_shape"] = marker["domain"].check_image_shape(marker["image_shape"])
         marker.setdefault("storage", "rlds")
         if marker["storage"] not in STORAGES:
             raise ValueError(f"storage {marker['storage']!r}, expected one of {STORAGES}")
         splits = marker["splits"]
         marker["splits"] = {s: (int(c["episodes"]), int(c["steps"])) for s, c in splits.items()}
-    except (ValueError, KeyError, TypeError) as e:
+    except (ValueError, KeyError, TypeError, AttributeError) as e:
         raise ValueError(f"dataset marker {marker_path} is corrupt: {e}") from e
     return marker
 
@@ -463,8 +698,9 @@ def _get(tree: Mapping, path: Sequence[str]):
 class EpisodeReader(collections.abc.Sequence):
     """Random access to the episodes of one split; `reader[i]` is the flat episode dict.
 
-    The dict holds what `write_dataset` took (strings as str, "instruction" a list of str) plus
-    "is_first", "is_last", "discount" and "num_steps".
+    The dict holds what `write_dataset` took for the dataset's domain (`reader.domain`, from the
+    marker; strings as str, "instruction" a list of str) plus "is_first", "is_last", "discount"
+    and "num_steps".
     """
 
     def __init__(self, path: str | os.PathLike, split: str = TRAIN_SPLIT):
@@ -485,7 +721,8 @@ class EpisodeReader(collections.abc.Sequence):
 
         self.path = path
         self.split = split
-        self.image_shape: tuple[int, int, int] = marker["image_shape"]
+        self.domain: Domain = marker["domain"]
+        self.image_shape: tuple[int, ...] = marker["image_shape"]  # (H, W, 3) or (V, H, W, 3)
         self.num_episodes, self.num_steps = marker["splits"][split]
         builder_dir = os.path.join(path, marker["name"], marker["version"])
         try:
@@ -560,8 +797,8 @@ class EpisodeReader(collections.abc.Sequence):
         if len(frames) != length:
             raise ValueError(f"{len(frames)} images for num_steps={length}")
         image = np.frombuffer(b"".join(map(zlib.decompress, frames)), np.uint8)
-        ep = {"image": image.reshape(length, *self.image_shape)}  # [T, H, W, 3]
-        for key, (path, dtype, shape) in _STEP_ARRAYS.items():
+        ep = {"image": image.reshape(length, *self.image_shape)}  # [T, H, W, 3] or [T, V, H, W, 3]
+        for key, (path, dtype, shape) in _step_arrays(self.domain).items():
             ep[key] = np.asarray(_get(steps, path), dtype=dtype).reshape(length, *shape)
         ep["discount"] = np.asarray(steps["discount"], np.float32).reshape(length)
         ep["is_first"] = np.asarray(steps["is_first"], np.bool_).reshape(length)
@@ -592,17 +829,16 @@ def open_dataset(path: str | os.PathLike, split: str = TRAIN_SPLIT) -> EpisodeRe
 
 @dataclasses.dataclass(frozen=True)
 class FlatDataset:
-    """Every step of every episode of a split in contiguous arrays (N steps, E episodes).
+    """Every step of every episode of a split in contiguous arrays (N steps, E episodes) of one
+    domain (A = domain.action_dim).
 
     Per-step arrays are indexed by a global step index in [0, N); episode e owns steps
     episode_start[e] ... episode_start[e] + episode_length[e] - 1, in order.
     """
 
-    image: np.ndarray  # uint8 [N, H, W, 3]
-    effector_translation: np.ndarray  # float32 [N, 2]
-    effector_target: np.ndarray  # float32 [N, 2]
-    block_poses: np.ndarray  # float32 [N, 8, 3]
-    action: np.ndarray  # float32 [N, 2]
+    image: np.ndarray  # uint8 [N, H, W, 3], or [N, V, H, W, 3] for a domain of V views
+    action: np.ndarray  # float32 [N, A]
+    state: dict[str, np.ndarray]  # the domain's state arrays, key -> [N, *per-step shape]
     reward: np.ndarray  # float32 [N]
     segment_index: np.ndarray  # int32 [N]
     steps_to_go_segment: np.ndarray  # int32 [N]
@@ -621,6 +857,7 @@ class FlatDataset:
     task: tuple[str, ...]  # [E]
     instructions: tuple[str, ...]  # unique instruction strings, in order of first appearance
     goals: tuple[str, ...]  # unique goal strings, in order of first appearance
+    domain: Domain
 
     @property
     def num_steps(self) -> int:
@@ -631,22 +868,29 @@ class FlatDataset:
         return int(self.episode_start.shape[0])
 
     @property
-    def image_shape(self) -> tuple[int, int, int]:
+    def image_shape(self) -> tuple[int, ...]:
+        """(H, W, 3), or (V, H, W, 3) for a domain of V views."""
         return tuple(self.image.shape[1:])
 
 
 def load_flat(
     path: str | os.PathLike, split: str = TRAIN_SPLIT, *, progress: bool = True
 ) -> FlatDataset:
-    """Loads every step of a split into a `FlatDataset`, from either layout (same errors as
-    `open_dataset`; a flat dataset is checked against its marker)."""
+    """Loads every step of a split into a `FlatDataset`, from either layout, in the domain its
+    marker records (same errors as `open_dataset`; a flat dataset is checked against its marker,
+    and one written before domains existed is refused with the command that regenerates it)."""
     path = os.path.abspath(os.fspath(path))
     marker = _read_marker(path)
+    domain = marker["domain"]
     if marker["storage"] == "rlds":
         reader = open_dataset(path, split)
-        desc = f"loading {split}"
-        return _flatten(
-            reader, reader.num_steps, reader.num_episodes, reader.image_shape, progress, desc
+        sizes = (reader.num_steps, reader.num_episodes)
+        return _flatten(reader, *sizes, reader.image_shape, domain, progress, f"loading {split}")
+    if not marker["domain_recorded"]:
+        raise ValueError(
+            f"dataset at {path} is a flat training cache in the layout before domains (its "
+            f"{MARKER} records none); regenerate it: python -m envs.generate --config <its "
+            f"config> --storage flat --out {path} --overwrite"
         )
     if split not in marker["splits"]:
         raise ValueError(
@@ -655,10 +899,12 @@ def load_flat(
     file = os.path.join(path, f"flat-{split}.npz")
     try:
         with np.load(file, allow_pickle=False) as z:
-            fields = {}
+            fields = {"state": {k: z[_FLAT_STATE + k] for k in domain.state}, "domain": domain}
             for f in dataclasses.fields(FlatDataset):
-                value = z[f.name]
-                fields[f.name] = tuple(str(v) for v in value) if value.dtype.kind == "U" else value
+                if f.name not in fields:
+                    value = z[f.name]
+                    text = value.dtype.kind == "U"
+                    fields[f.name] = tuple(str(v) for v in value) if text else value
         flat = FlatDataset(**fields)
     except (OSError, KeyError, ValueError, TypeError, zlib.error) as e:
         raise ValueError(f"dataset file {file} is corrupt or unreadable: {e}") from e
@@ -676,31 +922,35 @@ def flat_from_episodes(
     episodes: Iterable[Mapping],
     image_shape: Sequence[int],
     *,
+    domain: Domain = TABLETOP,
     progress: bool = True,
     desc: str = "episodes",
 ) -> FlatDataset:
-    """A `FlatDataset` of flat episode dicts (the layout `write_dataset` takes), in order, each
-    checked as `write_dataset` checks it; the dataset of a generator built in memory."""
-    image_shape = _image_hw3(image_shape)
+    """A `FlatDataset` of flat episode dicts of `domain` (the layout `write_dataset` takes), in
+    order, each checked as `write_dataset` checks it; the dataset of a generator built in
+    memory."""
+    _check_domain_and_name(domain, None)
+    image_shape = domain.check_image_shape(image_shape)
     checked = []
     for index, ep in enumerate(episodes):
-        length = _check_episode(ep, index, image_shape)
+        length = _check_episode(ep, index, image_shape, domain)
         checked.append(dict(ep, num_steps=length))
     num = sum(ep["num_steps"] for ep in checked)
-    return _flatten(checked, num, len(checked), image_shape, progress, desc)
+    return _flatten(checked, num, len(checked), image_shape, domain, progress, desc)
 
 
 def _flatten(
     episodes: Iterable[Mapping],
     num: int,
     num_eps: int,
-    image_shape: tuple[int, int, int],
+    image_shape: tuple[int, ...],
+    domain: Domain,
     progress: bool,
     desc: str,
 ) -> FlatDataset:
     """Copies `num_eps` episodes holding `num` steps in all into contiguous arrays."""
-    arrays = {"image": np.empty((num, *image_shape), np.uint8)}  # [N, H, W, 3]
-    for key, (_, dtype, shape) in _STEP_ARRAYS.items():
+    arrays = {"image": np.empty((num, *image_shape), np.uint8)}  # [N, H, W, 3] or [N, V, H, W, 3]
+    for key, (_, dtype, shape) in _step_arrays(domain).items():
         arrays[key] = np.empty((num, *shape), dtype)
     instruction_id = np.empty(num, np.int32)  # [N]
     episode_start = np.empty(num_eps, np.int64)  # [E]
@@ -738,8 +988,10 @@ def _flatten(
     )
     segment_id = np.cumsum(new_segment) - 1  # [N]
     segment_last = np.append(np.flatnonzero(new_segment)[1:], num) - 1  # [num_segments]
+    state = {key: arrays.pop(key) for key in domain.state}
     return FlatDataset(
         **arrays,
+        state=state,
         instruction_id=instruction_id,
         goal_id=goal_of_episode[episode_index],
         episode_index=episode_index,
@@ -753,6 +1005,7 @@ def _flatten(
         task=tuple(task),
         instructions=tuple(instructions),
         goals=tuple(goals),
+        domain=domain,
     )
 
 
@@ -762,7 +1015,9 @@ def all_texts(ds: FlatDataset) -> list[str]:
 
 
 # ---------------------------------------------------------------------------------------------
-# Samplers. Each takes a FlatDataset and a np.random.Generator and returns a dict batch.
+# Samplers. Each takes a FlatDataset and a np.random.Generator and returns a dict batch. They
+# index steps, so images keep the domain's layout: [B, ..., H, W, 3] is [B, H, W, 3] for one view
+# and [B, V, H, W, 3] for V views; A is the domain's action_dim.
 
 
 def _check_sampler_args(ds: FlatDataset, rng, batch: int) -> None:
@@ -830,8 +1085,8 @@ def sample_video_clips(
     at the end of the instruction segment the first frame lies in, so a clip never shows the
     next instruction being carried out, and the model learns to hold still once an instruction
     is done. With text="goal" (the UniPi baseline) it is clamped at the episode end.
-    Returns {"first_frame": uint8 [B, H, W, 3], "clip": uint8 [B, S, H, W, 3], "text": list[str],
-    "index": int64 [B, S + 1] (global step of every frame)}.
+    Returns {"first_frame": uint8 [B, ..., H, W, 3], "clip": uint8 [B, S, ..., H, W, 3],
+    "text": list[str], "index": int64 [B, S + 1] (global step of every frame)}.
     """
     _check_sampler_args(ds, rng, batch)
     if num_frames < 1 or frame_stride < 1:
@@ -844,8 +1099,8 @@ def sample_video_clips(
     offsets = frame_stride * np.arange(num_frames + 1)  # [S + 1]
     index = np.minimum(start[:, None] + offsets, limit[:, None])  # [B, S + 1]
     return {
-        "first_frame": ds.image[index[:, 0]],  # [B, H, W, 3]
-        "clip": ds.image[index[:, 1:]],  # [B, S, H, W, 3]
+        "first_frame": ds.image[index[:, 0]],  # [B, ..., H, W, 3]
+        "clip": ds.image[index[:, 1:]],  # [B, S, ..., H, W, 3]
         "text": texts,
         "index": index,
     }
@@ -854,7 +1109,7 @@ def sample_video_clips(
 def sample_vlm(ds: FlatDataset, rng: np.random.Generator, batch: int) -> dict:
     """Examples for the VLM policy (image, goal -> instruction) and value (-> steps to go).
 
-    Returns {"image": uint8 [B, H, W, 3], "goal": list[str], "action_text": list[str] (the
+    Returns {"image": uint8 [B, ..., H, W, 3], "goal": list[str], "action_text": list[str] (the
     instruction active at the step), "steps_to_go": int32 [B] (episode steps to go)}.
     """
     _check_sampler_args(ds, rng, batch)
@@ -874,7 +1129,7 @@ def sample_goal_policy(
 
     t is uniform over steps with a successor; h is uniform in [1, min(max_horizon, steps left
     in the episode)], so the goal frame is always a real later frame of the same episode.
-    Returns {"image", "goal_image": uint8 [B, H, W, 3], "action": float32 [B, 2],
+    Returns {"image", "goal_image": uint8 [B, ..., H, W, 3], "action": float32 [B, A],
     "horizon": int32 [B]}.
     """
     _check_sampler_args(ds, rng, batch)
@@ -891,9 +1146,7 @@ def sample_goal_policy(
     }
 
 
-def sample_inverse(
-    ds: FlatDataset, rng: np.random.Generator, batch: int, spacing: int = 1
-) -> dict:
+def sample_inverse(ds: FlatDataset, rng: np.random.Generator, batch: int, spacing: int = 1) -> dict:
     """Examples for an inverse-dynamics model on frames `spacing` control steps apart: image t,
     image t + spacing, and the mean of the actions taken at t .. t + spacing - 1 (the action that,
     repeated `spacing` times, moves as the data did; the action at t when spacing is 1).
@@ -901,13 +1154,13 @@ def sample_inverse(
     t is uniform over steps with `spacing` later steps in their episode. Plan frames are the video
     model's `frame_stride` steps apart, so an inverse model applied to consecutive plan frames is
     trained with spacing = frame_stride.
-    Returns {"image", "next_image": uint8 [B, H, W, 3], "action": float32 [B, 2]}.
+    Returns {"image", "next_image": uint8 [B, ..., H, W, 3], "action": float32 [B, A]}.
     """
     _check_sampler_args(ds, rng, batch)
     if not isinstance(spacing, (int, np.integer)) or spacing < 1:
         raise ValueError(f"spacing must be an int >= 1, got {spacing!r}")
     idx = _step_with_successors(ds, rng, batch, int(spacing))  # [B]
-    actions = ds.action[idx[:, None] + np.arange(spacing)]  # [B, spacing, 2]
+    actions = ds.action[idx[:, None] + np.arange(spacing)]  # [B, spacing, A]
     return {
         "image": ds.image[idx],
         "next_image": ds.image[idx + spacing],
@@ -920,7 +1173,7 @@ def sample_language_policy(
 ) -> dict:
     """Examples for a language-conditioned policy baseline: image, text -> action.
 
-    Returns {"image": uint8 [B, H, W, 3], "text": list[str], "action": float32 [B, 2]}.
+    Returns {"image": uint8 [B, ..., H, W, 3], "text": list[str], "action": float32 [B, A]}.
     """
     _check_sampler_args(ds, rng, batch)
     idx = _any_step(ds, rng, batch)  # [B]

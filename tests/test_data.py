@@ -1,5 +1,6 @@
 """Episode dataset: round trip, flat layout, samplers, and the errors for bad datasets."""
 
+import json
 import os
 import shutil
 import stat
@@ -430,3 +431,198 @@ def test_flat_writes_keep_the_overwrite_checks_and_the_writer_lock(episodes, tmp
     data.write_flat(path, {"train": episodes["train"][:2]}, image_shape=(H, W), overwrite=True)
     assert data.load_flat(path, progress=False).num_episodes == 2
     assert stat.S_IMODE(os.stat(path).st_mode) == 0o777 & ~files.current_umask()
+
+
+# A bimanual kitchen in the shape the ALOHA scene will have: 4 camera views per step, 14-dim
+# actions, its own state arrays. Declared here, as the code that writes its episodes will.
+KITCHEN = data.Domain(
+    name="aloha_kitchen",
+    views=4,
+    state={
+        "qpos": (("observation", "qpos"), np.float32, (14,)),
+        "object_poses": (("observation", "object_poses"), np.float32, (6, 7)),
+    },
+    action_dim=14,
+)
+KH, KW = 4, 6
+KITCHEN_LENGTHS = (5, 1, 3)
+
+
+def make_kitchen_episode(rng, length, seed):
+    ep = make_episode(rng, length, seed)
+    for key in data.TABLETOP.state:
+        del ep[key]
+    return ep | {
+        "image": rng.integers(0, 256, (length, 4, KH, KW, 3), dtype=np.uint8),
+        "action": rng.normal(size=(length, 14)).astype(np.float32),
+        "qpos": rng.normal(size=(length, 14)).astype(np.float32),
+        "object_poses": rng.normal(size=(length, 6, 7)).astype(np.float32),
+    }
+
+
+@pytest.fixture(scope="module")
+def kitchen_episodes():
+    rng = np.random.default_rng(5)
+    return {
+        "train": [make_kitchen_episode(rng, n, i) for i, n in enumerate(KITCHEN_LENGTHS)],
+        "validation": [make_kitchen_episode(rng, 2, 10)],
+    }
+
+
+@pytest.fixture(scope="module")
+def kitchen_flat(kitchen_episodes):
+    return data.flat_from_episodes(
+        kitchen_episodes["train"], (KH, KW), domain=KITCHEN, progress=False
+    )
+
+
+def _load_json(path):
+    with open(path) as f:
+        return json.load(f)
+
+
+def test_a_domain_dataset_reads_back_equal_in_both_layouts(
+    tmp_path, kitchen_episodes, kitchen_flat
+):
+    import tensorflow_datasets as tfds
+
+    rlds, flat = tmp_path / "rlds", tmp_path / "flat"
+    data.write_dataset(rlds, kitchen_episodes, image_shape=(KH, KW), domain=KITCHEN, num_shards=1)
+    data.write_flat(flat, kitchen_episodes, image_shape=(4, KH, KW, 3), domain=KITCHEN)
+    for path, storage in ((rlds, "rlds"), (flat, "flat")):
+        marker = _load_json(path / data.MARKER)
+        assert marker["storage"] == storage and marker["name"] == "aloha_kitchen"
+        assert marker["image_shape"] == [4, KH, KW, 3]
+        assert marker["domain"] == KITCHEN.to_json()
+        assert data.Domain.from_json(marker["domain"]) == KITCHEN
+    # RLDS tooling sees the views and the state arrays where the domain put them.
+    features = tfds.builder_from_directory(str(rlds / "aloha_kitchen" / data.VERSION)).info.features
+    steps = features["steps"].feature
+    assert steps["observation"]["image"].shape == (4, KH, KW, 3)
+    assert steps["observation"]["object_poses"].shape == (6, 7)
+    assert steps["action"].shape == (14,)
+    for split, eps in kitchen_episodes.items():
+        reader = data.open_dataset(rlds, split)
+        assert reader.domain == KITCHEN and reader.image_shape == (4, KH, KW, 3)
+        for want, got in zip(eps, reader, strict=True):
+            assert not set(data.TABLETOP.state) & set(got)
+            for key, value in want.items():
+                if isinstance(value, np.ndarray):
+                    assert got[key].dtype == value.dtype, key
+                    np.testing.assert_array_equal(got[key], value, err_msg=key)
+                else:
+                    assert got[key] == value, key
+    loaded = data.load_flat(flat, progress=False)
+    assert_same_flat(loaded, kitchen_flat)
+    assert_same_flat(data.load_flat(rlds, progress=False), kitchen_flat)
+    assert loaded.domain == KITCHEN and loaded.image.shape == (sum(KITCHEN_LENGTHS), 4, KH, KW, 3)
+    train = kitchen_episodes["train"]
+    for key in ("image", "action"):
+        np.testing.assert_array_equal(getattr(loaded, key), np.concatenate([e[key] for e in train]))
+    for key in KITCHEN.state:
+        np.testing.assert_array_equal(loaded.state[key], np.concatenate([e[key] for e in train]))
+    texts = [loaded.instructions[i] for i in loaded.instruction_id]
+    assert texts == [s for e in train for s in e["instruction"]]
+    assert [loaded.goals[i] for i in loaded.goal_id[loaded.episode_start]] == [
+        e["goal"] for e in train
+    ]
+    validation = data.load_flat(flat, "validation", progress=False)
+    np.testing.assert_array_equal(validation.image, kitchen_episodes["validation"][0]["image"])
+
+
+def test_samplers_keep_the_view_axis_and_the_action_size(kitchen_flat):
+    ds, rng, views = kitchen_flat, np.random.default_rng(6), (4, KH, KW, 3)
+    b = data.sample_video_clips(ds, rng, 8, num_frames=3, frame_stride=2)
+    assert b["first_frame"].shape == (8, *views) and b["clip"].shape == (8, 3, *views)
+    np.testing.assert_array_equal(b["clip"], ds.image[b["index"][:, 1:]])
+    assert data.sample_vlm(ds, rng, 8)["image"].shape == (8, *views)
+    gp = data.sample_goal_policy(ds, rng, 8, max_horizon=2)
+    assert gp["image"].shape == gp["goal_image"].shape == (8, *views)
+    assert gp["action"].shape == (8, 14) and gp["action"].dtype == np.float32
+    inv = data.sample_inverse(ds, rng, 8, spacing=2)
+    assert inv["image"].shape == inv["next_image"].shape == (8, *views)
+    assert inv["action"].shape == (8, 14) and inv["action"].dtype == np.float32
+    lp = data.sample_language_policy(ds, rng, 8)
+    assert lp["image"].shape == (8, *views) and lp["action"].shape == (8, 14)
+
+
+@pytest.mark.parametrize("storage", data.STORAGES)
+@pytest.mark.parametrize(
+    "damage, message",
+    [
+        (
+            lambda ep: dict(ep, image=ep["image"][:, :3]),
+            r"episode 0: image must be uint8 \[T, 4, 4, 6, 3\] \(4 views\), "
+            r"got uint8 \[5, 3, 4, 6, 3\]",
+        ),
+        (
+            lambda ep: dict(ep, action=ep["action"][:, :2]),
+            r"episode 0: action must have shape \[5, 14\] \(T=5\), got \[5, 2\]",
+        ),
+        (
+            lambda ep: {k: v for k, v in ep.items() if k != "qpos"},
+            r"episode 0: missing keys \['qpos'\]; domain 'aloha_kitchen' expects \[",
+        ),
+    ],
+    ids=["views", "action_dim", "state_key"],
+)
+def test_a_bad_domain_episode_is_one_clear_error(
+    tmp_path, kitchen_episodes, storage, damage, message
+):
+    write = data.write_dataset if storage == "rlds" else data.write_flat
+    bad = damage(kitchen_episodes["train"][0])
+    with pytest.raises(ValueError, match=message) as error:
+        write(tmp_path / "bad", {"train": [bad]}, image_shape=(KH, KW), domain=KITCHEN)
+    assert "\n" not in str(error.value)
+    assert not os.path.exists(tmp_path / "bad")
+
+
+def test_domain_description_image_shapes_and_json():
+    assert data.Domain.from_json(json.loads(json.dumps(KITCHEN.to_json()))) == KITCHEN
+    assert hash(data.Domain.from_json(KITCHEN.to_json())) == hash(KITCHEN)
+    assert data.Domain.from_json(data.TABLETOP.to_json()) == data.TABLETOP
+    for shape in ((KH, KW), (KH, KW, 3), (4, KH, KW, 3)):
+        assert KITCHEN.check_image_shape(shape) == (4, KH, KW, 3)
+    assert data.TABLETOP.check_image_shape((KH, KW)) == (KH, KW, 3)
+    with pytest.raises(ValueError, match=r"\(4, H, W, 3\).*got \(3, 4, 6, 3\)"):
+        KITCHEN.check_image_shape((3, KH, KW, 3))
+    with pytest.raises(ValueError, match=r"\(H, W\) or \(H, W, 3\).*got \(4, 4, 6, 3\)"):
+        data.TABLETOP.check_image_shape((4, KH, KW, 3))
+    good = {"qpos": (("observation", "qpos"), np.float32, (14,))}
+    for state, message in [
+        ({"action": (("observation", "a"), np.float32, (2,))}, "state key 'action'"),
+        ({"pixels": (("observation", "image"), np.uint8, (3,))}, "collides with observation/image"),
+        ({"torque": (("action", "torque"), np.float32, (2,))}, "collides with action"),
+        (good | {"qpos2": (("observation", "qpos"), np.float32, (2,))}, "collides"),
+        ({"label": (("label",), "U8", ())}, "dtype must be bool, int or float"),
+        ({"qpos": (("observation",), np.float32)}, r"must be \(path, dtype, shape\)"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            data.Domain("kitchen", 4, state, 14)
+    with pytest.raises(ValueError, match="action_dim must be an int >= 1"):
+        data.Domain("kitchen", 4, good, 0)
+    with pytest.raises(ValueError, match="domain must be a vlp_jax.data.Domain"):
+        data.flat_from_episodes([], (KH, KW), domain=KITCHEN.to_json())
+
+
+def test_markers_record_the_domain_and_one_without_it_is_the_tabletop(
+    tmp_path, dataset, episodes, flat
+):
+    assert _load_json(dataset / data.MARKER)["domain"] == data.TABLETOP.to_json()
+    assert data.open_dataset(dataset).domain == data.TABLETOP and flat.domain == data.TABLETOP
+    # Every dataset written before domains existed: its marker records none.
+    old = shutil.copytree(dataset, tmp_path / "old")
+    marker = _load_json(old / data.MARKER)
+    del marker["domain"]
+    files.save_json(old / data.MARKER, marker)
+    assert_same_flat(data.load_flat(old, progress=False), flat)
+    # A flat cache of that time stored the state arrays under their own names: refused clearly.
+    cache = data.write_flat(
+        tmp_path / "cache", {"train": episodes["train"][:1]}, image_shape=(H, W)
+    )
+    marker = _load_json(os.path.join(cache, data.MARKER))
+    del marker["domain"]
+    files.save_json(os.path.join(cache, data.MARKER), marker)
+    with pytest.raises(ValueError, match="layout before domains.*regenerate it: python -m envs"):
+        data.load_flat(cache, progress=False)
+    data.check_writable(cache, overwrite=True)  # and a regeneration may replace it

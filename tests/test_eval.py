@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+import configs as experiments
 from envs import tasks as T
 from envs.tabletop import BatchEnv
 from eval import judge as J
@@ -30,10 +31,10 @@ PLAN = PlanConfig(beams=1, text_branch=1, video_branch=1, horizon=1, ddim_steps=
 def models():
     """Stand-in planner (fast, known behaviour) and tiny random policies and UniPi video model."""
     tok = Tokenizer.build(T.all_goal_texts() + T.all_instruction_texts())
-    gc = P.policy_config("goal", "tiny")
-    lc = P.policy_config("language", "tiny")
+    gc = experiments.network("tiny", "goal_policy")
+    lc = experiments.network("tiny", "lang_policy")
     lc.vocab_size = tok.vocab_size
-    vc = V.video_config("tiny")
+    vc = experiments.network("tiny", "video")
     vc.frames = 2
     vc.text.vocab_size = tok.vocab_size
     goal = Part(P.init(gc, jax.random.PRNGKey(0)), gc)
@@ -439,6 +440,7 @@ def test_planner_flags_are_defined_once_from_plan_config():
         PC.parse_overrides(["beam=2"], PlanConfig)
 
 
+@pytest.mark.slow
 def test_stored_plan_verdicts_are_keyed_by_the_judge(models, probe, tmp_path):
     from eval.__main__ import Runner, parse_args
 
@@ -451,6 +453,7 @@ def test_stored_plan_verdicts_are_keyed_by_the_judge(models, probe, tmp_path):
     assert keys[0] == keys[1] != keys[2]
 
 
+@pytest.mark.slow
 def test_models_digest_is_the_same_in_every_process():
     """The store's key must not depend on the process (a bundle's functions have addresses)."""
     import subprocess
@@ -468,3 +471,29 @@ def test_models_digest_is_the_same_in_every_process():
         models, bundle=dataclasses.replace(models.bundle, propose_fn=lambda *a: None)
     )
     assert rewrapped.digest() == other
+
+
+def test_a_config_sets_the_budget_and_the_flags_win():
+    from eval.__main__ import parse_args
+
+    args = parse_args(["--random-models", "--config", "cpu", "--config.episodes.budget=3"])
+    assert args.budget_name == "cpu" and args.num_envs == 1 and args.horizons == [1, 2, 4]
+    assert args.episodes_by_table == {
+        "video_accuracy": 50, "execution": 10, "budget": 3, "horizon": 10, "extraction": 10
+    }
+    assert args.sweep_measures == ["video"]
+    assert args.video_plans_plan == {
+        "beams": 2, "text_branch": 2, "video_branch": 2, "ddim_steps": 8, "guidance": 2.0,
+        "horizon": 4,
+    }
+    assert args.execution_plan["beams"] == 2 and args.execution_loop == {"max_steps": 200}
+    flags = parse_args(["--random-models", "--config", "cpu", "--episodes", "2", "--num-envs",
+                        "3", "--execution", "max_steps=9", "--horizons", "1"])
+    assert set(flags.episodes_by_table.values()) == {2} and flags.num_envs == 3
+    assert flags.execution_loop == {"max_steps": 9} and flags.horizons == [1]
+    paper = parse_args(["--random-models"])
+    assert paper.budget_name == "paper" and paper.num_envs == 10 and paper.horizons == [1, 2, 4, 16]
+    with pytest.raises(ValueError, match="no .tables. section; these have one: cpu, paper"):
+        parse_args(["--random-models", "--config", "tiny"])
+    with pytest.raises(ValueError, match="need --config"):
+        parse_args(["--random-models", "--config.num_envs=2"])

@@ -1,9 +1,9 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 import pytest
 
+import configs as experiments
 from vlp_jax.models import policy
 from vlp_jax.text import Tokenizer
 
@@ -26,43 +26,38 @@ def make_batch(config, rng, b=4):
     return batch
 
 
+# The registry model of each policy kind.
+MODEL = {"goal": "goal_policy", "inverse": "inverse", "language": "lang_policy"}
+
+
 def test_configs():
     for kind in policy.KINDS:
         sizes = {}
         for name in ("tiny", "small", "paper"):
-            c = policy.policy_config(kind, name)
+            c = experiments.network(name, MODEL[kind])
+            assert c.kind == kind
             shapes = jax.eval_shape(lambda c=c: policy.init(c, jax.random.key(0)))
             sizes[name] = sum(np.prod(x.shape) for x in jax.tree.leaves(shapes))
         assert sizes["tiny"] < sizes["small"] < sizes["paper"]
         assert sizes["tiny"] < 1e6
-    with pytest.raises(ValueError, match="kind"):
-        policy.policy_config("value", "tiny")
-    with pytest.raises(ValueError, match="tiny"):
-        policy.policy_config("goal", "huge")
+    bad = experiments.network("tiny", "goal_policy")
+    bad.kind = "value"
+    with pytest.raises(ValueError, match="unknown policy kind 'value'"):
+        policy.required_keys(bad)
 
 
 @pytest.mark.parametrize(
     "kind",  # the language policy is the slowest of the three to compile and overfit
     [pytest.param(k, marks=pytest.mark.slow) if k == "language" else k for k in policy.KINDS],
 )
-def test_overfit_and_act(kind):
-    config = policy.policy_config(kind, "tiny")
+def test_overfit_and_act(kind, adam_on_one_batch):
+    config = experiments.network("tiny", MODEL[kind])
     batch = make_batch(config, np.random.default_rng(0))
     cond = batch["text" if kind == "language" else "goal_image"]
     params = policy.init(config, jax.random.key(0))
-    opt = optax.adam(3e-3)
-
-    @jax.jit
-    def update(p, state, rng):
-        (_, m), grads = jax.value_and_grad(policy.loss, has_aux=True)(p, config, batch, rng)
-        updates, state = opt.update(grads, state, p)
-        return optax.apply_updates(p, updates), state, m
-
-    state = opt.init(params)
-    first = None
-    for i in range(80):
-        params, state, m = update(params, state, jax.random.key(i))
-        first = m if first is None else first
+    params, first, m = adam_on_one_batch(
+        lambda p, rng: policy.loss(p, config, batch, rng), params, 80
+    )
     assert m["loss"] < 0.2 * first["loss"]
 
     u = jax.jit(lambda p, x, c: policy.act(p, config, x, c))(params, batch["image"], cond)
@@ -73,7 +68,7 @@ def test_overfit_and_act(kind):
 
 
 def test_bad_inputs_raise():
-    config = policy.policy_config("goal", "tiny")
+    config = experiments.network("tiny", "goal_policy")
     batch = make_batch(config, np.random.default_rng(0))
     x, goal = batch["image"], batch["goal_image"]
     key = jax.random.key(0)
@@ -92,7 +87,7 @@ def test_bad_inputs_raise():
             "action",
         ),
     ]
-    lang = policy.policy_config("language", "tiny")
+    lang = experiments.network("tiny", "lang_policy")
     cases.append((lambda: policy.act(params, lang, x, goal), "int32"))
     for fn, message in cases:
         with pytest.raises(ValueError, match=message):

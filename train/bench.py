@@ -25,17 +25,18 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 import time
 
 import jax
 import ml_collections
 import numpy as np
 
+import configs as experiments
 from envs import tasks
 from train import common, configs, loop
 from vlp_jax import registry, sharding
-from vlp_jax.files import save_json
-from vlp_jax.flops import best_seconds, compiled_flops, matmul_peak
+from vlp_jax.flops import best_seconds, compiled_flops, matmul_peak, record_row
 from vlp_jax.models import video, vlm
 from vlp_jax.models.layers import to_float_images
 
@@ -209,9 +210,12 @@ def bench_model(
     sample_batch: int,
     repeats: int,
     peak: float,
+    overrides=(),
 ) -> dict:
-    """One row of the table: training throughput and FLOPs, and the sampler's where it has one."""
-    config = _with_vocab(configs.get_config(model, config_name), tokenizer.vocab_size)
+    """One row of the table: training throughput and FLOPs, and the sampler's where it has one.
+    `overrides` are "KEY=VALUE" settings of the model's config (`--config.KEY=VALUE`)."""
+    config = configs.get_config(model, config_name, overrides)
+    config = _with_vocab(config, tokenizer.vocab_size)
     batch_size = batch_size or config.batch_size
     train, params = _bench_train(config, tokenizer, batch_size, steps, repeats)
     row = {"model": model, "batch": batch_size, **train}
@@ -244,7 +248,7 @@ def main(argv=None) -> list[dict]:
     parser.add_argument(
         "--models", default=",".join(MODELS), help=f"comma-separated subset of {','.join(MODELS)}"
     )
-    parser.add_argument("--config", default="small", choices=configs.CONFIG_NAMES)
+    experiments.add_argument(parser, default="small")
     parser.add_argument(
         "--batch", type=int, default=None, help="training batch size (default: the config's)"
     )
@@ -257,7 +261,8 @@ def main(argv=None) -> list[dict]:
         help="clips or actions sampled at once (default 32; 2 on CPU)",
     )
     parser.add_argument("--out", help="write the rows as JSON here")
-    args = parser.parse_args(argv)
+    rest, overrides = experiments.split_overrides(sys.argv[1:] if argv is None else list(argv))
+    args = parser.parse_args(rest)
     models = [m for m in args.models.split(",") if m]
     unknown = sorted(set(models) - set(MODELS))
     if unknown:
@@ -291,11 +296,9 @@ def main(argv=None) -> list[dict]:
             sample_batch,
             args.repeats,
             peak,
+            overrides,
         )
-        rows.append(row)
-        print(_format(row), flush=True)
-        if args.out:  # after every row, so a run stopped early keeps what it measured
-            save_json(args.out, rows)
+        record_row(rows, row, _format(row), args.out)
     if args.out:
         print(f"wrote {args.out}")
     return rows

@@ -31,15 +31,16 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import sys
 
 import jax
 import numpy as np
 
+import configs as experiments
 from plan import search, stand_in
 from plan.config import PlanConfig, add_plan_flags, plan_from_flags
 from train import bench, common, configs
-from vlp_jax.files import save_json
-from vlp_jax.flops import best_seconds
+from vlp_jax.flops import best_seconds, record_row
 
 
 def train_row(config, tokenizer, k: int, per_device_batch: int, steps: int, repeats: int) -> dict:
@@ -127,7 +128,7 @@ def main(argv=None) -> list[dict]:
     parser.add_argument("--counts", default="1,2,4,8", help="device counts, comma-separated")
     parser.add_argument("--kinds", default="train,plan", help="train, plan or both")
     parser.add_argument("--model", default="video", choices=bench.MODELS)
-    parser.add_argument("--config", default="small", choices=configs.CONFIG_NAMES)
+    experiments.add_argument(parser, default="small")
     parser.add_argument("--per-device-batch", type=int, default=4)
     parser.add_argument("--fsdp", action="store_true", help="FSDP-shard params and moments")
     parser.add_argument("--steps", type=int, default=5, help="timed training steps per repeat")
@@ -138,7 +139,8 @@ def main(argv=None) -> list[dict]:
     parser.add_argument("--problems-per-device", type=int, default=1)
     add_plan_flags(parser, defaults=SCALING_PLAN, fields=tuple(SCALING_PLAN))
     parser.add_argument("--out", help="write the rows as JSON here")
-    args = parser.parse_args(argv)
+    rest, overrides = experiments.split_overrides(sys.argv[1:] if argv is None else list(argv))
+    args = parser.parse_args(rest)
     for name in (
         "per_device_batch", "steps", "repeats", "width", "clip_len", "problems_per_device",
     ):  # fmt: skip
@@ -159,7 +161,7 @@ def main(argv=None) -> list[dict]:
     if "train" in kinds:
         tokenizer = common.build_tokenizer()
         config = bench._with_vocab(
-            configs.get_config(args.model, args.config), tokenizer.vocab_size
+            configs.get_config(args.model, args.config, overrides), tokenizer.vocab_size
         )
         with config.unlocked():
             config.fsdp = args.fsdp
@@ -196,10 +198,7 @@ def main(argv=None) -> list[dict]:
             row["efficiency"] = efficiency(row, rows + [row])
             if not (math.isfinite(throughput(row)) and throughput(row) > 0):
                 raise FloatingPointError(f"{what} on {k} devices: throughput {throughput(row)}")
-            rows.append(row)
-            print(_format(row), flush=True)
-            if args.out:  # after every row, so a run stopped early keeps what it measured
-                save_json(args.out, rows)
+            record_row(rows, row, _format(row), args.out)
     if args.out:
         print(f"wrote {args.out}")
     return rows

@@ -19,55 +19,26 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 
-from vlp_jax.models.layers import (
-    ImageEncoder,
-    TextEncoder,
-    TransformerBlock,
-    check_batch,
-    check_images,
-    check_keys,
-    check_tokens,
-)
+from vlp_jax.models import layers
 from vlp_jax.text import BOS
 
 KINDS = ("goal", "inverse", "language")
 
 
-def policy_config(kind: str, name: str) -> ml_collections.ConfigDict:
-    """Config for a policy `kind` in {"goal", "inverse", "language"} at size tiny/cpu/small/paper.
+# The config keys a policy reads; each experiment's sizes are in `configs/` (models.<name>.model).
+# For "language", `vocab_size` is set from the tokenizer before `init`.
+CONFIG_KEYS = (
+    "kind", "name", "image_size", "action_dim", "action_scale", "mlp_ratio", "dropout",
+    "vocab_size", "text_len", "width", "heads", "depth", "text_depth", "stage_channels",
+    "blocks_per_stage",
+)
 
-    For "language", `vocab_size` must be set from the tokenizer before `init`.
-    """
-    if kind not in KINDS:
-        raise ValueError(f"unknown policy kind {kind!r}; expected one of {KINDS}")
-    c = ml_collections.ConfigDict()
-    c.kind = kind
-    c.name = name
-    c.image_size = (24, 40)
-    c.action_dim = 2
-    c.action_scale = 0.1  # metres per unit of normalised action; also the per-axis bound
-    c.mlp_ratio = 4
-    c.dropout = 0.0
-    c.vocab_size = 128
-    c.text_len = 16
-    if name == "tiny":
-        c.width, c.heads, c.depth, c.text_depth = 32, 2, 1, 1
-        c.stage_channels, c.blocks_per_stage = (16, 32), 1
-    elif name == "cpu":  # the shipped `cpu` bundle, trained on 2 CPU cores
-        c.width, c.heads, c.depth, c.text_depth = 64, 4, 2, 1
-        c.stage_channels, c.blocks_per_stage = (32, 64), 1
-    elif name == "small":
-        c.width, c.heads, c.depth, c.text_depth = 128, 4, 2, 2
-        c.stage_channels, c.blocks_per_stage = (32, 64, 128), 2
-    elif name == "paper":
-        c.width, c.heads, c.depth, c.text_depth = 256, 8, 4, 4
-        c.stage_channels, c.blocks_per_stage = (64, 128, 256), 3
-        c.dropout = 0.1
-    else:
-        raise ValueError(
-            f"unknown policy config {name!r}; expected one of 'tiny', 'cpu', 'small', 'paper'"
-        )
-    return c
+
+def required_keys(config: ml_collections.ConfigDict) -> set[str]:
+    """The dotted keys a policy config must hold; raises ValueError for an unknown kind."""
+    if config.get("kind") not in KINDS:
+        raise ValueError(f"unknown policy kind {config.get('kind')!r}; expected one of {KINDS}")
+    return set(CONFIG_KEYS)
 
 
 class Policy(nn.Module):
@@ -79,10 +50,10 @@ class Policy(nn.Module):
     def __call__(self, images, condition, train: bool = False):
         c = self.config
         if c.kind == "language":
-            obs, _ = ImageEncoder(
+            obs, _ = layers.ImageEncoder(
                 c.width, tuple(c.stage_channels), c.blocks_per_stage, name="obs_encoder"
             )(images)  # [B, N, D]
-            text, text_mask = TextEncoder(
+            text, text_mask = layers.TextEncoder(
                 c.vocab_size,
                 c.width,
                 c.text_depth,
@@ -109,7 +80,7 @@ class Policy(nn.Module):
             h = nn.gelu(nn.Dense(c.width * c.mlp_ratio)(pooled))
             return jnp.tanh(nn.Dense(c.action_dim)(h))  # [B, action_dim]
         for _ in range(c.depth):
-            x = TransformerBlock(c.width, c.heads, c.mlp_ratio, c.dropout)(
+            x = layers.TransformerBlock(c.width, c.heads, c.mlp_ratio, c.dropout)(
                 x, key_mask=mask, train=train
             )
         w = mask[..., None].astype(x.dtype)
@@ -125,12 +96,12 @@ def _condition_key(config) -> str:
 def _check_inputs(config, images, condition) -> int:
     if config.kind not in KINDS:
         raise ValueError(f"config.kind must be one of {KINDS}, got {config.kind!r}")
-    check_images(images, config.image_size, "image")
+    layers.check_images(images, config.image_size, "image")
     if config.kind == "language":
-        check_tokens(condition, config.text_len, "text")
+        layers.check_tokens(condition, config.text_len, "text")
     else:
-        check_images(condition, config.image_size, "goal_image")
-    return check_batch(image=images, condition=condition)
+        layers.check_images(condition, config.image_size, "goal_image")
+    return layers.check_batch(image=images, condition=condition)
 
 
 def init(config, rng) -> dict:
@@ -154,7 +125,7 @@ def loss(params, config, batch, rng, train: bool = True):
     metres. Returns (scalar, metrics).
     """
     cond_key = _condition_key(config)
-    check_keys(batch, ("image", cond_key, "action"), f"batch for a {config.kind!r} policy")
+    layers.check_keys(batch, ("image", cond_key, "action"), f"batch for a {config.kind!r} policy")
     _check_inputs(config, batch["image"], batch[cond_key])
     action = batch["action"]
     if jnp.shape(action) != (jnp.shape(batch["image"])[0], config.action_dim):

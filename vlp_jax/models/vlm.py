@@ -20,61 +20,26 @@ import ml_collections
 import optax
 
 from vlp_jax.flops import compiled_flops
-from vlp_jax.models.layers import (
-    ImageEncoder,
-    TextEncoder,
-    TransformerBlock,
-    check_batch,
-    check_images,
-    check_keys,
-    check_tokens,
-)
+from vlp_jax.models import layers
 from vlp_jax.text import BOS, EOS, PAD, UNK
 
 # Ids the decoder may never emit.
 _FORBIDDEN_OUTPUTS = (PAD, BOS, UNK)
 
 
-def vlm_config(name: str) -> ml_collections.ConfigDict:
-    """Model config by size: "tiny" (CPU tests), "cpu" (the shipped bundle), "small" (one GPU),
-    "paper" (bigger).
+# The config keys the VLM reads; each experiment's sizes are in `configs/` (models.vlm.model).
+# `vocab_size` is set from the tokenizer before `init`.
+CONFIG_KEYS = (
+    "name", "vocab_size", "image_size", "goal_len", "action_len", "mlp_ratio", "dropout",
+    "value_scale", "value_loss_weight", "width", "heads", "text_depth", "fusion_depth",
+    "decoder_depth", "stage_channels", "blocks_per_stage",
+)
 
-    `vocab_size` must be set from the tokenizer (`config.vocab_size = tokenizer.vocab_size`)
-    before `init`; the default only leaves room for small test vocabularies.
-    """
-    c = ml_collections.ConfigDict()
-    c.name = name
-    c.vocab_size = 128
-    c.image_size = (24, 40)
-    c.goal_len = 16  # max long-horizon goal tokens (with BOS/EOS)
-    c.action_len = 12  # max short-horizon instruction tokens (with BOS/EOS)
-    c.mlp_ratio = 4
-    c.dropout = 0.0
-    c.value_scale = 100.0  # steps-to-go are regressed as steps / value_scale
-    c.value_loss_weight = 1.0
-    if name == "tiny":
-        c.width, c.heads = 32, 2
-        c.text_depth, c.fusion_depth, c.decoder_depth = 1, 1, 1
-        c.stage_channels, c.blocks_per_stage = (16, 32), 1
-    elif name == "cpu":  # the shipped `cpu` bundle, trained on 2 CPU cores
-        c.width, c.heads = 96, 4
-        c.text_depth, c.fusion_depth, c.decoder_depth = 1, 2, 1
-        c.stage_channels, c.blocks_per_stage = (32, 64), 1
-    elif name == "small":
-        c.width, c.heads = 128, 4
-        c.text_depth, c.fusion_depth, c.decoder_depth = 2, 2, 2
-        c.stage_channels, c.blocks_per_stage = (64, 128), 2
-        c.dropout = 0.1
-    elif name == "paper":
-        c.width, c.heads = 512, 8
-        c.text_depth, c.fusion_depth, c.decoder_depth = 4, 6, 6
-        c.stage_channels, c.blocks_per_stage = (128, 256), 3
-        c.dropout = 0.1
-    else:
-        raise ValueError(
-            f"unknown VLM config {name!r}; expected one of 'tiny', 'cpu', 'small', 'paper'"
-        )
-    return c
+
+def required_keys(config: ml_collections.ConfigDict) -> set[str]:
+    """The dotted keys a VLM config must hold."""
+    del config
+    return set(CONFIG_KEYS)
 
 
 class VLM(nn.Module):
@@ -84,8 +49,10 @@ class VLM(nn.Module):
 
     def setup(self):
         c = self.config
-        self.image_encoder = ImageEncoder(c.width, tuple(c.stage_channels), c.blocks_per_stage)
-        self.goal_encoder = TextEncoder(
+        self.image_encoder = layers.ImageEncoder(
+            c.width, tuple(c.stage_channels), c.blocks_per_stage
+        )
+        self.goal_encoder = layers.TextEncoder(
             c.vocab_size, c.width, c.text_depth, c.heads, c.goal_len, c.mlp_ratio, c.dropout
         )
         # Tells the fusion layers which tokens are image and which are text.
@@ -93,7 +60,7 @@ class VLM(nn.Module):
             "type_embedding", nn.initializers.normal(0.02), (2, c.width)
         )
         self.fusion = [
-            TransformerBlock(c.width, c.heads, c.mlp_ratio, c.dropout)
+            layers.TransformerBlock(c.width, c.heads, c.mlp_ratio, c.dropout)
             for _ in range(c.fusion_depth)
         ]
         self.fusion_norm = nn.LayerNorm()
@@ -102,7 +69,7 @@ class VLM(nn.Module):
             "action_pos_embedding", nn.initializers.normal(0.02), (c.action_len, c.width)
         )
         self.decoder = [
-            TransformerBlock(c.width, c.heads, c.mlp_ratio, c.dropout)
+            layers.TransformerBlock(c.width, c.heads, c.mlp_ratio, c.dropout)
             for _ in range(c.decoder_depth)
         ]
         self.decoder_norm = nn.LayerNorm()
@@ -148,9 +115,9 @@ def _check_config(config) -> None:
 
 
 def _check_inputs(config, images, goal_tokens) -> int:
-    check_images(images, config.image_size, "images")
-    check_tokens(goal_tokens, config.goal_len, "goal_tokens")
-    return check_batch(images=images, goal_tokens=goal_tokens)
+    layers.check_images(images, config.image_size, "images")
+    layers.check_tokens(goal_tokens, config.goal_len, "goal_tokens")
+    return layers.check_batch(images=images, goal_tokens=goal_tokens)
 
 
 def init(config, rng) -> dict:
@@ -170,12 +137,14 @@ def loss(params, config, batch, rng, train: bool = True):
     batch: image f32 [B, H, W, 3] in [0, 1], goal int32 [B, Lg], action_text int32 [B, La]
     (BOS ... EOS PAD), steps_to_go f32 [B]. Returns (scalar, metrics).
     """
-    check_keys(batch, ("image", "goal", "action_text", "steps_to_go"))
+    layers.check_keys(batch, ("image", "goal", "action_text", "steps_to_go"))
     _check_inputs(config, batch["image"], batch["goal"])
-    check_tokens(batch["action_text"], config.action_len, "action_text")
+    layers.check_tokens(batch["action_text"], config.action_len, "action_text")
     if jnp.ndim(batch["steps_to_go"]) != 1:
         raise ValueError(f"steps_to_go: expected [B], got shape {jnp.shape(batch['steps_to_go'])}")
-    check_batch(image=batch["image"], action_text=batch["action_text"], steps=batch["steps_to_go"])
+    layers.check_batch(
+        image=batch["image"], action_text=batch["action_text"], steps=batch["steps_to_go"]
+    )
     if batch["action_text"].shape[1] < 2:
         raise ValueError("action_text needs at least BOS and EOS (length >= 2)")
 

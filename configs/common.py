@@ -57,6 +57,7 @@ NETWORK = {
 
 # The tabletop dataset's fixed settings (`python -m envs.generate`).
 DATA = dict(
+    domain="tabletop",  # the scene: "tabletop" (envs.tabletop) or "aloha" (envs.aloha)
     max_steps=600,  # expert step budget per episode (60 s at 10 Hz)
     image_shape=(24, 40),
     supersample=2,  # rendered at 2x and box-filtered

@@ -123,6 +123,40 @@ class _Split:
             batch_index += 1
 
 
+class _AlohaSplit:
+    """One split of the bimanual kitchen's expert episodes (`envs.aloha_generate`)."""
+
+    def __init__(self, config, num_episodes: int, seed: int, progress: tqdm):
+        self.config, self.num_episodes, self.seed, self.progress = (
+            config, num_episodes, seed, progress
+        )
+        self.stats = {"attempted": 0, "solved": 0, "written": 0}
+
+    def __iter__(self):
+        from envs import aloha_generate
+
+        for episode in aloha_generate.episodes(
+            self.config, self.num_episodes, self.seed, self.stats
+        ):
+            self.stats["written"] += 1
+            self.progress.update(1)
+            yield episode
+
+
+def _domain(config):
+    """(split class, dataset Domain, per-step image shape) of the config's scene."""
+    from vlp_jax import data
+
+    h, w = config.image_shape
+    if config.domain == "tabletop":
+        return _Split, data.TABLETOP, (h, w)
+    if config.domain == "aloha":
+        from envs import aloha_generate
+
+        return _AlohaSplit, aloha_generate.DOMAIN, (h, w)
+    raise ValueError(f"data.domain must be 'tabletop' or 'aloha', got {config.domain!r}")
+
+
 def generate(
     config: ml_collections.ConfigDict,
     out: str,
@@ -141,15 +175,18 @@ def generate(
     if storage not in data.STORAGES:
         raise ValueError(f"storage must be one of {data.STORAGES}, got {storage!r}")
     write = data.write_dataset if storage == "rlds" else data.write_flat
+    split_class, domain, image_shape = _domain(config)
     data.check_writable(out, overwrite)  # before the rollouts, not after them
     start = time.time()
     total = config.train_episodes + config.validation_episodes
     with tqdm(total=total, desc=f"expert episodes ({config.backend})", unit="ep") as progress:
         splits = {
-            "train": _Split(config, config.train_episodes, config.seed * 2, progress),
-            "validation": _Split(config, config.validation_episodes, config.seed * 2 + 1, progress),
+            "train": split_class(config, config.train_episodes, config.seed * 2, progress),
+            "validation": split_class(
+                config, config.validation_episodes, config.seed * 2 + 1, progress
+            ),
         }
-        write(out, splits, image_shape=tuple(config.image_shape), overwrite=overwrite, wait=wait)
+        write(out, splits, image_shape=image_shape, domain=domain, overwrite=overwrite, wait=wait)
     stats = {
         "config": config.to_dict(),
         "storage": storage,

@@ -634,3 +634,35 @@ def test_action_controls_round_trip():
     np.testing.assert_array_equal(held, a)
     clipped = A.next_target(a, np.full(14, 9.0, np.float32))
     np.testing.assert_allclose(clipped, C.ACTION_HIGH)
+
+
+@pytest.mark.slow
+def test_an_expert_run_becomes_a_dataset_episode_that_round_trips(tmp_path):
+    """aloha_generate.episode_from_run: one step per RECORD_EVERY ticks, the four views of the
+    world at its first tick, the target commanded at its last, steps-to-go per sub-step and
+    episode; the episode writes and reads back in both dataset layouts."""
+    from envs import aloha_generate as G
+    from vlp_jax import data
+
+    poses = np.asarray(A.sample_layout(jax.random.PRNGKey(3)))
+    ticks = 2 * G.RECORD_EVERY + 2  # 12 ticks -> steps at ticks 0, 5, 10
+    qpos0 = np.asarray(A.qpos_from(C.HOME_ACTION, poses))
+    qpos = np.repeat(qpos0[None], ticks + 1, axis=0)
+    action = np.repeat(C.HOME_ACTION[None], ticks, axis=0).copy()
+    action[:, 0] = np.linspace(0.0, 0.5, ticks)  # a distinct target at every tick
+    run = {"qpos": qpos, "action": action, "instruction": np.r_[[0] * 7, [1] * 5],
+           "texts": ["put the blue bowl in the red bowl", "put the green cup in the blue bowl"]}
+    ep = G.episode_from_run(run, T.GOAL_TEMPLATES[0], 7, (8, 12), 1)
+    assert ep["image"].shape == (3, 4, 8, 12, 3) and ep["image"].dtype == np.uint8
+    np.testing.assert_allclose(ep["action"][:, 0], action[[4, 9, 11], 0])
+    assert ep["instruction"] == [run["texts"][0], run["texts"][0], run["texts"][1]]
+    assert list(ep["steps_to_go_segment"]) == [1, 0, 0]
+    assert list(ep["steps_to_go_episode"]) == [2, 1, 0]
+    assert ep["joints"].shape == (3, 14) and ep["object_poses"].shape == (3, 6, 7)
+    for write in (data.write_dataset, data.write_flat):
+        path = str(tmp_path / write.__name__)
+        write(path, {"train": [ep], "validation": [ep]}, image_shape=(8, 12), domain=G.DOMAIN)
+        ds = data.load_flat(path, progress=False)
+        assert ds.domain == G.DOMAIN and ds.image.shape == (3, 4, 8, 12, 3)
+        np.testing.assert_array_equal(ds.image, ep["image"])
+        np.testing.assert_array_equal(ds.state["object_poses"], ep["object_poses"])

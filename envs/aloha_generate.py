@@ -1,0 +1,123 @@
+"""Expert episodes of the bimanual kitchen as dataset episodes (`envs.generate` writes them).
+
+One dataset step is `RECORD_EVERY` control ticks (0.1 s at 50 Hz): its observation is the world
+at the first tick (four views uint8 [4, H, W, 3], top, front, left wrist, right wrist; the arms'
+state [14] in the action's layout; the object poses [6, 7]) and its action [14] is the joint
+target the expert commanded at the last tick. Targets are absolute, so a policy that holds each
+predicted action for `RECORD_EVERY` ticks follows the expert's path (`AlohaEnv` steps at 50 Hz;
+`hold` repeats). The short instruction of a step is its sub-step's label ("put the green cup in
+the red bowl"); steps-to-go count dataset steps, within the sub-step and the episode.
+
+Only episodes the expert finished (all five placements) within the step budget are written, as
+for the tabletop: the value function regresses steps-to-go, which a failed episode does not define.
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+from collections.abc import Iterator
+
+import jax
+import numpy as np
+
+from envs import aloha_constants as C
+from envs import aloha_tasks as T
+from vlp_jax import data
+
+RECORD_EVERY = 5
+
+DOMAIN = data.Domain(
+    name="aloha_kitchen",
+    views=len(C.CAMERAS),
+    state={
+        "joints": (("observation", "joints"), np.float32, (C.ACTION_SIZE,)),
+        "object_poses": (("observation", "object_poses"), np.float32, (C.NUM_OBJECTS, 7)),
+    },
+    action_dim=C.ACTION_SIZE,
+    description=(
+        "Scripted-expert bimanual kitchen stacking (bowls, cups, utensils) for Video Language "
+        f"Planning; four views per step, one step = {RECORD_EVERY} control ticks at 50 Hz."
+    ),
+)
+
+
+@functools.cache
+def _renderer(image_shape: tuple[int, int], supersample: int):
+    from mujoco import mjx
+
+    from envs.aloha_render import render
+    from envs.aloha_scene import mj_model
+
+    sys = mjx.put_model(mj_model())
+    h, w = image_shape
+    return jax.jit(lambda qpos: render(sys, qpos, h, w, supersample))
+
+
+def record_steps(num_ticks: int) -> np.ndarray:
+    """Tick indices of the recorded steps of an episode of `num_ticks` control ticks."""
+    return np.arange(0, num_ticks, RECORD_EVERY)
+
+
+def episode_from_run(run: dict, goal: str, seed: int, image_shape, supersample: int) -> dict:
+    """A dataset episode (the flat dict `vlp_jax.data.write_dataset` takes, in DOMAIN) from one
+    `aloha_expert.run_episode` result: qpos [T + 1, nq], action [T, 14], instruction [T]."""
+    from envs import aloha as A
+
+    ticks = len(run["action"])
+    at = record_steps(ticks)  # [S]
+    last_tick = np.minimum(at + RECORD_EVERY, ticks) - 1  # [S]
+    qpos = run["qpos"][at]  # [S, nq]
+    segment = run["instruction"][at].astype(np.int32)  # [S]
+    steps = len(at)
+    seg_end = np.zeros(steps, np.int64)
+    boundaries = np.flatnonzero(np.diff(segment)) + 1
+    for s, e in zip(np.r_[0, boundaries], np.r_[boundaries, steps] - 1, strict=True):
+        seg_end[s : e + 1] = e
+    after = run["qpos"][np.minimum(at + RECORD_EVERY, ticks)]  # the world after each step
+    reward, _ = jax.vmap(T.score)(np.asarray(A.object_poses(after)))
+    images = np.asarray(_renderer(tuple(image_shape), supersample)(qpos))  # [S, 4, H, W, 3]
+    is_terminal = np.zeros(steps, bool)
+    is_terminal[-1] = True
+    return {
+        "image": images,
+        "joints": np.asarray(A.joints_from_qpos(qpos), np.float32),
+        "object_poses": np.asarray(A.object_poses(qpos), np.float32),
+        "action": run["action"][last_tick].astype(np.float32),
+        "reward": np.asarray(reward, np.float32),
+        "instruction": [run["texts"][i] for i in segment],
+        "goal": goal,
+        "segment_index": segment,
+        "steps_to_go_segment": (seg_end - np.arange(steps)).astype(np.int32),
+        "steps_to_go_episode": (steps - 1 - np.arange(steps)).astype(np.int32),
+        "is_terminal": is_terminal,
+        "task": T.TASK,
+        "seed": int(seed),
+        "success": True,
+    }
+
+
+def episodes(config, num_episodes: int, seed: int, stats: dict) -> Iterator[dict]:
+    """`num_episodes` finished expert episodes of the kitchen, from layouts drawn from seeds
+    seed * 1_000_003 + k (k = 0, 1, ...), on MuJoCo's C engine; `stats` counts the attempts."""
+    from envs import aloha as A
+    from envs.aloha_expert import run_episode
+
+    engine = A.CEngine(num_threads=1)
+    written = 0
+    for k in itertools.count():
+        if written == num_episodes:
+            return
+        episode_seed = seed * 1_000_003 + k
+        key = jax.random.PRNGKey(episode_seed)
+        poses = np.asarray(A.sample_layout(key))
+        run = run_episode(poses, engine)
+        stats["attempted"] += 1
+        if float(run["reward"][-1]) < 100.0 or len(run["action"]) > config.max_steps:
+            continue
+        stats["solved"] += 1
+        goal = T.GOAL_TEMPLATES[episode_seed % len(T.GOAL_TEMPLATES)]
+        yield episode_from_run(
+            run, goal, episode_seed, tuple(config.image_shape), config.supersample
+        )
+        written += 1

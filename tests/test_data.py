@@ -64,17 +64,22 @@ def flat(dataset):
     return data.load_flat(dataset, "train", progress=False)
 
 
+def assert_same_episode(want, got):
+    """Every key of the written episode `want` reads back in `got` with its dtype and values."""
+    for key, value in want.items():
+        if isinstance(value, np.ndarray):
+            assert got[key].dtype == value.dtype, key
+            np.testing.assert_array_equal(got[key], value, err_msg=key)
+        else:
+            assert got[key] == value, key
+
+
 def test_round_trip_is_exact(dataset, episodes):
     for split in ("train", "validation"):
         reader = data.open_dataset(dataset, split)
         assert len(reader) == len(episodes[split])
         for want, got in zip(episodes[split], reader, strict=True):
-            for key, value in want.items():
-                if isinstance(value, np.ndarray):
-                    assert got[key].dtype == value.dtype, key
-                    np.testing.assert_array_equal(got[key], value, err_msg=key)
-                else:
-                    assert got[key] == value, key
+            assert_same_episode(want, got)
             length = len(want["image"])
             assert got["num_steps"] == length
             np.testing.assert_array_equal(got["is_first"], np.arange(length) == 0)
@@ -506,12 +511,7 @@ def test_a_domain_dataset_reads_back_equal_in_both_layouts(
         assert reader.domain == KITCHEN and reader.image_shape == (4, KH, KW, 3)
         for want, got in zip(eps, reader, strict=True):
             assert not set(data.TABLETOP.state) & set(got)
-            for key, value in want.items():
-                if isinstance(value, np.ndarray):
-                    assert got[key].dtype == value.dtype, key
-                    np.testing.assert_array_equal(got[key], value, err_msg=key)
-                else:
-                    assert got[key] == value, key
+            assert_same_episode(want, got)
     loaded = data.load_flat(flat, progress=False)
     assert_same_flat(loaded, kitchen_flat)
     assert_same_flat(data.load_flat(rlds, progress=False), kitchen_flat)

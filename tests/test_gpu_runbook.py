@@ -38,6 +38,7 @@ def allowed():
     return image | wheels | PROVIDED
 
 
+@pytest.mark.slow
 def test_gpu_entry_points_load_only_what_the_gpu_machine_has(allowed):
     report = json.loads(imports_tool("modules"))
     loaded = {canonical(d) for dists in report.values() for d in dists}

@@ -179,6 +179,7 @@ def test_restore_params_on_another_topology(reference):
     assert int(step) == 12 and float(total) == pytest.approx(float(np.asarray(w1).sum()))
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_to_identical_params(reference, tmp_path):
     ref_dir, ref_final = reference
     workdir = str(tmp_path / "killed")
@@ -197,6 +198,7 @@ def test_killed_run_resumes_to_identical_params(reference, tmp_path):
     assert steps == sorted(steps)  # records of the killed run past the resumed step are dropped
 
 
+@pytest.mark.slow
 def test_run_killed_before_its_first_checkpoint_starts_clean(tmp_path):
     workdir = str(tmp_path / "early")
     proc = run_and_kill(workdir, 2)

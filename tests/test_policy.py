@@ -92,3 +92,28 @@ def test_bad_inputs_raise():
     for fn, message in cases:
         with pytest.raises(ValueError, match=message):
             fn()
+
+
+@pytest.mark.parametrize("kind", ["goal", "language"])
+def test_a_four_view_bimanual_policy(kind):
+    """The bimanual scene: 12-channel observations and goal images (4 views), 14-dim actions."""
+    config = experiments.network("tiny", MODEL[kind])
+    config.channels, config.action_dim = 12, 14
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.random((2, 24, 40, 12)), jnp.float32)  # [B, H, W, 12]
+    if kind == "language":
+        tok = Tokenizer.build(TEXTS)
+        config.vocab_size = tok.vocab_size
+        cond = jnp.asarray(tok.encode(TEXTS[:2], config.text_len))  # [B, L]
+        batch = {"image": x, "text": cond}
+    else:
+        cond = jnp.asarray(rng.random((2, 24, 40, 12)), jnp.float32)  # [B, H, W, 12]
+        batch = {"image": x, "goal_image": cond}
+    batch["action"] = jnp.asarray(rng.uniform(-0.2, 0.2, (2, 14)), jnp.float32)  # [B, 14]
+    params = policy.init(config, jax.random.key(0))
+    value, metrics = jax.jit(lambda p: policy.loss(p, config, batch, jax.random.key(1)))(params)
+    assert value.shape == () and np.isfinite(value) and np.isfinite(metrics["action_mae_m"])
+    u = jax.jit(lambda p, x, c: policy.act(p, config, x, c))(params, x, cond)
+    assert u.shape == (2, 14) and (jnp.abs(u) <= config.action_scale).all()
+    with pytest.raises(ValueError, match=r"image: expected shape \[B, 24, 40, 12\]"):
+        policy.act(params, config, x[..., :3], cond)

@@ -230,3 +230,30 @@ def test_load_rejects_checkpoints_that_do_not_match_the_code(tmp_path):
     _fake_checkpoint(tmp_path / "other" / "vlm", code, params, model_name="video")
     with pytest.raises(checkpoint.ConfigMismatchError, match="model_name 'video'"):
         bundle.load_model(tmp_path / "other", "vlm")
+
+
+def test_a_saved_config_loads_with_or_without_its_channels(tmp_path):
+    """`channels` is optional: a model saved without it (every one trained before it existed,
+    bundles/cpu among them) loads as the 3-channel model it was; one saved with it loads too,
+    and its params must fit its channels."""
+    import ml_collections
+
+    from vlp_jax.models import layers
+
+    assert all(registry.get(m).optional_keys == {"channels": 3} for m in registry.MODEL_NAMES)
+
+    def zeros(config):
+        shapes = jax.eval_shape(lambda: vlm_model.init(config, jax.random.key(0)))
+        return jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes)
+
+    rgb = experiments.load("tiny").models.vlm.model
+    views = ml_collections.ConfigDict(rgb.to_dict() | {"channels": 6})
+    assert "channels" not in rgb
+    for name, config, params in [("rgb", rgb, zeros(rgb)), ("views", views, zeros(views))]:
+        _fake_checkpoint(tmp_path / name / "vlm", config.to_dict(), params)
+        loaded = bundle.load_model(tmp_path / name, "vlm")
+        assert loaded.config.to_dict() == config.to_dict(), name
+        assert layers.channels(loaded.config) == layers.channels(config), name
+    _fake_checkpoint(tmp_path / "mismatch" / "vlm", views.to_dict(), zeros(rgb))
+    with pytest.raises(checkpoint.ConfigMismatchError, match=r"reshaped \['image_encoder"):
+        bundle.load_model(tmp_path / "mismatch", "vlm")

@@ -1,5 +1,5 @@
 """Video diffusion model: configs, sampler contract, overfitting a batch, SR stage, input checks,
-clip metrics."""
+clip metrics, multi-view (12-channel) clips."""
 
 import jax
 import jax.numpy as jnp
@@ -9,7 +9,7 @@ import pytest
 
 import configs as experiments
 from vlp_jax import metrics
-from vlp_jax.models import superres, video
+from vlp_jax.models import layers, superres, video
 
 N, L = 2, 6
 
@@ -41,10 +41,10 @@ def _perturbed(params, scale=0.05):
 
 def _batch(config, batch=N):
     k1, k2 = jax.random.split(jax.random.key(2))
-    h, w = config.height, config.width
+    h, w, c = config.height, config.width, layers.channels(config)
     return {
-        "first_frame": jax.random.uniform(k1, (batch, h, w, 3)),  # [B, H, W, 3]
-        "clip": jax.random.uniform(k2, (batch, config.frames, h, w, 3)),  # [B, S, H, W, 3]
+        "first_frame": jax.random.uniform(k1, (batch, h, w, c)),  # [B, H, W, C]
+        "clip": jax.random.uniform(k2, (batch, config.frames, h, w, c)),  # [B, S, H, W, C]
         "text": jnp.array([[1, 5, 6, 7, 2, 0], [1, 8, 9, 2, 0, 0]][:batch], jnp.int32),  # [B, L]
     }
 
@@ -237,3 +237,66 @@ def test_patch_transformer_residual_model_learns_and_samples():
     clips = video.sample(params, config, jax.random.key(1), first, batch["text"], 2, 2.0)
     assert clips.shape == batch["clip"].shape
     assert float(clips.min()) >= 0.0 and float(clips.max()) <= 1.0
+
+
+def _param_shapes(config):
+    params = jax.eval_shape(lambda: video.init(config, jax.random.key(0)))
+    leaves = jax.tree_util.tree_leaves_with_path(params)
+    return {jax.tree_util.keystr(path): x.shape for path, x in leaves}
+
+
+@pytest.mark.parametrize("arch", ["unet", "dit"])
+def test_four_views_are_generated_at_once_as_twelve_channels(arch):
+    """A 4-view scene (channels = 12): loss, sampler and FLOPs of both denoisers on 12-channel
+    clips, traced abstractly; only the layers that read or write pixels change shape, by the
+    factor of 4 (input: noisy clip + first frame, 2C = 24; output: C = 12)."""
+    make = {"unet": lambda: experiments.network("tiny", "video"), "dit": _small_dit_config}[arch]
+    rgb, views = make(), make()
+    views.channels = 12
+    assert layers.channels(rgb) == 3 and layers.channels(views) == 12
+    key = jax.random.key(0)
+    b = _batch(views, batch=1)
+    assert b["clip"].shape[-1] == 12
+    params = jax.eval_shape(lambda: video.init(views, key))
+    value, aux = jax.eval_shape(lambda p: video.loss(p, views, b, key), params)
+    clips = jax.eval_shape(
+        lambda p: video.sample(p, views, key, b["first_frame"], b["text"], 2, 2.0), params
+    )
+    assert value.shape == () and "v_mse" in aux and clips.shape == b["clip"].shape
+    three, twelve = _param_shapes(rgb), _param_shapes(views)
+    assert three.keys() == twelve.keys()
+    changed = {k for k in three if three[k] != twelve[k]}
+    assert len(changed) == 3  # the input layer's kernel, the output layer's kernel and bias
+    for k in changed:
+        assert np.prod(twelve[k]) == 4 * np.prod(three[k]), k
+    with pytest.raises(ValueError, match=r"shape \[B, 24, 40, 12\]"):
+        video.sample(params, views, key, b["first_frame"][..., :3], b["text"], 2, 2.0)
+    with pytest.raises(ValueError, match=r"shape \[B, 4, 24, 40, 12\]"):
+        video.loss(params, views, {**b, "clip": b["clip"][..., :6]}, key)
+    flops = video.flops_per_sample(views)
+    assert flops > video.flops_per_sample(rgb)
+    if arch == "unet":  # the first and last 3x3 convs alone, over every pixel of every frame
+        pixels = views.frames * views.height * views.width
+        assert flops > 2 * pixels * 9 * (24 * views.base_width + views.base_width * 12)
+
+
+def test_superres_of_twelve_channel_clips_traces():
+    sr = experiments.network("tiny", "superres")
+    sr.channels = 12
+    key = jax.random.key(0)
+    low = jnp.zeros((1, sr.frames, sr.low_height, sr.low_width, 12))  # [1, S, h, w, 12]
+    high = jnp.zeros((1, sr.frames, sr.height, sr.width, 12))  # [1, S, 2h, 2w, 12]
+    text = jnp.array([[1, 5, 2]], jnp.int32)
+    params = jax.eval_shape(lambda: superres.sr_init(sr, key))
+    batch = {"low_clip": low, "clip": high, "text": text}
+    value, _ = jax.eval_shape(lambda p: superres.sr_loss(p, sr, batch, key), params)
+    out = jax.eval_shape(lambda p: superres.sr_sample(p, sr, key, low, text, 2, 1.0), params)
+    assert value.shape == () and out.shape == high.shape
+
+
+@pytest.mark.parametrize("bad", [0, 4, 3.0, True])
+def test_channels_must_be_whole_views(bad):
+    config = experiments.network("tiny", "video")
+    config.channels = bad
+    with pytest.raises(ValueError, match="channels must be 3 per view"):
+        layers.channels(config)

@@ -184,7 +184,7 @@ def load_model(workdir, name: str) -> TrainedModel:
     except ValueError as e:
         raise checkpoint.ConfigMismatchError(f"checkpoint at {where}: {e}") from e
     missing = sorted(required - _flat_keys(saved["model"]))
-    unknown = sorted(_flat_keys(saved["model"]) - required)
+    unknown = sorted(_flat_keys(saved["model"]) - required - set(spec.optional_keys))
     if missing or unknown:
         raise checkpoint.ConfigMismatchError(
             f"model config saved at {where} does not match the code's: keys missing "

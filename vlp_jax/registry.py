@@ -3,6 +3,7 @@
     from vlp_jax import registry
     spec = registry.get("lang_policy")    # a Model: module, kind, text, trainer, make target
     spec.required_keys(config.model)       # the keys its network reads
+    spec.optional_keys                     # keys it reads where present, with their defaults
     registry.names(group="baselines")      # ("unipi", "lang_policy", "lang_policy_short")
 
 A name is also the model's sub-directory of a training workdir and its `config.model_name`.
@@ -57,6 +58,12 @@ class Model:
         """The dotted keys the model's network reads from `config` (its experiment's
         `models.<name>.model`); the loaders compare a saved config against them."""
         return self.module.required_keys(config)
+
+    @property
+    def optional_keys(self) -> dict[str, object]:
+        """The dotted keys the network reads where a config has them, with the value it takes
+        where one has not (the module's OPTIONAL_KEYS); a saved config may hold them or not."""
+        return dict(self.module.OPTIONAL_KEYS)
 
 
 _MODELS = (

@@ -59,8 +59,8 @@ class VideoDiT(nn.Module):
 
     @nn.compact
     def __call__(self, x_t, cond_frames, t, text_emb, text_mask, cond_mask):
-        # x_t [B, S, H, W, 3], cond_frames [B, S, H, W, Cc], t [B] in [0, 1],
-        # text_emb [B, L, Dt], text_mask [B, L] bool, cond_mask [B] bool -> v [B, S, H, W, 3] f32
+        # x_t [B, S, H, W, C], cond_frames [B, S, H, W, Cc], t [B] in [0, 1],
+        # text_emb [B, L, Dt], text_mask [B, L] bool, cond_mask [B] bool -> v [B, S, H, W, C] f32
         b, frames, height, width, out_ch = x_t.shape
         ph, pw = self.patch
         d = self.width
@@ -71,7 +71,7 @@ class VideoDiT(nn.Module):
         pooled, context, context_mask = text_condition(self, text_emb, text_mask, cond_mask)
         cond = nn.swish(temb + dense(d)(pooled))  # [B, D]
 
-        x = jnp.concatenate([x_t, cond_frames], axis=-1).astype(self.dtype)  # [B, S, H, W, 3+Cc]
+        x = jnp.concatenate([x_t, cond_frames], axis=-1).astype(self.dtype)  # [B, S, H, W, C+Cc]
         x = dense(d)(patchify(x, ph, pw))  # [B, N, D], N = S * (H/ph) * (W/pw)
         x = x + clip_positions(frames, height // ph, width // pw, d).astype(self.dtype)[None]
 
@@ -90,5 +90,5 @@ class VideoDiT(nn.Module):
             )
         mod = dense(2 * d, kernel_init=zeros)(cond)  # [B, 2D]
         x = film(nn.LayerNorm(dtype=self.dtype)(x), mod)
-        x = dense(ph * pw * out_ch, kernel_init=zeros)(x)  # [B, N, ph*pw*3]
+        x = dense(ph * pw * out_ch, kernel_init=zeros)(x)  # [B, N, ph*pw*C]
         return unpatchify(x.astype(jnp.float32), frames, height, width, ph, pw)

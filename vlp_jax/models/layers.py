@@ -3,6 +3,10 @@ and the input checks every model's public functions make.
 
 All modules are Flax linen and take float inputs; converting uint8 images to float32 in [0, 1]
 happens in each model's public functions, not here. Key masks are bool [B, L] with True = attend.
+
+Images have C channels, 3 per camera view: a frame of V views is the views' RGB images
+concatenated along channels ([H, W, 3V], views in observation order), so every model reads a
+multi-view frame as one image. `channels(config)` is the C of a network config.
 """
 
 from __future__ import annotations
@@ -14,6 +18,20 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from vlp_jax.text import PAD
+
+# Network-config keys a config may omit, with the value an omitted key means. Every model family
+# reads them (each module's OPTIONAL_KEYS), and the bundle loader accepts a saved config with or
+# without them, so a model saved before a key existed loads and behaves as it did.
+OPTIONAL_KEYS = {"channels": 3}  # image channels per frame: 3 per RGB view
+
+
+def channels(config) -> int:
+    """The image channels C per frame of a network config (3 where the config has no `channels`);
+    raises ValueError unless C is a positive multiple of 3 (whole RGB views)."""
+    c = config.get("channels", OPTIONAL_KEYS["channels"])
+    if isinstance(c, bool) or not isinstance(c, int) or c < 3 or c % 3:
+        raise ValueError(f"config.channels must be 3 per view (3, 6, ...), got {c!r}")
+    return c
 
 
 def attention_mask(
@@ -237,7 +255,7 @@ class ResBlock(nn.Module):
 
 
 class ImageEncoder(nn.Module):
-    """ResNet-style conv encoder: images [B, H, W, 3] -> (tokens [B, h*w, D], pooled [B, D]).
+    """ResNet-style conv encoder: images [B, H, W, C] -> (tokens [B, h*w, D], pooled [B, D]).
 
     Each entry of `stage_channels` is one stage of `blocks_per_stage` ResBlocks followed by a
     stride-2 downsampling, so h = H / 2**len(stage_channels) (rounded up), likewise w. Tokens carry
@@ -248,11 +266,14 @@ class ImageEncoder(nn.Module):
     stage_channels: Sequence[int] = (32, 64)
     blocks_per_stage: int = 1
     groups: int = 8
+    channels: int = 3  # C of the input images
 
     @nn.compact
     def __call__(self, images: jnp.ndarray):
-        if images.ndim != 4 or images.shape[-1] != 3:
-            raise ValueError(f"expected images [B, H, W, 3], got shape {images.shape}")
+        if images.ndim != 4 or images.shape[-1] != self.channels:
+            raise ValueError(
+                f"expected images [B, H, W, {self.channels}], got shape {images.shape}"
+            )
         if not jnp.issubdtype(images.dtype, jnp.floating):
             raise ValueError(f"expected float images in [0, 1], got dtype {images.dtype}")
         x = nn.Conv(self.stage_channels[0], (3, 3))(images * 2.0 - 1.0)  # [B, H, W, C0]
@@ -271,24 +292,29 @@ class ImageEncoder(nn.Module):
 
 
 def to_float_images(images) -> jnp.ndarray:
-    """uint8 images [..., H, W, 3] (environment/dataset side) -> float32 in [0, 1] (model side)."""
+    """uint8 images [..., H, W, C] (environment/dataset side) -> float32 in [0, 1] (model side)."""
     images = jnp.asarray(images)
     if images.dtype != jnp.uint8:
         raise ValueError(f"expected uint8 images, got dtype {images.dtype}")
     return images.astype(jnp.float32) / 255.0
 
 
-def check_images(images, image_size: Sequence[int], name: str = "images") -> None:
-    """Raises ValueError unless `images` is float [B, H, W, 3] with (H, W) == image_size."""
+def check_images(
+    images, image_size: Sequence[int], name: str = "images", channels: int = 3
+) -> None:
+    """Raises ValueError unless `images` is float [B, H, W, C] with (H, W) == image_size and
+    C == channels."""
     h, w = image_size
-    _check_float(images, (None, h, w, 3), name)
+    _check_float(images, (None, h, w, channels), name)
 
 
-def check_clips(clips, frames: int, image_size: Sequence[int], name: str = "clips") -> None:
-    """Raises ValueError unless `clips` is float [B, S, H, W, 3] with S == frames and (H, W) ==
-    image_size."""
+def check_clips(
+    clips, frames: int, image_size: Sequence[int], name: str = "clips", channels: int = 3
+) -> None:
+    """Raises ValueError unless `clips` is float [B, S, H, W, C] with S == frames, (H, W) ==
+    image_size and C == channels."""
     h, w = image_size
-    _check_float(clips, (None, frames, h, w, 3), name)
+    _check_float(clips, (None, frames, h, w, channels), name)
 
 
 def _check_float(x, shape: tuple[int | None, ...], name: str) -> None:

@@ -1,4 +1,5 @@
-"""Low-level policies that turn plans into 2-D end-effector actions (metres).
+"""Low-level policies that turn plans into actions of `config.action_dim` dimensions (on the
+tabletop, 2-D end-effector motions in metres).
 
 One module family, three kinds (`config.kind`):
   * "goal": goal-conditioned policy pi_c(x_t, x_goal) -> u_t that executes each plan frame
@@ -9,7 +10,9 @@ One module family, three kinds (`config.kind`):
     baseline (long-horizon goal) and the text-only-planner baseline (short-horizon instruction).
 
 Actions are regressed in units of `config.action_scale` metres with a tanh-bounded head, so the
-policy can never command more than `action_scale` per axis.
+policy can never command more than `action_scale` per axis. Images (observation and goal) are
+float32 [B, H, W, C] with C = `layers.channels(config)`: the views it reads, concatenated along
+channels.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ CONFIG_KEYS = (
     "vocab_size", "text_len", "width", "heads", "depth", "text_depth", "stage_channels",
     "blocks_per_stage",
 )
+OPTIONAL_KEYS = layers.OPTIONAL_KEYS  # keys a config may omit, and what omitting them means
 
 
 def required_keys(config: ml_collections.ConfigDict) -> set[str]:
@@ -51,7 +55,11 @@ class Policy(nn.Module):
         c = self.config
         if c.kind == "language":
             obs, _ = layers.ImageEncoder(
-                c.width, tuple(c.stage_channels), c.blocks_per_stage, name="obs_encoder"
+                c.width,
+                tuple(c.stage_channels),
+                c.blocks_per_stage,
+                channels=layers.channels(c),
+                name="obs_encoder",
             )(images)  # [B, N, D]
             text, text_mask = layers.TextEncoder(
                 c.vocab_size,
@@ -73,7 +81,7 @@ class Policy(nn.Module):
             # over the pair) learned only the zero action in the same budget.
             x = jnp.concatenate(
                 [images, condition, 0.5 + 0.5 * (condition - images)], axis=-1
-            ) * 2.0 - 1.0  # [B, H, W, 9]
+            ) * 2.0 - 1.0  # [B, H, W, 3C]
             for channels in (*c.stage_channels, c.stage_channels[-1]):
                 x = nn.relu(nn.Conv(channels, (3, 3))(x))  # [B, H, W, C]
             pooled = x.mean(axis=(1, 2))  # [B, C]
@@ -96,18 +104,19 @@ def _condition_key(config) -> str:
 def _check_inputs(config, images, condition) -> int:
     if config.kind not in KINDS:
         raise ValueError(f"config.kind must be one of {KINDS}, got {config.kind!r}")
-    layers.check_images(images, config.image_size, "image")
+    c = layers.channels(config)
+    layers.check_images(images, config.image_size, "image", c)
     if config.kind == "language":
         layers.check_tokens(condition, config.text_len, "text")
     else:
-        layers.check_images(condition, config.image_size, "goal_image")
+        layers.check_images(condition, config.image_size, "goal_image", c)
     return layers.check_batch(image=images, condition=condition)
 
 
 def init(config, rng) -> dict:
     """Parameters of the policy for `config` (a pytree)."""
     h, w = config.image_size
-    images = jnp.zeros((1, h, w, 3), jnp.float32)  # [1, H, W, 3]
+    images = jnp.zeros((1, h, w, layers.channels(config)), jnp.float32)  # [1, H, W, C]
     if config.kind == "language":
         condition = jnp.full((1, config.text_len), BOS, jnp.int32)  # [1, L]
     else:
@@ -120,7 +129,7 @@ def init(config, rng) -> dict:
 def loss(params, config, batch, rng, train: bool = True):
     """MSE on normalised actions (action / action_scale, clipped to [-1, 1]).
 
-    batch: image f32 [B, H, W, 3] in [0, 1]; goal_image f32 [B, H, W, 3] ("goal": the next plan
+    batch: image f32 [B, H, W, C] in [0, 1]; goal_image f32 [B, H, W, C] ("goal": the next plan
     frame, "inverse": x_{t+1}) or text int32 [B, L] ("language"); action f32 [B, action_dim] in
     metres. Returns (scalar, metrics).
     """
@@ -149,7 +158,7 @@ def loss(params, config, batch, rng, train: bool = True):
 
 
 def act(params, config, image, goal_image_or_tokens) -> jax.Array:
-    """Action f32 [M, action_dim] in metres for images [M, H, W, 3] f32 and goal images / tokens."""
+    """Action f32 [M, action_dim] in metres for images [M, H, W, C] f32 and goal images / tokens."""
     _check_inputs(config, image, goal_image_or_tokens)
     pred = Policy(config).apply({"params": params}, image, goal_image_or_tokens)
     return pred * config.action_scale

@@ -85,8 +85,8 @@ class VideoUNet(nn.Module):
 
     @nn.compact
     def __call__(self, x_t, cond_frames, t, text_emb, text_mask, cond_mask):
-        # x_t [B, S, H, W, 3], cond_frames [B, S, H, W, Cc], t [B] in [0, 1],
-        # text_emb [B, L, Dt], text_mask [B, L] bool, cond_mask [B] bool -> v [B, S, H, W, 3] f32
+        # x_t [B, S, H, W, C], cond_frames [B, S, H, W, Cc], t [B] in [0, 1],
+        # text_emb [B, L, Dt], text_mask [B, L] bool, cond_mask [B] bool -> v [B, S, H, W, C] f32
         b, frames, height, width, out_ch = x_t.shape
         emb_dim = 4 * self.base_width
         dense = lambda f: nn.Dense(f, dtype=self.dtype)  # noqa: E731
@@ -102,8 +102,8 @@ class VideoUNet(nn.Module):
         cond = temb + dense(emb_dim)(pooled)  # [B, E]
         cond = jnp.repeat(cond, frames, axis=0)  # [B*S, E], frame-major within each clip
 
-        h = jnp.concatenate([x_t, cond_frames], axis=-1)  # [B, S, H, W, 3+Cc]
-        h = h.reshape(b * frames, height, width, -1).astype(self.dtype)  # [B*S, H, W, 3+Cc]
+        h = jnp.concatenate([x_t, cond_frames], axis=-1)  # [B, S, H, W, C+Cc]
+        h = h.reshape(b * frames, height, width, -1).astype(self.dtype)  # [B*S, H, W, C+Cc]
         h = nn.Conv(self.base_width, (3, 3), dtype=self.dtype)(h)
         skips = [h]
         levels = len(self.channel_mult)

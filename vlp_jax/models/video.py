@@ -6,7 +6,9 @@ channels; the denoiser is the space-time U-Net of `vlp_jax.models.unet`, or for 
 the patch transformer of `vlp_jax.models.dit` (config.arch), same contract. The 2x
 super-resolution stage is `vlp_jax.models.superres`; what the stages share is
 `vlp_jax.models.video_stage`. Networks predict v (see `vlp_jax.diffusion`); pixels are in
-[-1, 1] inside, [0, 1] at the public functions.
+[-1, 1] inside, [0, 1] at the public functions. Frames have C = `layers.channels(config)`
+channels (3 per camera view, default 3): a multi-view scene generates all its views at once,
+concatenated along channels, as in the paper.
 
 Params are a plain pytree {"text_encoder": ..., "denoiser": ...}, float32; compute runs in
 `config.dtype`. Text is only ever dropped as a whole (cond_mask False -> learned null text), so
@@ -21,8 +23,10 @@ import jax.numpy as jnp
 import ml_collections
 
 from vlp_jax.flops import compiled_flops
-from vlp_jax.models import video_stage
+from vlp_jax.models import layers, video_stage
 from vlp_jax.models.layers import check_batch, check_clips, check_images, check_keys, check_tokens
+
+OPTIONAL_KEYS = layers.OPTIONAL_KEYS  # keys a config may omit, and what omitting them means
 
 
 def required_keys(config: ml_collections.ConfigDict) -> set[str]:
@@ -40,43 +44,43 @@ def init(config: ml_collections.ConfigDict, rng: jax.Array) -> dict:
 def loss(params, config, batch, rng, train: bool = True):
     """Diffusion loss of the base stage -> (scalar, metrics dict).
 
-    batch: "first_frame" f32 [B, H, W, 3] in [0, 1], "clip" f32 [B, S, H, W, 3] in [0, 1] (the
+    batch: "first_frame" f32 [B, H, W, C] in [0, 1], "clip" f32 [B, S, H, W, C] in [0, 1] (the
     S frames after the first), "text" int32 [B, L]. With train=True the text is dropped (null
     text) with probability config.cond_drop.
     """
     video_stage.require_stage(config, "video")
     check_keys(batch, ("first_frame", "clip", "text"))
     first, clip, text = batch["first_frame"], batch["clip"], batch["text"]
-    size = (config.height, config.width)
-    check_images(first, size, "first_frame")
-    check_clips(clip, config.frames, size, "clip")
+    size, c = (config.height, config.width), layers.channels(config)
+    check_images(first, size, "first_frame", c)
+    check_clips(clip, config.frames, size, "clip", c)
     check_tokens(text, config.text.max_len, "text")
     check_batch(first_frame=first, clip=clip, text=text)
-    x0 = _to_model_space(config, clip, first)  # [B, S, H, W, 3]
+    x0 = _to_model_space(config, clip, first)  # [B, S, H, W, C]
     cond = jnp.broadcast_to((first.astype(jnp.float32) * 2.0 - 1.0)[:, None], x0.shape)
     return video_stage.loss(params, config, x0, cond, text, rng, train)
 
 
 def sample(params, config, rng, first_frames, text_tokens, num_steps: int, guidance: float):
-    """DDIM-sample clips f32 [N, S, H, W, 3] in [0, 1] following first_frames f32 [N, H, W, 3].
+    """DDIM-sample clips f32 [N, S, H, W, C] in [0, 1] following first_frames f32 [N, H, W, C].
 
     text_tokens int32 [N, L]. Deterministic for a key; jit-able with config and num_steps static
     (close over them); guidance 1.0 is a conditional-only sampler, > 1 is classifier-free
     guidance with both passes in one batched call.
     """
     video_stage.require_stage(config, "video")
-    s, h, w = config.frames, config.height, config.width
-    check_images(first_frames, (h, w), "first_frames")
+    s, h, w, c = config.frames, config.height, config.width, layers.channels(config)
+    check_images(first_frames, (h, w), "first_frames", c)
     check_tokens(text_tokens, config.text.max_len, "text_tokens")
     n = check_batch(first_frames=first_frames, text_tokens=text_tokens)
-    cond = (first_frames.astype(jnp.float32) * 2.0 - 1.0)[:, None]  # [N, 1, H, W, 3]
-    cond = jnp.broadcast_to(cond, (n, s, h, w, 3))  # [N, S, H, W, 3]
+    cond = (first_frames.astype(jnp.float32) * 2.0 - 1.0)[:, None]  # [N, 1, H, W, C]
+    cond = jnp.broadcast_to(cond, (n, s, h, w, c))  # [N, S, H, W, C]
     x0 = video_stage.sample(params, config, rng, cond, text_tokens, num_steps, guidance)
     return _from_model_space(config, x0, first_frames)
 
 
 def _to_model_space(config, clip, first):
-    """clip [B, S, H, W, 3], first [B, H, W, 3] in [0, 1] -> the diffused x0 [B, S, H, W, 3]."""
+    """clip [B, S, H, W, C], first [B, H, W, C] in [0, 1] -> the diffused x0 [B, S, H, W, C]."""
     x0 = clip.astype(jnp.float32) * 2.0 - 1.0
     if config.residual:  # the difference from the first frame, in the same [-1, 1] units
         x0 = x0 - (first.astype(jnp.float32) * 2.0 - 1.0)[:, None]
@@ -98,7 +102,8 @@ def flops_per_sample(config: ml_collections.ConfigDict) -> float:
     _, unet = video_stage.networks(config)
     params = jax.eval_shape(lambda: video_stage.init(config, jax.random.key(0)))
     f32 = jnp.float32
-    x = jax.ShapeDtypeStruct((1, config.frames, config.height, config.width, 3), f32)
+    clip = (1, config.frames, config.height, config.width, layers.channels(config))
+    x = jax.ShapeDtypeStruct(clip, f32)  # [1, S, H, W, C], the noisy clip and its conditioning
     emb = jax.ShapeDtypeStruct((1, config.text.max_len, config.text.width), f32)
     compiled = (
         jax.jit(unet.apply)

@@ -5,7 +5,8 @@ and DDIM sampler on clips in model space ([-1, 1]).
 The stages differ only in their conditioning frames, concatenated to every noisy frame along
 channels: `vlp_jax.models.video` (the base stage) conditions on the first frame,
 `vlp_jax.models.superres` on the bilinearly upsampled base clip. Their public functions check
-inputs and convert pixels; nothing here does.
+inputs and convert pixels; nothing here does. Frames have `layers.channels(config)` channels C
+(all views at once), the noise and the prediction too, so the denoiser reads 2C.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import jax.numpy as jnp
 import ml_collections
 
 from vlp_jax import diffusion
+from vlp_jax.models import layers
 from vlp_jax.models.dit import VideoDiT
 from vlp_jax.models.layers import TextEncoder
 from vlp_jax.models.unet import VideoUNet
@@ -138,14 +140,15 @@ def init(config: ml_collections.ConfigDict, rng: jax.Array) -> dict:
         side_h, side_w = config.dit.patch
     else:
         side_h = side_w = 2 ** (len(config.channel_mult) - 1)
-    x = jnp.zeros((1, 1, side_h, side_w, 3), jnp.float32)  # [1, S=1, side_h, side_w, 3]
+    # [1, S=1, side_h, side_w, C]: the input and output convolutions depend on C.
+    x = jnp.zeros((1, 1, side_h, side_w, layers.channels(config)), jnp.float32)
     t = jnp.zeros((1,), jnp.float32)
     net_params = jax.jit(unet.init)(k_unet, x, x, t, emb, mask, jnp.ones((1,), bool))["params"]
     return {"text_encoder": text_params, "denoiser": net_params}
 
 
 def loss(params, config, x0, cond_frames, text, rng, train: bool):
-    """v-prediction loss -> (scalar, metrics dict) of x0 and cond_frames [B, S, H, W, 3] in
+    """v-prediction loss -> (scalar, metrics dict) of x0 and cond_frames [B, S, H, W, C] in
     [-1, 1] with text int32 [B, L]; with train=True the text is dropped with probability
     config.cond_drop."""
     text_enc, unet = networks(config)
@@ -153,7 +156,7 @@ def loss(params, config, x0, cond_frames, text, rng, train: bool):
     b = x0.shape[0]
     # Stratified t (one draw per 1/B slice) lowers the variance of the batch loss.
     t = jnp.mod(jax.random.uniform(k_t, ()) + jnp.arange(b) / b, 1.0)  # [B]
-    noise = jax.random.normal(k_noise, x0.shape, jnp.float32)  # [B, S, H, W, 3]
+    noise = jax.random.normal(k_noise, x0.shape, jnp.float32)  # [B, S, H, W, C]
     x_t = diffusion.q_sample(x0, t, noise, config.logsnr_min, config.logsnr_max)
     if train:
         cond_mask = jax.random.uniform(k_drop, (b,)) >= config.cond_drop  # [B]
@@ -170,8 +173,8 @@ def loss(params, config, x0, cond_frames, text, rng, train: bool):
 
 
 def sample(params, config, rng, cond_frames, text, num_steps: int, guidance: float):
-    """DDIM with classifier-free guidance: cond_frames [N, S, H, W, 3] in [-1, 1], text int32
-    [N, L] -> x0 [N, S, H, W, 3] in model space."""
+    """DDIM with classifier-free guidance: cond_frames [N, S, H, W, C] in [-1, 1], text int32
+    [N, L] -> x0 [N, S, H, W, C] in model space."""
     text_enc, unet = networks(config)
     emb, mask = text_enc.apply({"params": params["text_encoder"]}, text)  # once, not per step
     n = cond_frames.shape[0]
@@ -191,7 +194,7 @@ def sample(params, config, rng, cond_frames, text, num_steps: int, guidance: flo
         )
 
     k_noise, k_steps = jax.random.split(rng)
-    x_T = jax.random.normal(k_noise, cond_frames.shape[:-1] + (3,), jnp.float32)
+    x_T = jax.random.normal(k_noise, cond_frames.shape, jnp.float32)  # [N, S, H, W, C]
     x0 = diffusion.ddim_sample(
         denoise_fn,
         x_T,

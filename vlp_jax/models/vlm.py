@@ -7,8 +7,10 @@ tokens:
     forcing to output the short-horizon instruction active at that step (the policy);
   * a value head regressing steps-to-go / `value_scale` (the planner ranks by its negation).
 
-Public functions take float32 images in [0, 1] and int32 tokens from `vlp_jax.text.Tokenizer`,
-and are pure, so the planner can jit and vmap through them.
+Public functions take float32 images [B, H, W, C] in [0, 1] (C = `layers.channels(config)`: the
+views it reads, concatenated along channels; for a multi-view scene the top and side views, the
+first channels of the frame, which `vlp_jax.bundle` hands it) and int32 tokens from
+`vlp_jax.text.Tokenizer`, and are pure, so the planner can jit and vmap through them.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ CONFIG_KEYS = (
     "value_scale", "value_loss_weight", "width", "heads", "text_depth", "fusion_depth",
     "decoder_depth", "stage_channels", "blocks_per_stage",
 )
+OPTIONAL_KEYS = layers.OPTIONAL_KEYS  # keys a config may omit, and what omitting them means
 
 
 def required_keys(config: ml_collections.ConfigDict) -> set[str]:
@@ -50,7 +53,7 @@ class VLM(nn.Module):
     def setup(self):
         c = self.config
         self.image_encoder = layers.ImageEncoder(
-            c.width, tuple(c.stage_channels), c.blocks_per_stage
+            c.width, tuple(c.stage_channels), c.blocks_per_stage, channels=layers.channels(c)
         )
         self.goal_encoder = layers.TextEncoder(
             c.vocab_size, c.width, c.text_depth, c.heads, c.goal_len, c.mlp_ratio, c.dropout
@@ -78,7 +81,7 @@ class VLM(nn.Module):
         self.value_out = nn.Dense(1)
 
     def encode(self, images, goal_tokens, train: bool = False):
-        """images [B, H, W, 3] f32, goal [B, Lg] -> fused [B, N, D], mask [B, N] bool."""
+        """images [B, H, W, C] f32, goal [B, Lg] -> fused [B, N, D], mask [B, N] bool."""
         img_tokens, _ = self.image_encoder(images)  # [B, h*w, D]
         goal_emb, goal_mask = self.goal_encoder(goal_tokens, train)  # [B, Lg, D], [B, Lg]
         x = jnp.concatenate(
@@ -115,7 +118,7 @@ def _check_config(config) -> None:
 
 
 def _check_inputs(config, images, goal_tokens) -> int:
-    layers.check_images(images, config.image_size, "images")
+    layers.check_images(images, config.image_size, "images", layers.channels(config))
     layers.check_tokens(goal_tokens, config.goal_len, "goal_tokens")
     return layers.check_batch(images=images, goal_tokens=goal_tokens)
 
@@ -124,7 +127,7 @@ def init(config, rng) -> dict:
     """Parameters of the VLM for `config` (a pytree)."""
     _check_config(config)
     h, w = config.image_size
-    images = jnp.zeros((1, h, w, 3), jnp.float32)  # [1, H, W, 3]
+    images = jnp.zeros((1, h, w, layers.channels(config)), jnp.float32)  # [1, H, W, C]
     goal = jnp.full((1, config.goal_len), BOS, jnp.int32)  # [1, Lg]
     action = jnp.full((1, config.action_len), BOS, jnp.int32)  # [1, La]
     # One compiled program instead of hundreds of eagerly dispatched ops.
@@ -134,7 +137,7 @@ def init(config, rng) -> dict:
 def loss(params, config, batch, rng, train: bool = True):
     """Token cross-entropy (teacher forcing) + value_loss_weight * MSE on steps_to_go/value_scale.
 
-    batch: image f32 [B, H, W, 3] in [0, 1], goal int32 [B, Lg], action_text int32 [B, La]
+    batch: image f32 [B, H, W, C] in [0, 1], goal int32 [B, Lg], action_text int32 [B, La]
     (BOS ... EOS PAD), steps_to_go f32 [B]. Returns (scalar, metrics).
     """
     layers.check_keys(batch, ("image", "goal", "action_text", "steps_to_go"))
@@ -281,7 +284,7 @@ def flops_per_sample(config, mode: str = "train", batch_size: int = 8) -> float:
         raise ValueError(f"mode must be 'train', 'value' or 'sample', got {mode!r}")
     h, w = config.image_size
     params = jax.eval_shape(lambda: init(config, jax.random.key(0)))
-    images = jax.ShapeDtypeStruct((batch_size, h, w, 3), jnp.float32)
+    images = jax.ShapeDtypeStruct((batch_size, h, w, layers.channels(config)), jnp.float32)
     goal = jax.ShapeDtypeStruct((batch_size, config.goal_len), jnp.int32)
     key = jax.eval_shape(lambda: jax.random.key(0))
     if mode == "train":

@@ -37,12 +37,12 @@ def _jitted(propose_fn, video_fn, value_fn):
 
 
 def _plan_one(bundle: Bundle, image, goal, key, config: PlanConfig) -> dict:
-    """One problem: image f32 [h, w, 3], goal int32 [1, Lg], key a typed key -> raw outputs."""
+    """One problem: image f32 [h, w, C], goal int32 [1, Lg], key a typed key -> raw outputs."""
     propose, video, value = _jitted(bundle.propose_fn, bundle.video_fn, bundle.value_fn)
     params = bundle.params
     B, A, D, H = config.beams, config.text_branch, config.video_branch, config.horizon
 
-    def value_of(frame):  # [h, w, 3] -> np.float32
+    def value_of(frame):  # [h, w, C] -> np.float32
         return np.float32(value(params, frame[None], goal)[0])
 
     initial = value_of(image) if config.use_value else np.float32(np.nan)
@@ -94,7 +94,7 @@ def _plan_one(bundle: Bundle, image, goal, key, config: PlanConfig) -> dict:
                         actions[a][None],
                         config.ddim_steps,
                         config.guidance,
-                    )[0]  # [S, h, w, 3]
+                    )[0]  # [S, h, w, C]
                     clips.append(clip)
                     values.append(value_of(clip[-1]) if config.use_value else np.float32(np.nan))
             discarded = [False] * (A * D)

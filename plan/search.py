@@ -41,9 +41,9 @@ class Plan:
     """A video plan and its search tree (numpy arrays; strings in lists / object arrays).
 
     Shapes: N problems, H horizon steps, B beams, A text branch, D video branch, S clip length,
-    La action tokens, image h x w."""
+    La action tokens, image h x w with C channels (the bundle's; 3 per camera view)."""
 
-    video: np.ndarray  # uint8 [N, 1 + H * S, h, w, 3], first frame + the chosen beam's clips
+    video: np.ndarray  # uint8 [N, 1 + H * S, h, w, C], first frame + the chosen beam's clips
     text: list[list[str]]  # N x H sub-plan of the chosen beam
     values: np.ndarray  # f32 [N, H], value of the chosen beam after each step (NaN without values)
     best_beam: np.ndarray  # int32 [N], the beam slot returned
@@ -61,7 +61,7 @@ class Plan:
     beam_values: np.ndarray  # f32 [N, H, B], beam values after appending, before replacement
     replaced: np.ndarray  # bool [N, H, B], beam overwritten by a copy of the best after step t
     initial_values: np.ndarray  # f32 [N], value of the first image (NaN without values)
-    tree_clips: np.ndarray | None  # uint8 [N, H, B, A, D, S, h, w, 3] when keep_tree_clips
+    tree_clips: np.ndarray | None  # uint8 [N, H, B, A, D, S, h, w, C] when keep_tree_clips
 
 
 def frames_to_uint8(frames: jax.Array) -> jax.Array:
@@ -109,7 +109,7 @@ def select(values: jax.Array, beam_value: jax.Array, value_clip: float):
 
 
 def prepare_inputs(bundle: Bundle, images, goals: Sequence[str], config: PlanConfig):
-    """Checks everything plan() receives. Returns images f32 [N, h, w, 3] in [0, 1] and goal tokens
+    """Checks everything plan() receives. Returns images f32 [N, h, w, C] in [0, 1] and goal tokens
     int32 [N, Lg] as numpy arrays. Raises ValueError saying what was expected and what came."""
     if not isinstance(config, PlanConfig):
         raise ValueError(f"config must be a PlanConfig, got {type(config).__name__}")
@@ -118,10 +118,11 @@ def prepare_inputs(bundle: Bundle, images, goals: Sequence[str], config: PlanCon
         raise ValueError(f"bundle must be a vlp_jax.bundle.Bundle, got {type(bundle).__name__}")
     bundle.validate(need_value=config.use_value)
     images = np.asarray(images)
-    h, w = bundle.image_shape
-    if images.ndim != 4 or images.shape[1:] != (h, w, 3):
+    h, w, c = *bundle.image_shape, bundle.channels
+    if images.ndim != 4 or images.shape[1:] != (h, w, c):
         raise ValueError(
-            f"images must be [N, {h}, {w}, 3] (the bundle's image_shape), got {images.shape}"
+            f"images must be [N, {h}, {w}, {c}] (the bundle's image_shape and channels), "
+            f"got {images.shape}"
         )
     if images.dtype == np.uint8:
         images = images.astype(np.float32) / 255.0
@@ -165,18 +166,18 @@ def _program(propose_fn, video_fn, value_fn, clip_len: int, config: PlanConfig, 
         spec = P(None, DATA_AXIS) if chunked else P(DATA_AXIS)
         return jax.lax.with_sharding_constraint(x, NamedSharding(mesh, spec))
 
-    def propose_row(params, key, image, goal):  # image [h, w, 3], goal [Lg] -> [La]
+    def propose_row(params, key, image, goal):  # image [h, w, C], goal [Lg] -> [La]
         out = propose_fn(params, key, image[None], goal[None], config.temperature)
         if out.ndim != 2 or out.shape[0] != 1:
             raise ValueError(f"propose_fn returned shape {out.shape}, expected [M, La]")
         return out[0].astype(jnp.int32)
 
-    def video_row(params, key, first, action):  # first [h, w, 3], action [La] -> [S, h, w, 3]
+    def video_row(params, key, first, action):  # first [h, w, C], action [La] -> [S, h, w, C]
         out = video_fn(params, key, first[None], action[None], config.ddim_steps, config.guidance)
         _check_shape("video_fn", out, (1, S) + first.shape)
         return out[0].astype(jnp.float32)
 
-    def videos(params, keys, firsts, actions):  # keys [M], firsts [M, h, w, 3], actions [M, La]
+    def videos(params, keys, firsts, actions):  # keys [M], firsts [M, h, w, C], actions [M, La]
         m = firsts.shape[0]
         rows = jax.vmap(video_row, in_axes=(None, 0, 0, 0))
         chunk = config.max_candidates_per_call
@@ -193,16 +194,16 @@ def _program(propose_fn, video_fn, value_fn, clip_len: int, config: PlanConfig, 
         )
         return out.reshape((num_chunks * chunk,) + out.shape[2:])[:m]
 
-    def values_of(params, images, goals):  # images [M, h, w, 3], goals [M, Lg] -> [M]
+    def values_of(params, images, goals):  # images [M, h, w, C], goals [M, Lg] -> [M]
         out = value_fn(params, shard(images), shard(goals))
         _check_shape("value_fn", out, images.shape[:1])
         return out.astype(jnp.float32)
 
     def program(params, images, goal_tokens, keys):
-        # images [N, h, w, 3] f32, goal_tokens [N, Lg] int32, keys [N]
-        n, hh, ww, _ = images.shape
+        # images [N, h, w, C] f32, goal_tokens [N, Lg] int32, keys [N]
+        n = images.shape[0]
         lg = goal_tokens.shape[-1]
-        frame = (hh, ww, 3)
+        frame = images.shape[1:]  # (h, w, C)
         if config.use_value:
             initial = values_of(params, images, goal_tokens)  # [N]
         else:
@@ -213,9 +214,9 @@ def _program(propose_fn, video_fn, value_fn, clip_len: int, config: PlanConfig, 
             )
         ).shape[-1]
         carry = dict(
-            last=jnp.broadcast_to(images[:, None], (n, B) + frame),  # [N, B, h, w, 3]
+            last=jnp.broadcast_to(images[:, None], (n, B) + frame),  # [N, B, h, w, C]
             value=jnp.broadcast_to(initial[:, None], (n, B)),  # [N, B]
-            frames=jnp.zeros((n, B, H * S) + frame, jnp.uint8),  # [N, B, H*S, h, w, 3]
+            frames=jnp.zeros((n, B, H * S) + frame, jnp.uint8),  # [N, B, H*S, h, w, C]
             tokens=jnp.zeros((n, B, H, la), jnp.int32),  # [N, B, H, La]
             values=jnp.full((n, B, H), jnp.nan, jnp.float32),  # [N, B, H]
             path_beam=jnp.zeros((n, B, H), jnp.int32),  # [N, B, H]
@@ -240,7 +241,7 @@ def _program(propose_fn, video_fn, value_fn, clip_len: int, config: PlanConfig, 
                 k_video.reshape(-1),
                 firsts.reshape((-1,) + frame),
                 actions_d.reshape(-1, la),
-            )  # [M = N*B*A*D, S, h, w, 3]
+            )  # [M = N*B*A*D, S, h, w, C]
             if config.use_value:
                 goals_m = jnp.broadcast_to(goal_tokens[:, None, None, None], (n, B, A, D, lg))
                 cand_values = values_of(params, clips[:, -1], goals_m.reshape(-1, lg))
@@ -255,7 +256,7 @@ def _program(propose_fn, video_fn, value_fn, clip_len: int, config: PlanConfig, 
                 kept = jnp.ones((n, B, A * D), bool)
                 discarded = jnp.zeros((n, B, A * D), bool)
                 forced = jnp.zeros((n, B), bool)
-            clips = clips.reshape((n, B, A * D, S) + frame)  # [N, B, A*D, S, h, w, 3]
+            clips = clips.reshape((n, B, A * D, S) + frame)  # [N, B, A*D, S, h, w, C]
             chosen = jnp.take_along_axis(clips, choice[:, :, None, None, None, None, None], 2)[
                 :, :, 0
             ]
@@ -309,7 +310,7 @@ def _program(propose_fn, video_fn, value_fn, clip_len: int, config: PlanConfig, 
         pick = lambda x: jnp.take_along_axis(x, best.reshape((n, 1) + (1,) * (x.ndim - 2)), 1)[:, 0]
         video = jnp.concatenate([frames_to_uint8(images)[:, None], pick(carry["frames"])], axis=1)
         return dict(
-            video=video,  # [N, 1 + H*S, h, w, 3]
+            video=video,  # [N, 1 + H*S, h, w, C]
             tokens=pick(carry["tokens"]),  # [N, H, La]
             values=pick(carry["values"]),  # [N, H]
             best_beam=best,
@@ -401,7 +402,8 @@ def plan(
     rng,
     devices: Sequence[jax.Device] | None = None,
 ) -> Plan:
-    """Plans for N problems at once: images [N, h, w, 3] (uint8, or f32 in [0, 1]), goals (N texts).
+    """Plans for N problems at once: images [N, h, w, C] (uint8, or f32 in [0, 1]; C the bundle's
+    channels), goals (N texts).
 
     `rng` is one key (split over the problems) or N keys, one per problem (then problem n's plan
     equals the plan of that problem alone with key rng[n]). The flat candidate axis is sharded over

@@ -4,7 +4,8 @@ The line world: an image's uniform pixel intensity is a 1-D position p in [0, 1]
 "push the block to k" asks for p = k / 10. Actions "move left|right j" move p by j * STEP; the video
 model interpolates from p to the moved position plus Gaussian noise drawn from its key; the value is
 -steps_to_go = -STEPS_PER_UNIT * |p - k / 10|. The policy samples (direction, j) with logits that
-prefer getting closer, at the given temperature.
+prefer getting closer, at the given temperature. Every channel holds p, so a line bundle of any
+`channels` (3 per view) makes the same plan in each view.
 
 `conv_bundle` keeps that policy and value but replaces the video model by a tiny real denoiser
 (two 3x3 convolutions of `width` channels, `num_steps` classifier-free-guided iterations) so a
@@ -52,16 +53,16 @@ def goal_text(target: int) -> str:
     return f"push the block to {target}"
 
 
-def render(position, image_shape=(24, 40)) -> jax.Array:
-    """positions [...] -> images f32 [..., H, W, 3] of uniform intensity."""
+def render(position, image_shape=(24, 40), channels: int = 3) -> jax.Array:
+    """positions [...] -> images f32 [..., H, W, C] of uniform intensity."""
     position = jnp.asarray(position, jnp.float32)
     return jnp.broadcast_to(
-        position[..., None, None, None], position.shape + tuple(image_shape) + (3,)
+        position[..., None, None, None], position.shape + tuple(image_shape) + (channels,)
     )
 
 
 def position_of(images) -> jax.Array:
-    """images [..., H, W, 3] -> positions [...]. Read from one pixel (line-world images are uniform)
+    """images [..., H, W, C] -> positions [...]. Read from one pixel (line-world images are uniform)
     rather than a mean, so that values are bit-exact however candidates are batched or sharded."""
     return images[..., 0, 0, 0]
 
@@ -90,7 +91,7 @@ def displacement_of(action_tokens) -> jax.Array:
 
 
 def propose_fn(params, rng, images, goal_tokens, temperature):
-    """[M, H, W, 3], [M, Lg] -> action tokens [M, 3]; closer moves are likelier."""
+    """[M, H, W, C], [M, Lg] -> action tokens [M, 3]; closer moves are likelier."""
     tokens, deltas = _moves()
     position, target = position_of(images), target_of(goal_tokens)  # [M], [M]
     distance = jnp.abs(position[:, None] + deltas[None] - target[:, None])  # [M, 6]
@@ -99,43 +100,50 @@ def propose_fn(params, rng, images, goal_tokens, temperature):
     return tokens[choice]
 
 
-def _interpolate(start, end, clip_len: int, image_shape) -> jax.Array:
-    """start, end [M] -> clips [M, S, H, W, 3] moving linearly, ending at `end`."""
+def _interpolate(start, end, clip_len: int, image_shape, channels: int) -> jax.Array:
+    """start, end [M] -> clips [M, S, H, W, C] moving linearly, ending at `end`."""
     frac = jnp.arange(1, clip_len + 1, dtype=jnp.float32) / clip_len  # [S]
     positions = start[:, None] + (end - start)[:, None] * frac[None]  # [M, S]
-    return render(positions, image_shape)
+    return render(positions, image_shape, channels)
 
 
-def make_line_video_fn(clip_len: int, image_shape=(24, 40), noise: float = NOISE):
+def make_line_video_fn(
+    clip_len: int, image_shape=(24, 40), noise: float = NOISE, channels: int = 3
+):
     def video_fn(params, rng, first_frames, action_tokens, num_steps, guidance):
-        """[M, H, W, 3], [M, 3] -> clips [M, S, H, W, 3] f32 in [0, 1]."""
+        """[M, H, W, C], [M, 3] -> clips [M, S, H, W, C] f32 in [0, 1]."""
         start = position_of(first_frames)
         jitter = noise * jax.random.normal(rng, start.shape)
         end = jnp.clip(start + displacement_of(action_tokens) + jitter, 0.0, 1.0)
-        return _interpolate(start, end, clip_len, image_shape)
+        return _interpolate(start, end, clip_len, image_shape, channels)
 
     return video_fn
 
 
 def value_fn(params, images, goal_tokens):
-    """[M, H, W, 3], [M, Lg] -> -steps_to_go [M]."""
+    """[M, H, W, C], [M, Lg] -> -steps_to_go [M]."""
     return -STEPS_PER_UNIT * jnp.abs(position_of(images) - target_of(goal_tokens))
 
 
 def line_bundle(
-    clip_len: int = 4, image_shape=(24, 40), noise: float = NOISE, goal_len: int = 8
+    clip_len: int = 4,
+    image_shape=(24, 40),
+    noise: float = NOISE,
+    goal_len: int = 8,
+    channels: int = 3,
 ) -> Bundle:
-    """The line world as a Bundle (no parameters)."""
+    """The line world as a Bundle (no parameters) on frames of `channels` channels."""
     return Bundle(
         params={},
         propose_fn=propose_fn,
-        video_fn=make_line_video_fn(clip_len, tuple(image_shape), noise),
+        video_fn=make_line_video_fn(clip_len, tuple(image_shape), noise, channels),
         value_fn=value_fn,
         tokenizer=StandInTokenizer(),
         goal_len=goal_len,
         image_shape=tuple(image_shape),
         clip_len=clip_len,
         configs={"stand_in": "line"},
+        channels=channels,
     )
 
 

@@ -303,3 +303,66 @@ def test_bench_counts_every_denoising_step():
     jaxpr = jax.make_jaxpr(program)(bundle.params, f32_images, goal_tokens, KEYS[:1]).jaxpr
     clips = config.horizon * config.beams * config.text_branch * config.video_branch
     assert matmul_flops(jaxpr) == clips * stand_in.conv_video_flops(4, 2, (8, 8), 5)
+
+
+def test_twelve_channel_frames_plan_as_the_reference_and_as_three(jitted):
+    """The line world on 4-view frames (12 channels, every one the position): the jitted planner
+    equals the reference and makes the 3-channel plan in each view."""
+    bundle = stand_in.line_bundle(clip_len=3, noise=0.1, channels=12)
+    images = np.concatenate([IMAGES] * 4, axis=-1)  # [2, 24, 40, 12]
+    p = plan(bundle, images, GOALS, CONFIG, KEYS)
+    assert p.video.shape == jitted.video.shape[:-1] + (12,)
+    assert_same_plan(p, plan_reference(bundle, images, GOALS, CONFIG, KEYS))
+    for v in range(4):
+        rgb = slice(3 * v, 3 * v + 3)
+        view = dataclasses.replace(p, video=p.video[..., rgb], tree_clips=p.tree_clips[..., rgb])
+        assert_same_plan(view, jitted)
+
+
+# A 4-view scene (top, front, left wrist, right wrist): frames of 12 channels.
+VIEWS_CONFIG = PlanConfig(
+    beams=2, text_branch=1, video_branch=2, horizon=2, ddim_steps=1, keep_tree_clips=True
+)
+VIEWS_GOALS = ["put the cup in the drawer", "stack the bowls"]
+VIEWS_IMAGES = np.random.default_rng(0).integers(0, 256, (2, 24, 40, 12), dtype=np.uint8)
+
+
+@pytest.fixture(scope="module")
+def four_view_bundle():
+    """Tiny random models of a 4-view scene: the video model makes 12-channel frames, the VLM
+    reads their first 6 (the top and front views)."""
+    import configs as experiments
+    from vlp_jax import bundle
+    from vlp_jax.models import video, vlm
+    from vlp_jax.text import Tokenizer
+
+    tokenizer = Tokenizer.build(VIEWS_GOALS + ["open the drawer", "pick up the cup"])
+    k_vlm, k_video = jax.random.split(jax.random.key(0))
+    vlm_config = experiments.network("tiny", "vlm")
+    vlm_config.vocab_size, vlm_config.channels = tokenizer.vocab_size, 6
+    video_config = experiments.network("tiny", "video")
+    video_config.text.vocab_size, video_config.channels = tokenizer.vocab_size, 12
+    return bundle.from_models(
+        vlm.init(vlm_config, k_vlm),
+        vlm_config,
+        video.init(video_config, k_video),
+        video_config,
+        tokenizer,
+    )
+
+
+@pytest.fixture(scope="module")
+def four_view_plan(four_view_bundle):
+    return plan(four_view_bundle, VIEWS_IMAGES, VIEWS_GOALS, VIEWS_CONFIG, KEYS)
+
+
+def test_a_four_view_bundle_plans_on_twelve_channel_frames(four_view_bundle, four_view_plan):
+    p, s = four_view_plan, four_view_bundle.clip_len
+    n, h, b, a, d = 2, VIEWS_CONFIG.horizon, VIEWS_CONFIG.beams, 1, VIEWS_CONFIG.video_branch
+    assert four_view_bundle.channels == 12
+    assert p.video.shape == (n, 1 + h * s, 24, 40, 12) and p.video.dtype == np.uint8
+    assert p.tree_clips.shape == (n, h, b, a, d, s, 24, 40, 12)
+    np.testing.assert_array_equal(p.video[:, 0], VIEWS_IMAGES)
+    assert np.isfinite(p.values).all() and np.isfinite(p.tree_values).all()
+    with pytest.raises(ValueError, match=r"images must be \[N, 24, 40, 12\]"):
+        plan(four_view_bundle, VIEWS_IMAGES[..., :3], VIEWS_GOALS, VIEWS_CONFIG, KEYS)

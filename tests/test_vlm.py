@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 import configs as experiments
-from vlp_jax.models import layers, vlm
+from vlp_jax import bundle
+from vlp_jax.models import layers, video, vlm
 from vlp_jax.text import BOS, EOS, PAD, Tokenizer
 
 GOALS = ["group the blocks by color", "put the blocks in a line", "move blocks to the top left"]
@@ -162,3 +163,43 @@ def test_flops_per_sample(config):
     assert vlm.flops_per_sample(config, "value", batch_size=2) > 1e5
     with pytest.raises(ValueError, match="mode"):
         vlm.flops_per_sample(config, "decode")
+
+
+def test_the_bundle_hands_the_vlm_the_views_it_reads(tok):
+    """A 4-view frame has 12 channels (top, front, left wrist, right wrist); the VLM reads the
+    first 6, the top and front views: the bundle's policy and value are the VLM's on those
+    channels, whatever the wrist views hold."""
+    key = jax.random.key(0)
+    config = experiments.network("tiny", "vlm")
+    config.vocab_size, config.channels = tok.vocab_size, 6
+    video_config = experiments.network("tiny", "video")
+    video_config.text.vocab_size, video_config.channels = tok.vocab_size, 12
+    params = vlm.init(config, key)
+    video_params = jax.eval_shape(lambda: video.init(video_config, key))  # shapes only
+    b = bundle.from_models(params, config, video_params, video_config, tok)
+    assert b.channels == 12 and b.image_shape == (24, 40)
+    vlm_params = {"vlm": b.params["vlm"]}  # all that propose_fn and value_fn read
+    rng = np.random.default_rng(0)
+    frames = jnp.asarray(rng.random((3, 24, 40, 12)), jnp.float32)  # [M, H, W, 12]
+    other_wrists = frames.at[..., 6:].set(jnp.asarray(rng.random((3, 24, 40, 6)), jnp.float32))
+    goal = jnp.asarray(tok.encode(GOALS, config.goal_len))
+    value_fn = jax.jit(b.value_fn)
+    value = value_fn(vlm_params, frames, goal)
+    steps = jax.jit(lambda p, x, g: vlm.predict_steps_to_go(p, config, x, g))
+    np.testing.assert_allclose(value, -steps(params, frames[..., :6], goal), rtol=1e-6)
+    np.testing.assert_array_equal(value_fn(vlm_params, other_wrists, goal), value)
+    propose = jax.jit(b.propose_fn, static_argnums=4)
+    actions = propose(vlm_params, jax.random.key(1), frames, goal, 1.0)
+    assert actions.shape == (3, config.action_len)
+    direct = vlm.sample_actions(
+        params, config, jax.random.key(1), frames[..., :6], goal, 1.0, config.action_len
+    )
+    np.testing.assert_array_equal(actions, direct)
+    np.testing.assert_array_equal(
+        propose(vlm_params, jax.random.key(1), other_wrists, goal, 1.0), actions
+    )
+    with pytest.raises(ValueError, match=r"images: expected shape \[B, 24, 40, 6\]"):
+        vlm.predict_steps_to_go(params, config, frames[..., :3], goal)
+    video_config.channels = 3
+    with pytest.raises(ValueError, match="the VLM reads 6 channels"):
+        bundle.from_models(params, config, video_params, video_config, tok)

@@ -2,16 +2,21 @@
 
 The planner depends only on this contract, so models can be swapped or replaced by stand-ins:
 
-  propose_fn(params, rng, images [M, H, W, 3] f32 in [0, 1], goal_tokens [M, Lg] int32,
+  propose_fn(params, rng, images [M, H, W, C] f32 in [0, 1], goal_tokens [M, Lg] int32,
              temperature: float) -> action_tokens [M, La] int32          (VLM policy)
-  video_fn(params, rng, first_frames [M, H, W, 3] f32, action_tokens [M, La] int32,
-           num_steps: int (static), guidance: float) -> clips [M, S, H, W, 3] f32 in [0, 1]
+  video_fn(params, rng, first_frames [M, H, W, C] f32, action_tokens [M, La] int32,
+           num_steps: int (static), guidance: float) -> clips [M, S, H, W, C] f32 in [0, 1]
                                                                           (video model; the S frames
                                                                            after the first)
-  value_fn(params, images [M, H, W, 3] f32, goal_tokens [M, Lg] int32) -> f32 [M]
+  value_fn(params, images [M, H, W, C] f32, goal_tokens [M, Lg] int32) -> f32 [M]
                                                                           (VLM value; higher is
                                                                            better: -steps_to_go)
   tokenizer.encode(list[str], max_len) -> int32 [B, L];  tokenizer.decode(int32 [B, L]) -> list[str]
+
+C is `Bundle.channels`, 3 per camera view (a multi-view frame is its views' RGB images
+concatenated along channels). Every function takes whole frames; one built by `from_models`
+hands each model the channels it reads: the video model all C, the VLM its first
+`layers.channels(vlm_config)` (the top and side views, which come first).
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ import jax.numpy as jnp
 import ml_collections
 
 from vlp_jax import checkpoint, registry
-from vlp_jax.models import video, vlm
+from vlp_jax.models import layers, video, vlm
 from vlp_jax.text import Tokenizer
 
 
@@ -43,6 +48,7 @@ class Bundle:
     image_shape: tuple[int, int]  # (H, W)
     clip_len: int  # S, frames generated after the first
     configs: dict[str, Any] = dataclasses.field(default_factory=dict)
+    channels: int = 3  # C of every frame, 3 per camera view
 
     def validate(self, need_value: bool = True) -> Bundle:
         """Raises ValueError naming the first missing or malformed part; returns self.
@@ -73,6 +79,8 @@ class Bundle:
             )
         if not (isinstance(self.clip_len, int) and self.clip_len >= 1):
             raise ValueError(f"bundle.clip_len must be a positive int, got {self.clip_len!r}")
+        if not (isinstance(self.channels, int) and self.channels >= 3 and self.channels % 3 == 0):
+            raise ValueError(f"bundle.channels must be 3 per view (3, 6, ...), got {self.channels}")
         return self
 
 
@@ -238,14 +246,22 @@ def load(workdir) -> Bundle:
 def from_models(vlm_params, vlm_config, video_params, video_config, tokenizer) -> Bundle:
     """Wires a VLM (policy + value) and a text-conditioned video model into the planner's Bundle.
 
-    Raises ValueError when the two disagree on image size or the action length exceeds the video
-    model's text length.
+    The bundle's frames have the video model's channels C; the VLM reads their first
+    `layers.channels(vlm_config)`. Raises ValueError when the two disagree on image size, the VLM
+    reads more channels than the frames have, or the action length exceeds the video model's text
+    length.
     """
     image_shape = tuple(int(s) for s in vlm_config.image_size)
     if image_shape != (video_config.height, video_config.width):
         raise ValueError(
             f"the VLM sees {image_shape} images, the video model makes "
             f"{(video_config.height, video_config.width)} frames; train both at one size"
+        )
+    channels, vlm_channels = layers.channels(video_config), layers.channels(vlm_config)
+    if vlm_channels > channels:
+        raise ValueError(
+            f"the VLM reads {vlm_channels} channels, the video model makes {channels}-channel "
+            f"frames"
         )
     if vlm_config.action_len > video_config.text.max_len:
         raise ValueError(
@@ -258,7 +274,7 @@ def from_models(vlm_params, vlm_config, video_params, video_config, tokenizer) -
             params["vlm"],
             vlm_config,
             rng,
-            images,
+            images[..., :vlm_channels],
             goal_tokens,
             temperature,
             vlm_config.action_len,
@@ -270,6 +286,7 @@ def from_models(vlm_params, vlm_config, video_params, video_config, tokenizer) -
         )
 
     def value_fn(params, images, goal_tokens):
+        images = images[..., :vlm_channels]  # the views the VLM reads
         return -vlm.predict_steps_to_go(params["vlm"], vlm_config, images, goal_tokens)
 
     return Bundle(
@@ -282,6 +299,7 @@ def from_models(vlm_params, vlm_config, video_params, video_config, tokenizer) -
         image_shape=image_shape,
         clip_len=int(video_config.frames),
         configs={"vlm": vlm_config, "video": video_config},
+        channels=channels,
     ).validate()
 
 

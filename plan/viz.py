@@ -1,4 +1,7 @@
-"""Pictures of a plan: a captioned GIF of the video plan and a PNG of the search tree (PIL only)."""
+"""Pictures of a plan: a captioned GIF of the video plan and a PNG of the search tree (PIL only).
+
+Frames of several camera views (3 channels each) are drawn as the views side by side.
+"""
 
 from __future__ import annotations
 
@@ -8,7 +11,7 @@ import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
 from plan.search import Plan
-from vlp_jax.viz import upscale, write_gif
+from vlp_jax.viz import upscale, views_side_by_side, write_gif
 
 _FONT = ImageFont.load_default()
 _CHOSEN = (40, 200, 60)  # border of the candidate each beam appended
@@ -55,7 +58,7 @@ def tree_image(plan: Plan, index: int = 0, scale: int = 3) -> np.ndarray:
     _check_index(plan, index)
     if plan.tree_clips is None:
         raise ValueError("plan has no tree clips (it was made with keep_tree_clips=False)")
-    clips = plan.tree_clips[index]  # [H, B, A, D, S, h, w, 3]
+    clips = views_side_by_side(plan.tree_clips[index])  # [H, B, A, D, S, h, V*w, 3]
     horizon, beams, text_branch, video_branch = clips.shape[:4]
     h, w = clips.shape[-3] * scale, clips.shape[-2] * scale
     label, pad, border, head = 22, 6, 3, 16

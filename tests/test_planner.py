@@ -366,3 +366,28 @@ def test_a_four_view_bundle_plans_on_twelve_channel_frames(four_view_bundle, fou
     assert np.isfinite(p.values).all() and np.isfinite(p.tree_values).all()
     with pytest.raises(ValueError, match=r"images must be \[N, 24, 40, 12\]"):
         plan(four_view_bundle, VIEWS_IMAGES[..., :3], VIEWS_GOALS, VIEWS_CONFIG, KEYS)
+
+
+def test_views_are_shown_side_by_side(four_view_plan, tmp_path):
+    from PIL import Image
+
+    from plan import viz
+    from vlp_jax.viz import grid, views_side_by_side
+
+    frames = np.zeros((2, 5, 24, 40, 12), np.uint8)  # [T, ..., H, W, 4 views * 3]
+    for v in range(4):
+        frames[..., 3 * v : 3 * v + 3] = (v * 60, v, 255 - v)
+    side = views_side_by_side(frames)
+    assert side.shape == (2, 5, 24, 160, 3)
+    for v in range(4):
+        assert (side[..., 40 * v : 40 * (v + 1), :] == (v * 60, v, 255 - v)).all()
+    rgb = np.arange(24 * 40 * 3, dtype=np.uint16).reshape(1, 24, 40, 3)
+    np.testing.assert_array_equal(views_side_by_side(rgb), rgb)  # one view: unchanged
+    with pytest.raises(ValueError, match="3 per view"):
+        views_side_by_side(np.zeros((24, 40, 4)))
+    assert grid(frames[0], cols=5).shape == (2 + 24 + 2, 2 + 5 * (160 + 2), 3)
+    scale = 2
+    gif = Image.open(viz.write_plan_gif(str(tmp_path / "plan.gif"), four_view_plan, 1, scale=scale))
+    assert gif.n_frames == four_view_plan.video.shape[1] and gif.size[0] == 4 * 40 * scale
+    tree = viz.tree_image(four_view_plan, 1, scale=scale)
+    assert tree.shape[1] > VIEWS_CONFIG.video_branch * 4 * 40 * scale

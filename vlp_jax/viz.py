@@ -1,4 +1,8 @@
-"""Images and videos a person looks at: captioned GIFs and frame grids (PIL only)."""
+"""Images and videos a person looks at: captioned GIFs and frame grids (PIL only).
+
+A frame of V camera views has 3V channels (the views' RGB images concatenated along channels);
+`grid` and `write_gif` show it as the V views side by side (`views_side_by_side`).
+"""
 
 from __future__ import annotations
 
@@ -19,6 +23,17 @@ def to_uint8(frames) -> np.ndarray:
     return (np.clip(frames, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
 
+def views_side_by_side(frames) -> np.ndarray:
+    """[..., H, W, 3V] -> [..., H, V * W, 3]: the V views of each frame left to right, in channel
+    order (a 3-channel frame comes back unchanged)."""
+    frames = np.asarray(frames)
+    *lead, h, w, c = frames.shape
+    if c % 3 or c == 0:
+        raise ValueError(f"expected frames [..., H, W, 3V] (3 per view), got {frames.shape}")
+    views = np.moveaxis(frames.reshape(*lead, h, w, c // 3, 3), -2, -3)  # [..., H, V, W, 3]
+    return views.reshape(*lead, h, (c // 3) * w, 3)
+
+
 def upscale(frame: np.ndarray, scale: int) -> np.ndarray:
     """Nearest-neighbour upscaling of [H, W, 3] so that 24x40 frames are visible."""
     return np.repeat(np.repeat(frame, scale, axis=0), scale, axis=1)
@@ -37,7 +52,8 @@ def caption(frame: np.ndarray, text: str, line_height: int = 12) -> np.ndarray:
 
 
 def grid(frames: np.ndarray, cols: int, pad: int = 2) -> np.ndarray:
-    """[N, H, W, 3] uint8 -> one image with `cols` columns."""
+    """[N, H, W, 3V] uint8 -> one image with `cols` columns, each frame's views side by side."""
+    frames = views_side_by_side(frames)  # [N, H, V*W, 3]
     n, h, w, c = frames.shape
     rows = -(-n // cols)
     out = np.full((rows * (h + pad) + pad, cols * (w + pad) + pad, c), 255, np.uint8)
@@ -57,11 +73,13 @@ def write_gif(
     fps: float = 8.0,
     scale: int = 8,
 ) -> str:
-    """Writes frames [T, H, W, 3] (uint8 or float in [0, 1]) as a looping GIF, with one caption per
-    frame if given ("\n" starts a new caption line). Returns the path."""
+    """Writes frames [T, H, W, 3V] (uint8 or float in [0, 1]) as a looping GIF, each frame's V
+    views side by side, with one caption per frame if given ("\n" starts a new caption line).
+    Returns the path."""
     frames = to_uint8(frames)
-    if frames.ndim != 4 or frames.shape[-1] != 3:
-        raise ValueError(f"write_gif expects frames [T, H, W, 3], got shape {frames.shape}")
+    if frames.ndim != 4:
+        raise ValueError(f"write_gif expects frames [T, H, W, 3V], got shape {frames.shape}")
+    frames = views_side_by_side(frames)  # [T, H, V*W, 3]
     if captions is not None and len(captions) != len(frames):
         raise ValueError(f"{len(captions)} captions for {len(frames)} frames")
     images = []

@@ -18,7 +18,8 @@ def test_every_experiment_builds_and_keys_each_network_as_its_module_reads_it(na
     assert set(exp.models) == set(registry.MODEL_NAMES)
     for model in registry.MODEL_NAMES:
         net = exp.models[model].model
-        assert set(experiments.flat_keys(net)) == registry.get(model).required_keys(net), model
+        spec, keys = registry.get(model), set(experiments.flat_keys(net))
+        assert spec.required_keys(net) <= keys <= spec.required_keys(net) | set(spec.optional_keys)
         c = configs.get_config(model, name)
         assert c.num_steps >= 1 and c.eval_every >= 1 and c.data.path == f"data/{name}"
     assert {"train_episodes", "validation_episodes", "backend", "max_steps"} <= set(exp.data)

@@ -184,15 +184,7 @@ def test_every_stage_and_architecture_traces_at_its_shapes(config):
             lambda p, c=c, b=b: video.sample(p, c, key, b["first_frame"], b["text"], 2, 2.0), params
         )
         assert value.shape == () and "v_mse" in aux and clips.shape == b["clip"].shape
-    sr = experiments.network("tiny", "superres")
-    low = jnp.zeros((1, sr.frames, sr.low_height, sr.low_width, 3))  # [1, S, h, w, 3]
-    high = jnp.zeros((1, sr.frames, sr.height, sr.width, 3))  # [1, S, 2h, 2w, 3]
-    text = jnp.array([[1, 5, 2]], jnp.int32)
-    params = jax.eval_shape(lambda: superres.sr_init(sr, key))
-    batch = {"low_clip": low, "clip": high, "text": text}
-    value, _ = jax.eval_shape(lambda p: superres.sr_loss(p, sr, batch, key), params)
-    out = jax.eval_shape(lambda p: superres.sr_sample(p, sr, key, low, text, 2, 1.0), params)
-    assert value.shape == () and out.shape == high.shape
+    _trace_superres(experiments.network("tiny", "superres"), 3)
 
 
 def _small_dit_config():
@@ -280,18 +272,23 @@ def test_four_views_are_generated_at_once_as_twelve_channels(arch):
         assert flops > 2 * pixels * 9 * (24 * views.base_width + views.base_width * 12)
 
 
-def test_superres_of_twelve_channel_clips_traces():
-    sr = experiments.network("tiny", "superres")
-    sr.channels = 12
+def _trace_superres(sr, channels: int) -> None:
+    """The super-resolution stage's loss and sampler trace at C-channel clips (shapes only)."""
     key = jax.random.key(0)
-    low = jnp.zeros((1, sr.frames, sr.low_height, sr.low_width, 12))  # [1, S, h, w, 12]
-    high = jnp.zeros((1, sr.frames, sr.height, sr.width, 12))  # [1, S, 2h, 2w, 12]
+    low = jnp.zeros((1, sr.frames, sr.low_height, sr.low_width, channels))  # [1, S, h, w, C]
+    high = jnp.zeros((1, sr.frames, sr.height, sr.width, channels))  # [1, S, 2h, 2w, C]
     text = jnp.array([[1, 5, 2]], jnp.int32)
     params = jax.eval_shape(lambda: superres.sr_init(sr, key))
     batch = {"low_clip": low, "clip": high, "text": text}
     value, _ = jax.eval_shape(lambda p: superres.sr_loss(p, sr, batch, key), params)
     out = jax.eval_shape(lambda p: superres.sr_sample(p, sr, key, low, text, 2, 1.0), params)
     assert value.shape == () and out.shape == high.shape
+
+
+def test_superres_of_twelve_channel_clips_traces():
+    sr = experiments.network("tiny", "superres")
+    sr.channels = 12
+    _trace_superres(sr, 12)
 
 
 @pytest.mark.parametrize("bad", [0, 4, 3.0, True])

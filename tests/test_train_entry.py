@@ -22,7 +22,7 @@ from plan.search import plan
 from train import __main__ as train_main
 from train import common, configs, export, video, vlm
 from train import policy as policy_train
-from vlp_jax import bundle, checkpoint, registry, text
+from vlp_jax import bundle, checkpoint, data, registry, text
 from vlp_jax.models import policy
 from vlp_jax.models import vlm as vlm_model
 
@@ -257,3 +257,59 @@ def test_a_saved_config_loads_with_or_without_its_channels(tmp_path):
     _fake_checkpoint(tmp_path / "mismatch" / "vlm", views.to_dict(), zeros(rgb))
     with pytest.raises(checkpoint.ConfigMismatchError, match=r"reshaped \['image_encoder"):
         bundle.load_model(tmp_path / "mismatch", "vlm")
+
+
+def _four_view_dataset(path):
+    """A flat dataset of a 4-view scene with 14-dim actions (random frames, two sub-steps per
+    episode): the layout the bimanual kitchen's generator writes."""
+    joints = {"joints": (("observation", "joints"), np.float32, (14,))}
+    domain = data.Domain("four_views", 4, joints, 14)
+    rng = np.random.default_rng(0)
+
+    def episode(seed, length=24):
+        half = length // 2
+        return {
+            "image": rng.integers(0, 256, (length, 4, 24, 40, 3), dtype=np.uint8),
+            "joints": rng.normal(size=(length, 14)).astype(np.float32),
+            "action": rng.uniform(-1, 1, (length, 14)).astype(np.float32),
+            "reward": np.zeros(length, np.float32),
+            "instruction": ["put the green cup in the red bowl"] * half
+            + ["put the spoon in the green cup"] * (length - half),
+            "goal": "stack the bowls, then put the cups in the bowls and the utensils in the cups",
+            "segment_index": np.r_[np.zeros(half), np.ones(length - half)].astype(np.int32),
+            "steps_to_go_segment": np.r_[np.arange(half)[::-1], np.arange(length - half)[::-1]]
+            .astype(np.int32),
+            "steps_to_go_episode": np.arange(length)[::-1].astype(np.int32),
+            "is_terminal": np.arange(length) == length - 1,
+            "task": "stack_kitchen",
+            "seed": seed,
+            "success": True,
+        }
+
+    splits = {"train": [episode(i) for i in range(3)], "validation": [episode(9)]}
+    data.write_flat(path, splits, image_shape=(24, 40), domain=domain)
+    return path
+
+
+@pytest.mark.slow
+def test_every_family_trains_on_four_view_frames(tmp_path):
+    """The views come concatenated on channels (12); the VLM reads the first two views (6), the
+    video model and the policies all four; the policies regress 14-dim actions."""
+    path = _four_view_dataset(str(tmp_path / "kitchen"))
+    train, _ = common.load_splits(tiny("video", path))
+    assert train.image.shape[1:] == (24, 40, 12)
+    np.testing.assert_array_equal(
+        train.image[..., 3:6], data.load_flat(path, progress=False).image[:, 1]
+    )
+    for model, trainer, channels in (("video", video, 12), ("vlm", vlm, 6),
+                                     ("goal_policy", policy_train, 12),
+                                     ("lang_policy", policy_train, 12)):
+        c = tiny(model, path)
+        c.model.channels = channels
+        if "action_dim" in c.model:
+            c.model.action_dim, c.model.action_scale = 14, 3.2
+        final = trainer.train_and_evaluate(c, str(tmp_path / "w" / model))
+        assert final["step"] == STEPS and all(np.isfinite(v) for v in final.values()), model
+    wrong = tiny("goal_policy", path)
+    with pytest.raises(ValueError, match="12-channel frames .* reads 3"):
+        policy_train.train_and_evaluate(wrong, str(tmp_path / "w" / "wrong"))

@@ -18,6 +18,7 @@ import configs as experiments
 from envs import generate as envs_generate
 from envs import tasks
 from vlp_jax import data
+from vlp_jax.models import layers
 from vlp_jax.models.layers import to_float_images
 from vlp_jax.text import Tokenizer
 
@@ -46,12 +47,16 @@ _LOADED: dict[tuple[str, float], tuple[data.FlatDataset, data.FlatDataset]] = {}
 
 
 def load_splits(config: ml_collections.ConfigDict) -> tuple[data.FlatDataset, data.FlatDataset]:
-    """(train, validation) FlatDatasets of `config.data.path`, generated when absent."""
+    """(train, validation) FlatDatasets of `config.data.path`, generated when absent; the views of
+    a multi-view scene come concatenated on channels ([N, H, W, 3V])."""
     path = ensure_dataset(config.data.path, config.data.name)
     key = (path, os.path.getmtime(os.path.join(path, data.MARKER)))
     if key not in _LOADED:
         _LOADED.clear()
-        _LOADED[key] = data.load_flat(path, data.TRAIN_SPLIT), data.load_flat(path, data.EVAL_SPLIT)
+        _LOADED[key] = tuple(
+            data.views_on_channels(data.load_flat(path, split))
+            for split in (data.TRAIN_SPLIT, data.EVAL_SPLIT)
+        )
     return _LOADED[key]
 
 
@@ -72,6 +77,13 @@ def prepare(config: ml_collections.ConfigDict):
         raise ValueError(
             f"dataset {config.data.path} has {train.image_shape[:2]} images, the model config "
             f"expects {tuple(_image_size(config.model))}"
+        )
+    channels, have = layers.channels(config.model), train.image_shape[2]
+    # The VLM reads the first views (the kitchen's top and front); every other model all of them.
+    if channels > have or (channels != have and config.model_name != "vlm"):
+        raise ValueError(
+            f"dataset {config.data.path} has {have}-channel frames ({have // 3} views), the "
+            f"{config.model_name} config reads {channels} (config.model.channels)"
         )
     tokenizer = build_tokenizer(train, val)
     config = config.copy_and_resolve_references()

@@ -17,7 +17,7 @@ import numpy as np
 
 from train import common, loop
 from vlp_jax import data
-from vlp_jax.models import vlm
+from vlp_jax.models import layers, vlm
 
 _IMAGE_KEYS = ("image",)
 
@@ -28,11 +28,13 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
         raise ValueError(f"train.vlm trains 'vlm', got model_name {config.model_name!r}")
     config, train, val, tokenizer = common.prepare(config)
     model_config = config.model
+    channels = layers.channels(model_config)
 
     def sample_batch(ds: data.FlatDataset, rng: np.random.Generator, batch_size: int) -> dict:
         b = data.sample_vlm(ds, rng, batch_size)
         return {
-            "image": b["image"],  # uint8 [B, H, W, 3]
+            # uint8 [B, H, W, C]: the first views the VLM reads (all of a single-view scene)
+            "image": b["image"][..., :channels],
             "goal": tokenizer.encode(b["goal"], model_config.goal_len),  # int32 [B, Lg]
             "action_text": tokenizer.encode(b["action_text"], model_config.action_len),
             "steps_to_go": b["steps_to_go"].astype(np.float32),  # [B]

@@ -1009,6 +1009,17 @@ def _flatten(
     )
 
 
+def views_on_channels(ds: FlatDataset) -> FlatDataset:
+    """`ds` with multi-view images [N, V, H, W, 3] as channel-concatenated frames [N, H, W, 3V]
+    (view v in channels 3v .. 3v + 2), the layout the models take; a single-view dataset comes
+    back as it is."""
+    if ds.image.ndim == 4:
+        return ds
+    n, v, h, w, c = ds.image.shape
+    image = np.ascontiguousarray(np.moveaxis(ds.image, 1, 3)).reshape(n, h, w, v * c)
+    return dataclasses.replace(ds, image=image)
+
+
 def all_texts(ds: FlatDataset) -> list[str]:
     """Every unique instruction and goal string, sorted (the tokenizer's vocabulary source)."""
     return sorted(set(ds.instructions) | set(ds.goals))

@@ -54,6 +54,18 @@ def _renderer(image_shape: tuple[int, int], supersample: int):
     return jax.jit(lambda qpos: render(sys, qpos, h, w, supersample))
 
 
+def first_frame(seed: int, image_shape=C.IMAGE_SHAPE, supersample: int = 2) -> np.ndarray:
+    """The four views of a fresh layout (seed `seed`, arms at home) as one frame uint8
+    [H, W, 12], the views concatenated on channels as the models take them."""
+    from envs import aloha as A
+
+    poses = A.sample_layout(jax.random.PRNGKey(seed))
+    views = np.asarray(
+        _renderer(tuple(image_shape), supersample)(A.qpos_from(C.HOME_ACTION, poses))
+    )
+    return np.concatenate(list(views), axis=-1)  # [4, H, W, 3] -> [H, W, 12]
+
+
 def record_steps(num_ticks: int) -> np.ndarray:
     """Tick indices of the recorded steps of an episode of `num_ticks` control ticks."""
     return np.arange(0, num_ticks, RECORD_EVERY)

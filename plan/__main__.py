@@ -40,10 +40,15 @@ def _load_bundle(args):
     return bundle_module.load(args.bundle)
 
 
-def _first_image(args, image_shape) -> np.ndarray:
-    """uint8 [h, w, 3] from --image (resized to the bundle's image_shape) or a reset."""
+def _first_image(args, image_shape, channels: int = 3) -> np.ndarray:
+    """uint8 [h, w, channels] from --image (resized to the bundle's image_shape; 3 channels only)
+    or a reset of the bundle's scene: the tabletop (3 channels) or the bimanual kitchen (12, its
+    four views)."""
     h, w = image_shape
     if args.image:
+        if channels != 3:
+            raise ValueError(f"--image gives one RGB view; this bundle plans on {channels} "
+                             f"channels ({channels // 3} views): use --reset-seed")
         image = Image.open(args.image).convert("RGB")
         if image.size != (w, h):
             print(f"resizing {args.image} from {image.size[0]}x{image.size[1]} to {w}x{h}")
@@ -54,6 +59,10 @@ def _first_image(args, image_shape) -> np.ndarray:
 
         position = np.random.default_rng(args.reset_seed).uniform(0.0, 1.0)
         return np.asarray(stand_in.render(position, image_shape) * 255 + 0.5).astype(np.uint8)
+    if channels == 12:
+        from envs import aloha_generate
+
+        return aloha_generate.first_frame(args.reset_seed, tuple(image_shape))
     try:
         from envs.tabletop import TabletopEnv
     except ImportError as error:
@@ -139,7 +148,7 @@ def main(argv=None) -> None:
     bundle = _load_bundle(args)
     for note in goal_notes(bundle, args.goal):
         print(note, file=sys.stderr)
-    image = _first_image(args, bundle.image_shape)  # [h, w, 3] uint8
+    image = _first_image(args, bundle.image_shape, bundle.channels)  # [h, w, C] uint8
     p = plan(bundle, image[None], [args.goal], config, jax.random.key(args.seed))
     os.makedirs(args.out, exist_ok=True)
     print(viz.write_plan_gif(os.path.join(args.out, "plan.gif"), p, 0, args.goal))

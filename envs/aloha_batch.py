@@ -1,0 +1,174 @@
+"""N kitchens stepped together on MuJoCo's C engine, numpy in and out, at the dataset's step: the
+bimanual scene's counterpart of `envs.tabletop.BatchEnv` for the closed loop.
+
+    env = KitchenBatchEnv(num_envs=4)
+    obs = env.reset(seed=0)   # image uint8 [N, H, W, 12], joints [N, 14], object_poses [N, 6, 7]
+    obs, reward, success = env.step(actions)   # actions [N, 14]: absolute joint targets
+
+One step holds each world's action for `aloha_generate.RECORD_EVERY` 50 Hz control ticks, as one
+dataset step does, so a policy trained on the dataset acts once per step. A frame is the four
+views (top, front, left wrist, right wrist) concatenated on channels, as the models take them.
+Actions are clipped to [ACTION_LOW, ACTION_HIGH] and a non-finite one holds the previous targets
+(`envs.aloha.next_target`, as on MJX); a learned policy's out-of-range output is thus executed as
+the nearest reachable target, not refused. Only a wrong shape is an error.
+
+`KitchenExpert` is the scripted expert at the same step, for the closed loop's upper bound.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import numpy as np
+
+from envs import aloha as A
+from envs import aloha_constants as C
+from envs import aloha_tasks as T
+from envs.aloha_expert import PickPlace, plan_substeps
+from envs.aloha_generate import RECORD_EVERY, _renderer
+
+
+def _positive_int(x) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool) and x >= 1
+
+
+@functools.cache
+def _layouts():
+    return jax.jit(jax.vmap(A.sample_layout))
+
+
+@functools.cache
+def _score():
+    return jax.jit(T.score)
+
+
+class KitchenBatchEnv:
+    """`num_envs` kitchens (see the module docstring).
+
+    Args:
+      num_envs: worlds stepped together.
+      image_shape: (H, W) of each view.
+      supersample: sub-pixel rays per axis in the renderer (the dataset's `data.supersample`).
+      num_threads: C-engine threads (default: every core).
+    """
+
+    action_size = C.ACTION_SIZE
+    channels = 3 * len(C.CAMERAS)
+
+    def __init__(
+        self,
+        num_envs: int,
+        image_shape=C.IMAGE_SHAPE,
+        supersample: int = 1,
+        num_threads: int | None = None,
+    ):
+        if not _positive_int(num_envs):
+            raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
+        if len(tuple(image_shape)) != 2 or not all(map(_positive_int, image_shape)):
+            raise ValueError(f"image_shape must be two ints >= 1 (H, W), got {image_shape!r}")
+        if not _positive_int(supersample):
+            raise ValueError(f"supersample must be an int >= 1, got {supersample!r}")
+        self.num_envs = num_envs
+        self.image_shape, self.supersample = tuple(image_shape), supersample
+        self.engine = A.CEngine(num_threads=num_threads)
+        self.task = T.TASK
+
+    def reset(self, seed: int) -> dict:
+        """Fresh layouts (world i: key i of PRNGKey(seed) split N ways), arms at home, at rest;
+        world i's goal is GOAL_TEMPLATES[(seed + i) % 2]."""
+        keys = jax.random.split(jax.random.PRNGKey(seed), self.num_envs)
+        poses = np.asarray(_layouts()(keys))  # [N, 6, 7]
+        self._target = np.tile(C.HOME_ACTION, (self.num_envs, 1)).astype(np.float32)  # [N, 14]
+        self._qpos = np.stack([np.asarray(A.qpos_from(C.HOME_ACTION, p)) for p in poses])
+        self._qvel = np.zeros((self.num_envs, self.engine.model.nv), np.float32)
+        templates = T.GOAL_TEMPLATES
+        self.goals = [templates[(seed + i) % len(templates)] for i in range(self.num_envs)]
+        return self._obs()
+
+    def step(self, actions) -> tuple[dict, np.ndarray, np.ndarray]:
+        """actions [N, 14] -> (obs, reward f32 [N] in [0, 100], success bool [N]) after
+        RECORD_EVERY control ticks holding them."""
+        if not hasattr(self, "_qpos"):
+            raise RuntimeError("KitchenBatchEnv.step before reset: call reset(seed) first")
+        actions = np.asarray(actions, np.float32)
+        if actions.shape != (self.num_envs, C.ACTION_SIZE):
+            raise ValueError(
+                f"expected actions [{self.num_envs}, {C.ACTION_SIZE}] (per world, per arm left "
+                f"first: 6 joint targets then the gripper command), got {actions.shape}"
+            )
+        self._target = A.next_target(self._target, actions)
+        ctrl = A.ctrl_from_action(self._target)
+        for _ in range(RECORD_EVERY):
+            self._qpos, self._qvel = self.engine.step(self._qpos, self._qvel, ctrl)
+        obs = self._obs()
+        return (obs, *self.score(obs))
+
+    def score(self, obs) -> tuple[np.ndarray, np.ndarray]:
+        """(reward f32 [N], success bool [N]) of an observation's object poses."""
+        reward, success = _score()(np.asarray(obs["object_poses"]))
+        return np.asarray(reward, np.float32), np.asarray(success, bool)
+
+    def idle_actions(self) -> np.ndarray:
+        """[N, 14]: the targets in force, which hold every arm where it is (zeros would swing the
+        arms to the joints' zero)."""
+        return self._target.copy()
+
+    def expert(self) -> KitchenExpert:
+        """The scripted expert of every world, planned from the worlds as they are now."""
+        return KitchenExpert(self.engine.model, self._qpos, self._target)
+
+    def _obs(self) -> dict:
+        n, (h, w) = self.num_envs, self.image_shape
+        views = np.asarray(_renderer(self.image_shape, self.supersample)(self._qpos))
+        image = views.transpose(0, 2, 3, 1, 4).reshape(n, h, w, self.channels)  # [N, H, W, 12]
+        return {
+            "image": image,
+            "joints": np.asarray(A.joints_from_qpos(self._qpos), np.float32),  # [N, 14]
+            "object_poses": np.asarray(A.object_poses(self._qpos), np.float32),  # [N, 6, 7]
+            "qpos": self._qpos.copy(),  # [N, 58], for the scripted expert
+        }
+
+
+class _WorldExpert:
+    """One world's scripted expert at the dataset's step: the sub-steps `plan_substeps` gives for
+    the poses it starts from, less the placements already made, each a `PickPlace` tried up to
+    `attempts` times as in `aloha_expert.run_episode`. A call advances the primitive by
+    RECORD_EVERY ticks (or to its end) and returns its target at the last of them, the dataset's
+    action; once every sub-step is over it holds its last targets."""
+
+    def __init__(self, model, qpos, action, attempts: int = 3):
+        poses = np.asarray(A.object_poses(qpos))
+        placed = np.asarray(T.placements(poses))
+        self.model, self.attempts = model, attempts
+        self.steps = [s for s in plan_substeps(poses, model) if not placed[s.placement]]
+        self.action = np.asarray(action, np.float32).copy()
+        self.index, self.tries, self.primitive = 0, 0, None
+
+    def act(self, qpos) -> np.ndarray:
+        if self.primitive is not None and self.primitive.done:
+            placed = np.asarray(T.placements(A.object_poses(qpos)))
+            step = self.steps[self.index]
+            if placed[step.placement] or self.tries >= self.attempts:
+                self.index, self.tries = self.index + 1, 0
+            self.primitive = None
+        if self.primitive is None and self.index < len(self.steps):
+            self.primitive = PickPlace(self.model, self.steps[self.index], qpos, self.action)
+            self.tries += 1
+        if self.primitive is not None:
+            for _ in range(RECORD_EVERY):
+                self.action = self.primitive.act(qpos)
+                if self.primitive.done:
+                    break
+        return self.action.copy()
+
+
+class KitchenExpert:
+    """The scripted expert of N worlds: `act(obs) -> actions [N, 14]` (see `_WorldExpert`)."""
+
+    def __init__(self, model, qpos, targets):
+        self.worlds = [_WorldExpert(model, q, t) for q, t in zip(qpos, targets, strict=True)]
+
+    def act(self, obs) -> np.ndarray:
+        qpos = np.asarray(obs["qpos"])
+        return np.stack([w.act(q) for w, q in zip(self.worlds, qpos, strict=True)])

@@ -1,11 +1,20 @@
-"""Receding-horizon execution in N worlds of a BatchEnv at once (the paper's closed loop).
+"""Receding-horizon execution in N worlds of a batched environment at once (the paper's closed
+loop).
 
 A method is a replanner: given the worlds' current observations it returns a `Chunk`, a number of
 control steps and an action function for them (for the video planners: the goal-conditioned policy
 toward each of the first K plan frames for `calls_per_frame` steps each; the paper uses every frame
 of the first 16, 4 calls per frame). The loop runs the chunk, asks for the next one, and stops at
-success or at the step budget (paper: 1500). A world that succeeds stops acting: its actions are
-zero from then on and its reward and success are frozen at that step.
+success or at the step budget (paper: 1500). A world that succeeds stops acting: from then on it
+gets the environment's idle action (zeros on the tabletop) and its reward and success are frozen
+at that step.
+
+The environment is the tabletop's `envs.tabletop.BatchEnv` or any env with its interface:
+`num_envs`, `image_shape` (H, W), `goals`, `reset(seed) -> obs` (obs["image"] uint8
+[N, H, W, C]), `step(actions [N, A]) -> (obs, reward [N], success [N])`, and, where it is not the
+tabletop, `score(obs) -> (reward, success)`, `action_size` (A), `channels` (C) and
+`idle_actions() -> [N, A]` (`envs.aloha_batch.KitchenBatchEnv`). An env without them is scored,
+sized and idled as the tabletop (its task's score of obs["block_poses"], A = 2, C = 3, zeros).
 
 `video_chunk` turns a video plan into a chunk with one of three action extractions:
   every_frame       policy toward plan frame k for calls_per_frame steps, k = 1..K (default);
@@ -73,8 +82,8 @@ def execution_loop(clip_len: int = 16, frame_stride: int = 4, **overrides) -> Lo
 class Chunk:
     """What a method executes until it is asked again.
 
-    act(i, obs) -> actions float32 [N, 2] for step i (0-based) of the chunk, given the current
-    observations (BatchEnv's obs dict). `video` uint8 [N, T, h, w, 3] is the plan the chunk follows
+    act(i, obs) -> actions float32 [N, A] for step i (0-based) of the chunk, given the current
+    observations (the env's obs dict). `video` uint8 [N, T, h, w, C] is the plan the chunk follows
     (None for methods without one) and `frame_of_step` int [num_steps] the plan frame each step
     aims at (for visualisation); `text` is the text (sub-)plan per world."""
 
@@ -94,7 +103,7 @@ class Episodes:
 
     reward f32 [N] (0-100, at the end: the step of success, or the budget), success bool [N],
     steps int32 [N] (control steps acted), replans (chunks requested). `record` (when asked) holds
-    world 0's executed frames uint8 [T + 1, H, W, 3], the plan frame each step aimed at (same shape;
+    world 0's executed frames uint8 [T + 1, H, W, C], the plan frame each step aimed at (same shape;
     the current frame where a method has no plan) and the text of each step's chunk."""
 
     reward: np.ndarray
@@ -105,11 +114,14 @@ class Episodes:
 
 
 def video_chunk(video, goal_policy, inverse, config: LoopConfig, text=None) -> Chunk:
-    """A chunk executing the first K frames of a video plan uint8 [N, 1 + T, h, w, 3] (frame 0 is
-    the current image), with `config.extraction` (see the module docstring)."""
+    """A chunk executing the first K frames of a video plan uint8 [N, 1 + T, h, w, C] (frame 0 is
+    the current image; C = 3 per view), with `config.extraction` (see the module docstring)."""
     video = np.asarray(video)
-    if video.ndim != 5 or video.shape[1] < 2 or video.shape[-1] != 3:
-        raise ValueError(f"video plan must be [N, 1 + T, h, w, 3] with T >= 1, got {video.shape}")
+    if video.ndim != 5 or video.shape[1] < 2 or video.shape[-1] % 3 or video.shape[-1] == 0:
+        raise ValueError(
+            f"video plan must be [N, 1 + T, h, w, C] with T >= 1 and C = 3 per view, got "
+            f"{video.shape}"
+        )
     k = min(config.frames_per_plan, video.shape[1] - 1)
     c = config.calls_per_frame
     steps = np.arange(k * c)
@@ -131,18 +143,53 @@ def video_chunk(video, goal_policy, inverse, config: LoopConfig, text=None) -> C
         n = video.shape[0]
         flat = lambda x: x.reshape((n * k,) + x.shape[2:])
         per_frame = inverse.act_images(flat(video[:, :k]), flat(video[:, 1 : k + 1]))
-        per_frame = per_frame.reshape(n, k, -1)  # [N, K, 2]
+        per_frame = per_frame.reshape(n, k, -1)  # [N, K, A]
         act = lambda i, obs: per_frame[:, frame_of_step[i] - 1]
     return Chunk(k * c, act, video=video, frame_of_step=frame_of_step, text=text)
 
 
-def check_env_images(env: BatchEnv, image_shape, what: str) -> None:
-    """Clear error when a model's image size differs from the environment's."""
+def check_env_images(env: BatchEnv, image_shape, what: str, channels: int | None = None) -> None:
+    """Clear error when a model's image size (or, given, its frames' channels) differs from the
+    environment's."""
     if tuple(image_shape) != tuple(env.image_shape):
         raise ValueError(
             f"{what} works on {tuple(image_shape)} images but the environment renders "
-            f"{tuple(env.image_shape)}; build the BatchEnv with image_shape={tuple(image_shape)}"
+            f"{tuple(env.image_shape)}; build the env with image_shape={tuple(image_shape)}"
         )
+    env_channels = env_channels_of(env)
+    if channels is not None and channels != env_channels:
+        raise ValueError(
+            f"{what} works on {channels}-channel frames ({channels // 3} view(s)) but the "
+            f"environment renders {env_channels}-channel frames ({env_channels // 3} view(s)): a "
+            "model of another scene"
+        )
+
+
+def env_channels_of(env) -> int:
+    """C of the env's frames (3 per view; the tabletop's one view when it does not say)."""
+    return getattr(env, "channels", 3)
+
+
+def env_score(env, obs) -> tuple[np.ndarray, np.ndarray]:
+    """(reward f32 [N], success bool [N]) of `obs`: the env's own score, else the tabletop's."""
+    if hasattr(env, "score"):
+        reward, success = env.score(obs)
+    else:
+        reward, success = T.score(
+            env.task_id, np.asarray(env.argument), np.asarray(obs["block_poses"])
+        )
+    return np.asarray(reward).astype(np.float32), np.asarray(success).astype(bool)
+
+
+def env_action_size(env) -> int:
+    return getattr(env, "action_size", 2)
+
+
+def env_idle_actions(env) -> np.ndarray:
+    """[N, A]: what a finished world is given (the tabletop's zeros, no motion)."""
+    if hasattr(env, "idle_actions"):
+        return np.asarray(env.idle_actions(), np.float32)
+    return np.zeros((env.num_envs, env_action_size(env)), np.float32)
 
 
 def run_episodes(
@@ -158,12 +205,8 @@ def run_episodes(
     index)."""
     config.validate()
     obs = env.reset(seed)
-    n = env.num_envs
-    reward, success = (
-        np.asarray(x)
-        for x in T.score(env.task_id, np.asarray(env.argument), np.asarray(obs["block_poses"]))
-    )
-    reward, success = reward.astype(np.float32), success.astype(bool)
+    n, action_size = env.num_envs, env_action_size(env)
+    reward, success = env_score(env, obs)
     steps = np.zeros(n, np.int32)
     frames, targets, texts = [obs["image"][0]], [], []
     t, replans = 0, 0
@@ -182,12 +225,14 @@ def run_episodes(
                 targets.append(plan_frame)
                 texts.append(" | ".join(chunk.text[0]) if chunk.text else "")
             actions = np.asarray(chunk.act(i, obs), np.float32)
-            if actions.shape != (n, 2):
+            if actions.shape != (n, action_size):
                 raise ValueError(
-                    f"a method returned actions of shape {actions.shape}, not {(n, 2)}"
+                    f"a method returned actions of shape {actions.shape}, not {(n, action_size)}"
                 )
             active = ~success
-            actions = np.where(active[:, None], actions, 0.0).astype(np.float32)
+            if not active.all():
+                actions = np.where(active[:, None], actions, env_idle_actions(env))
+            actions = actions.astype(np.float32)
             obs, r, s = env.step(actions)
             reward = np.where(active, r, reward).astype(np.float32)
             success = success | (active & np.asarray(s, bool))

@@ -9,9 +9,14 @@ Each `<method>(models, loop, plan_config) -> Replanner`; `replanner(name, ...)` 
   lava_bc       the language policy on the long-horizon goal text, every step, no planning.
   text_planner  the VLM policy's sampled text action, executed for `loop.text_steps` steps by the
                 language policy trained on short instructions, then a new text action.
-  expert        the scripted expert on ground-truth poses (the upper bound).
-  noop          zero actions for the whole budget: the board as it starts (the trivial
-                baseline; a method that moves no block scores what it scores).
+  expert        the scripted expert on ground-truth poses (the upper bound); an env with its own
+                (`env.expert()`, the kitchen's) is run with that one.
+  noop          the env's idle action for the whole budget (the tabletop's zeros; the kitchen's
+                arms holding still): the scene as it starts (the trivial baseline; a method that
+                moves nothing scores what it scores).
+
+The video methods run on any scene whose frames the models make (the kitchen's 12-channel four
+views included); their goal policy returns the env's action (2 deltas, or 14 joint targets).
 
 `plan_video(name, ...)` gives the video plan of a video method without executing it (Table 1).
 """
@@ -25,11 +30,19 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import expert as E
-from eval.closed_loop import Chunk, LoopConfig, Replanner, check_env_images, video_chunk
+from eval.closed_loop import (
+    Chunk,
+    LoopConfig,
+    Replanner,
+    check_env_images,
+    env_idle_actions,
+    video_chunk,
+)
 from eval.models import EvalModels
 from plan.config import PlanConfig
 from plan.search import frames_to_uint8
 from plan.search import plan as vlp_plan
+from vlp_jax.models import layers
 
 METHODS = ("expert", "noop", "unipi", "lava_bc", "text_planner", "vlp_no_value", "vlp")
 VIDEO_METHODS = ("unipi", "vlp_no_value", "vlp")
@@ -45,23 +58,23 @@ def unipi_video(models: EvalModels, images, goals, plan_config: PlanConfig, rng)
     """UniPi's plan: the goal-conditioned video model rolled out `plan_config.horizon` clips, each
     from the last frame of the one before.
 
-    images uint8 [N, h, w, 3] -> uint8 [N, 1 + H * S, h, w, 3]."""
+    images uint8 [N, h, w, C] -> uint8 [N, 1 + H * S, h, w, C]."""
     models.need("unipi")
     part = models.unipi
     tokens = jnp.asarray(part.tokenizer.encode(list(goals), part.config.text.max_len))
-    first = jnp.asarray(np.asarray(images), jnp.float32) / 255.0  # [N, h, w, 3]
+    first = jnp.asarray(np.asarray(images), jnp.float32) / 255.0  # [N, h, w, C]
     clips = []
     for h in range(plan_config.horizon):
         clip = part.sample_video(
             jax.random.fold_in(rng, h), first, tokens, plan_config.ddim_steps, plan_config.guidance
-        )  # [N, S, h, w, 3]
+        )  # [N, S, h, w, C]
         clips.append(frames_to_uint8(clip))
         first = clip[:, -1]
     return np.concatenate([np.asarray(images)[:, None]] + [np.asarray(c) for c in clips], axis=1)
 
 
 def plan_video(name: str, models: EvalModels, images, goals, plan_config: PlanConfig, rng):
-    """(video uint8 [N, 1 + H * S, h, w, 3], text plan or None) of a video method."""
+    """(video uint8 [N, 1 + H * S, h, w, C], text plan or None) of a video method."""
     check_method(name, VIDEO_METHODS)
     if name == "unipi":
         return unipi_video(models, images, goals, plan_config, rng), None
@@ -76,14 +89,14 @@ def _video_method(name: str):
     def method(models: EvalModels, loop: LoopConfig, plan_config: PlanConfig) -> Replanner:
         policy = "inverse" if loop.extraction == "inverse_dynamics" else "goal_policy"
         models.need(policy, "unipi" if name == "unipi" else "bundle")
-        model_shape = (
-            (models.unipi.config.height, models.unipi.config.width)
-            if name == "unipi"
-            else models.bundle.image_shape
-        )
+        if name == "unipi":
+            config = models.unipi.config
+            model_shape, channels = (config.height, config.width), layers.channels(config)
+        else:
+            model_shape, channels = models.bundle.image_shape, models.bundle.channels
 
         def replan(env, obs, rng) -> Chunk:
-            check_env_images(env, model_shape, f"the {name} video model")
+            check_env_images(env, model_shape, f"the {name} video model", channels)
             config = dataclasses.replace(plan_config, keep_tree_clips=False)
             video, text = plan_video(name, models, obs["image"], env.goals, config, rng)
             return video_chunk(video, models.goal_policy, models.inverse, loop, text)
@@ -143,6 +156,9 @@ def expert(models: EvalModels, loop: LoopConfig, plan_config: PlanConfig) -> Rep
     """The scripted expert on ground-truth poses for the whole budget."""
 
     def replan(env, obs, rng) -> Chunk:
+        if hasattr(env, "expert"):  # a scene with its own scripted expert (the kitchen)
+            policy = env.expert()
+            return Chunk(loop.max_steps, lambda i, o: policy.act(o))
         k_init, k_act = jax.random.split(rng)
         state = {"expert": jax.vmap(E.init_state)(jax.random.split(k_init, env.num_envs))}
         argument = jnp.asarray(env.argument)
@@ -166,11 +182,11 @@ def expert(models: EvalModels, loop: LoopConfig, plan_config: PlanConfig) -> Rep
 
 
 def noop(models: EvalModels, loop: LoopConfig, plan_config: PlanConfig) -> Replanner:
-    """Zero actions for the whole budget."""
+    """The env's idle action (the tabletop's zeros) for the whole budget."""
 
     def replan(env, obs, rng) -> Chunk:
-        zeros = np.zeros((env.num_envs, 2), np.float32)
-        return Chunk(loop.max_steps, lambda i, o: zeros)
+        idle = env_idle_actions(env)
+        return Chunk(loop.max_steps, lambda i, o: idle)
 
     return replan
 

@@ -52,7 +52,8 @@ class Part:
         )
 
     def act_images(self, images, goal_images) -> np.ndarray:
-        """A goal or inverse policy: images, goal (or next) images [N, H, W, 3] -> [N, 2] m."""
+        """A goal or inverse policy: images, goal (or next) images [N, H, W, C] -> actions [N, A]
+        (the tabletop's 2 deltas in metres, the kitchen's 14 joint targets)."""
         return np.asarray(self._act(self.params, _float_images(images), _float_images(goal_images)))
 
     @functools.cached_property
@@ -66,11 +67,11 @@ class Part:
         )
 
     def sample_video(self, key, first_frames, text_tokens, num_steps: int, guidance: float):
-        """A video model: first frames f32 [N, H, W, 3], tokens [N, L] -> f32 [N, S, H, W, 3]."""
+        """A video model: first frames f32 [N, H, W, C], tokens [N, L] -> f32 [N, S, H, W, C]."""
         return self._sample(self.params, key, first_frames, text_tokens, num_steps, guidance)
 
     def act_text(self, images, texts) -> np.ndarray:
-        """A language policy: images [N, H, W, 3] and N texts -> actions [N, 2] in metres."""
+        """A language policy: images [N, H, W, C] and N texts -> actions [N, A]."""
         tokens = np.asarray(self.tokenizer.encode(list(texts), self.config.text_len), np.int32)
         return np.asarray(self._act(self.params, _float_images(images), jnp.asarray(tokens)))
 
@@ -143,16 +144,30 @@ def vlm_bundle(vlm: Part, video: Part, tokenizer: Tokenizer) -> Bundle:
     return bundle_lib.from_models(vlm.params, vlm.config, video.params, video.config, tokenizer)
 
 
+def scene_texts(domain: str) -> list[str]:
+    """Every goal and instruction text of a scene ("tabletop" or "aloha")."""
+    if domain == "aloha":
+        from envs import aloha_constants as AC
+        from envs import aloha_tasks as AT
+
+        pairs = [(o, t) for o in range(AC.NUM_OBJECTS) for t in range(AC.NUM_OBJECTS) if o != t]
+        return list(AT.GOAL_TEMPLATES) + [AT.instruction_text(o, t) for o, t in pairs]
+    return T.all_goal_texts() + T.all_instruction_texts()
+
+
 def random_models(seed: int = 0, size: str = "tiny") -> EvalModels:
-    """Every part, randomly initialised at `size`, with a tokenizer over the task texts.
+    """Every part, randomly initialised at the networks of experiment `size` (its scene's frame
+    channels and action size: "aloha_tiny" gives the kitchen's 12-channel, 14-action parts), with
+    a tokenizer over the scene's texts and the experiment's frame stride.
 
     Untrained, so their actions are noise: for testing the evaluation machinery, not for results.
     Parts of one architecture share one init (goal policy and inverse dynamics; the two language
     policies; the planner's video model and UniPi's), which halves the start-up time."""
-    tokenizer = Tokenizer.build(T.all_goal_texts() + T.all_instruction_texts())
+    experiment = experiments.load(size)
+    tokenizer = Tokenizer.build(scene_texts(experiment.data.domain))
     k_vlm, k_video, k_goal, k_text = jax.random.split(jax.random.PRNGKey(seed), 4)
 
-    networks = experiments.load(size).models
+    networks = experiment.models
 
     def policy(name, key):
         c = networks[name].model
@@ -169,10 +184,11 @@ def random_models(seed: int = 0, size: str = "tiny") -> EvalModels:
     return EvalModels(
         bundle=vlm_bundle(vlm, video, tokenizer),
         goal_policy=goal,
-        inverse=dataclasses.replace(goal, spacing=4),
+        inverse=dataclasses.replace(goal, spacing=experiment.frame_stride),
         lava=language,
         instruction_policy=language,
         unipi=video,
+        frame_stride=experiment.frame_stride,
     )
 
 
@@ -187,8 +203,9 @@ def load_models(workdir: str) -> EvalModels:
     except CheckpointNotFoundError as error:
         print(f"no planner bundle ({error}); vlp, vlp_no_value and text_planner will not run")
         planner = None
-    models = {f.name: f.metadata["model"] for f in dataclasses.fields(EvalModels)
-              if "model" in f.metadata}  # EvalModels field -> registry model
+    models = {
+        f.name: f.metadata["model"] for f in dataclasses.fields(EvalModels) if "model" in f.metadata
+    }  # EvalModels field -> registry model
     try:
         trained = bundle_module.load_policies(workdir, tuple(models.values()))
     except CheckpointNotFoundError as error:

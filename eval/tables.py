@@ -156,9 +156,15 @@ def accuracy_cell(s: Mapping) -> str:
 
 
 def markdown_table(
-    title: str, rows: Mapping[str, Mapping[str, Mapping]], cell, header: str, about: Sequence[str]
+    title: str,
+    rows: Mapping[str, Mapping[str, Mapping]],
+    cell,
+    header: str,
+    about: Sequence[str],
+    setting_note: str = SETTING_NOTE,
 ) -> str:
-    """rows: row name -> column (task) -> summary; `cell` formats a summary."""
+    """rows: row name -> column (task) -> summary; `cell` formats a summary; `setting_note` says
+    how the scene differs from the paper's (default: the tabletop's)."""
     columns = list(dict.fromkeys(c for row in rows.values() for c in row))
     lines = [
         f"# {title}",
@@ -171,7 +177,7 @@ def markdown_table(
     for name, row in rows.items():
         cells = [cell(row[c]) if c in row else "-" for c in columns]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    lines += ["", SETTING_NOTE, ""]
+    lines += ["", setting_note, ""]
     return "\n".join(lines)
 
 

@@ -103,6 +103,16 @@ eval-cost: $(STAMP)
 	$(PY) -m eval.cost --config $(EVAL_CONFIG) --workdir $(EVAL_BUNDLE) \
 	    --out $(EVAL_OUT)/replan_cost.json
 
+# The kitchen's execution table (results/aloha_execution.*): python -m eval.aloha.
+.PHONY: eval-aloha
+ALOHA_EVAL_CONFIG  ?= aloha_cpu
+ALOHA_EVAL_WORKDIR ?= workdirs/$(ALOHA_EVAL_CONFIG)
+ALOHA_EVAL_EPISODES ?= 10
+
+eval-aloha: $(STAMP)
+	$(PY) -m eval.aloha --config $(ALOHA_EVAL_CONFIG) --workdir $(ALOHA_EVAL_WORKDIR) \
+	    --episodes $(ALOHA_EVAL_EPISODES) --out $(EVAL_OUT)
+
 bench: bench-env bench-planner
 
 bench-env: $(STAMP)

@@ -24,6 +24,7 @@ def env():
     return KitchenBatchEnv(2, C.IMAGE_SHAPE, supersample=1, num_threads=1)
 
 
+@pytest.mark.slow
 def test_kitchen_env_shapes_goals_and_errors(env):
     obs = env.reset(3)
     h, w = C.IMAGE_SHAPE
@@ -55,6 +56,7 @@ def test_kitchen_env_shapes_goals_and_errors(env):
         check_env_images(env, C.IMAGE_SHAPE, "a tabletop model", channels=3)
 
 
+@pytest.mark.slow
 def test_run_episodes_on_the_kitchen_with_a_fake_replanner(env):
     """Actions of the env's size go through; a wrong size is refused with the env's size."""
     calls = []
@@ -74,6 +76,7 @@ def test_run_episodes_on_the_kitchen_with_a_fake_replanner(env):
         run_episodes(env, 0, bad, loop, jax.random.PRNGKey(0))
 
 
+@pytest.mark.slow
 def test_noop_holds_the_arms_still(env):
     loop = LoopConfig(max_steps=2)
     res = run_episodes(

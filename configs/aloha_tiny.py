@@ -9,8 +9,9 @@ from configs import common, tiny
 
 def get_config():
     sizes = tiny.get_config().models
-    four_views, two_views = dict(channels=12), dict(channels=6)
-    policy = dict(channels=12, action_dim=14, action_scale=3.2)
+    # The kitchen's goals run to 18 words: 24 tokens leave room for BOS/EOS.
+    four_views, two_views = dict(channels=12), dict(channels=6, goal_len=24)
+    policy = dict(channels=12, action_dim=14, action_scale=3.2, text_len=24)
 
     def entry(model, network):
         return sizes[model].to_dict() | dict(model=sizes[model].model.to_dict() | network)

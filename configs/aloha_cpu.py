@@ -30,7 +30,8 @@ def get_config():
     )
     video_eval = dict(num_examples=256, batch_size=64, num_clips=32, ddim_steps=8, guidance=2.0)
     # Joint targets span about +-pi: the tanh head's bound.
-    policy_net = dict(channels=12, action_dim=14, action_scale=3.2, text_len=24, width=64, heads=4, depth=2,
+    policy_net = dict(channels=12, action_dim=14, action_scale=3.2, text_len=24,
+                      width=64, heads=4, depth=2,
                       text_depth=1, stage_channels=(32, 64), blocks_per_stage=1)
     held_out = dict(num_examples=512, batch_size=128)
     low_level = dict(num_steps=1200, batch_size=32, lr=1e-3, warmup_steps=50, ema_decay=0.99,

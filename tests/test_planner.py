@@ -356,6 +356,7 @@ def four_view_plan(four_view_bundle):
     return plan(four_view_bundle, VIEWS_IMAGES, VIEWS_GOALS, VIEWS_CONFIG, KEYS)
 
 
+@pytest.mark.slow
 def test_a_four_view_bundle_plans_on_twelve_channel_frames(four_view_bundle, four_view_plan):
     p, s = four_view_plan, four_view_bundle.clip_len
     n, h, b, a, d = 2, VIEWS_CONFIG.horizon, VIEWS_CONFIG.beams, 1, VIEWS_CONFIG.video_branch

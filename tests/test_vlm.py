@@ -165,6 +165,7 @@ def test_flops_per_sample(config):
         vlm.flops_per_sample(config, "decode")
 
 
+@pytest.mark.slow
 def test_the_bundle_hands_the_vlm_the_views_it_reads(tok):
     """A 4-view frame has 12 channels (top, front, left wrist, right wrist); the VLM reads the
     first 6, the top and front views: the bundle's policy and value are the VLM's on those

@@ -157,11 +157,17 @@ CUP = dict(
 # Utensils: a capsule handle along the body's x axis with a head at +x (spoon: a short capsule
 # across the handle, fork: a flat box). The body frame is the handle's centre.
 UTENSIL_HANDLE_HALF_LENGTH = 0.055
-UTENSIL_HANDLE_RADIUS = 0.005
+# A 13 mm round handle: a top-down pinch holds a handle lying on the table only below its centre
+# line, near the pads' tips (the tips stay clear of the table), and a thinner one (10 mm) crept out
+# of the tips under its own weight during the carry.
+UTENSIL_HANDLE_RADIUS = 0.0065
 SPOON_HEAD_RADIUS = 0.01
 SPOON_HEAD_HALF_WIDTH = 0.005  # half-length of the head capsule's axis, across the handle
 FORK_HEAD_HALF = (0.018, 0.009, 0.003)
 UTENSIL_MASS = 0.03
+# Centre of mass along the body's x axis: the head's side of the handle's centre. The expert grasps
+# the handle here, so that gravity puts no torque on the pinch.
+UTENSIL_COM_X = 0.01
 # Head centre along the body's x axis (the handle's end is at -UTENSIL_HANDLE_HALF_LENGTH).
 HEAD_X = {
     "spoon": UTENSIL_HANDLE_HALF_LENGTH + 0.6 * SPOON_HEAD_RADIUS,

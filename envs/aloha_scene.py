@@ -252,7 +252,7 @@ def _utensil(name: str, body: str, rgb) -> str:
             f'<geom name="{body}/head" class="object" {_contact("utensil")} type="box" '
             f'pos="{_f(C.HEAD_X[name], 0, 0)}" size="{_f(C.FORK_HEAD_HALF)}" rgba="{_rgba(rgb)}"/>'
         )
-    return _object_body(body, C.UTENSIL_MASS, (0.01, 0, 0), geoms)
+    return _object_body(body, C.UTENSIL_MASS, (C.UTENSIL_COM_X, 0, 0), geoms)
 
 
 def _object_body(name: str, mass: float, com, geoms: str) -> str:
@@ -300,9 +300,12 @@ def mjcf() -> str:
     <default class="arm_visual">
       <geom group="2" mass="0" rgba="{_rgba(C.ARM_RGB)}"/>
     </default>
+    <!-- Pads: a harder contact (solimp dmax 0.99; mixed with an object's 0.95, 0.97) regularises
+         the friction of a pinch less, so that a held utensil creeps less out of the fingertips
+         under its weight (soft friction slips slowly under any steady load). -->
     <default class="pad">
       <geom group="1" {_contact("pad")} condim="3" friction="1.2 0.01 0.0001"
-            rgba="{_rgba(C.FINGER_RGB)}"/>
+            solimp="0.95 0.99 0.001" rgba="{_rgba(C.FINGER_RGB)}"/>
     </default>
     <default class="object">
       <geom group="1" condim="3"/>

@@ -144,7 +144,10 @@ def _toward_arm(arm: str, point) -> np.ndarray:
     return np.append(d / np.linalg.norm(d), 0.0)
 
 
-PAD_TABLE_CLEARANCE = 0.003  # a top-down utensil grasp keeps the pads this far above the table
+# A top-down utensil grasp keeps the pads' lower edges this far above the table: the handle lies
+# below the pads' centre, near their tips, and every millimetre nearer the table holds it deeper
+# between the pads (at 3 mm it crept out of the tips during the carry).
+PAD_TABLE_CLEARANCE = 0.001
 
 
 def grasp_pose(obj: int, pose, arm: str, closing=None) -> tuple[np.ndarray, np.ndarray]:
@@ -153,7 +156,7 @@ def grasp_pose(obj: int, pose, arm: str, closing=None) -> tuple[np.ndarray, np.n
     Bowl: the wall plate facing the arm, pinched three quarters of the way up, the gripper along
     the plate's slant. Cup: from above, the fingers either side of the whole cup, closing on the
     pair of wall plates facing most nearly along `closing` (default: across the arm's line of
-    reach). Utensil: from above, the handle's middle, closing across the handle."""
+    reach). Utensil: from above, the handle at its centre of mass, closing across the handle."""
     pos, rot = np.asarray(pose[:3], float), quat_to_mat(pose[3:])
     if obj in C.BOWLS:
         toward = _toward_arm(arm, pos)
@@ -168,10 +171,10 @@ def grasp_pose(obj: int, pose, arm: str, closing=None) -> tuple[np.ndarray, np.n
         normals = [rot @ p[1][:, 0] for p in wall_plates(C.CUP)]
         best = max(normals, key=lambda n: abs(n @ closing))
         return pos + [0.0, 0.0, C.CUP["height"] - 0.015], top_down(best)
-    # The handle's middle, with the pads' lower edges just clear of the table: pads pressed into
+    # At the centre of mass, with the pads' lower edges just clear of the table: pads pressed into
     # the table drag on it as they close and the handle slips out.
     axis = rot[:, 0]
-    point = pos.copy()
+    point = pos + axis * C.UTENSIL_COM_X
     point[2] = max(point[2], C.PAD_HALF[0] + PAD_TABLE_CLEARANCE)
     return point, top_down(np.cross([0.0, 0.0, 1.0], axis))
 
@@ -230,13 +233,25 @@ def _frame(x, y) -> np.ndarray:
     return np.stack([x, y, np.cross(x, y)], axis=1)
 
 
+def _levelling(up) -> np.ndarray:
+    """The rotation [3, 3] of least angle that turns the unit vector `up` [3] to the world's z."""
+    up = np.asarray(up, float)
+    axis = np.cross(up, [0.0, 0.0, 1.0])
+    s, c = np.linalg.norm(axis), up[2]
+    if s < 1e-9:
+        return np.eye(3)
+    k = axis / s
+    skew = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + s * skew + (1 - c) * skew @ skew
+
+
 def place_tcp(step: SubStep, tcp_pos, tcp_rot, obj_pose, target_pose):
     """Where the tool centre point goes to release the carried object: (position [3], gripper frame
     [3, 3]), from the grasp as it is (tool centre point and frame, object pose [7]) and the target's
     pose [7].
 
-    A container keeps the rotation it is carried in (upright) and is released DROP above its rest:
-    a bowl on the other's base, a cup on the top bowl's floor at `step.slot`. A utensil goes in head
+    A bowl keeps the rotation it is carried in and a cup is turned upright; each is released DROP
+    above its rest: a bowl on the other's base, a cup on the top bowl's floor at `step.slot`. A utensil goes in head
     down, its head's centre DROP above the cup's floor, with the gripper level and pointing away
     from the arm's base through the cup: the handle is grasped across, so turning it upright turns
     the gripper level, and of the level frames this is the one the arm reaches over the middle of
@@ -249,8 +264,11 @@ def place_tcp(step: SubStep, tcp_pos, tcp_rot, obj_pose, target_pose):
         goal = target + [0.0, 0.0, C.BOWL["base_thickness"] + DROP]
         return goal - tcp_rot @ offset, tcp_rot
     if step.obj in C.CUPS:
+        # A cup hangs in the hand tilted by up to 20 degrees (the pinch turns a little in the lift
+        # and the carry): the gripper turns by the tilt, so that the cup lands on its base.
         goal = target + [*slot_offset(step.slot, target_pose), C.BOWL["base_thickness"] + DROP]
-        return goal - tcp_rot @ offset, tcp_rot
+        goal_rot = _levelling(obj_rot[:, 2]) @ tcp_rot
+        return goal - goal_rot @ offset, goal_rot
     reach = -_toward_arm(step.arm, target)  # level, away from the arm's base
     handle = tcp_rot.T @ obj_rot[:, 0]  # the utensil's axis (handle to head) in the gripper frame
     # The gripper frame that maps its approach axis to `reach` and `handle` straight down.
@@ -316,8 +334,8 @@ class PickPlace:
             action = pp.act(qpos)                    # then step the world and read qpos
 
     Phases: open above the grasp, descend, close, lift; then, if the object rose with the gripper,
-    from its pose in the hand measured after the lift: carry it above its place, lower, open, rise
-    and return home; if it did not (`failed`), open and return home. Descending, lifting, lowering
+    from its pose in the hand measured after the lift: carry it above its place, pause, lower,
+    open, rise and return home; if it did not (`failed`), open and return home. Descending, lifting, lowering
     and rising follow straight lines (`straight_line`); the moves between, high above the table,
     interpolate joints. The other arm holds its targets."""
 
@@ -327,6 +345,7 @@ class PickPlace:
         "close": 25,
         "lift": 40,
         "over": 60,
+        "settle": 25,  # held above the place: the swing of the carry dies down before lowering
         "lower": 40,
         "open": 20,
         "rise": 30,
@@ -390,6 +409,7 @@ class PickPlace:
         lower = np.concatenate([line(above, goal, goal_rot, q_over)[:-1], q_place[None]])
         self.plan += [
             ("over", q_over[None], 0.0),
+            ("settle", q_over[None], 0.0),
             ("lower", lower, 0.0),
             ("open", q_place[None], 1.0),
             ("rise", line(goal, goal + [0, 0, RISE], goal_rot, q_place), 1.0),
@@ -445,14 +465,21 @@ def _choose_arm(model, step: SubStep, poses, target_pose=None) -> SubStep:
 
 
 def plan_substeps(poses, model: mujoco.MjModel | None = None) -> list[SubStep]:
-    """The sub-steps that stack the kitchen from object poses [6, 7]: the bowl farther from the
+    """The sub-steps that stack the kitchen from object poses [6, 7] (`planned_substeps`)."""
+    return [step for step, _ in planned_substeps(poses, model)]
+
+
+def planned_substeps(poses, model: mujoco.MjModel | None = None) -> list[tuple[SubStep, object]]:
+    """(sub-step, target pose [7] or None) of each sub-step that stacks the kitchen from object
+    poses [6, 7], the target pose being where the target will stand when the sub-step starts (None:
+    where it stands now). The plan: the bowl farther from the
     table's middle into the nearer one (the base bowl), each cup into the top bowl, each utensil
     into a cup, in that order.
 
     Arms: each object is carried by the arm on its side of the table, unless only the other arm
     reaches its grasp and its place (then that one carries it; no hand-over is ever needed in
-    layouts from envs.aloha.sample_layout, whose regions keep every object and its target within
-    reach of the arm on the object's side). Slots: a cup goes to the side of the top bowl its arm
+    layouts from sample_reachable_layout, in which the arm on each object's side reaches it and its
+    target). Slots: a cup goes to the side of the top bowl its arm
     comes from (the left arm's toward -x), so that the two cups never cross; two cups of one arm
     go to its front and back. Each utensil goes into the cup its own arm placed, or, where one arm
     placed both, the two utensils into different cups."""
@@ -462,7 +489,7 @@ def plan_substeps(poses, model: mujoco.MjModel | None = None) -> list[SubStep]:
     poses = np.asarray(poses, float)
     near = A.base_bowl(poses)
     far = C.BOWLS[1 - C.BOWLS.index(near)]
-    steps = [_choose_arm(model, SubStep(far, near, arm_for(poses[far])), poses)]
+    steps = [(_choose_arm(model, SubStep(far, near, arm_for(poses[far])), poses), None)]
     # The top bowl once stacked: on the base bowl's base.
     top = poses[near].copy()
     top[2] += C.BOWL["base_thickness"]
@@ -475,7 +502,7 @@ def plan_substeps(poses, model: mujoco.MjModel | None = None) -> list[SubStep]:
     cup_steps = [
         dataclasses.replace(s, slot=slot) for s, slot in zip(cup_steps, slots, strict=True)
     ]
-    steps += cup_steps
+    steps += [(step, top) for step in cup_steps]
     cup_of_arm = {s.arm: s.obj for s in cup_steps}
     utensil_arms = [arm_for(poses[u]) for u in C.UTENSILS]
     if utensil_arms[0] != utensil_arms[1] and len(cup_of_arm) == 2:
@@ -488,10 +515,50 @@ def plan_substeps(poses, model: mujoco.MjModel | None = None) -> list[SubStep]:
         cup_pose[:2] += slot_offset(slot, top)
         cup_pose[2] += C.BOWL["base_thickness"]
         cup_pose[3:] = (1.0, 0.0, 0.0, 0.0)
-        steps.append(
-            _choose_arm(model, SubStep(utensil, cup, arm_for(poses[utensil])), poses, cup_pose)
-        )
+        step = _choose_arm(model, SubStep(utensil, cup, arm_for(poses[utensil])), poses, cup_pose)
+        steps.append((step, cup_pose))
     return steps
+
+
+def side_reach_error(poses, model: mujoco.MjModel | None = None) -> float:
+    """The worst IK position error (m, reach_error) over the sub-steps planned from poses [6, 7]
+    of the arm on each object's side (infinite where the plan gives a sub-step to the other arm:
+    the long reach across the table swings the object through the air)."""
+    model = mj_model() if model is None else model
+    poses = np.asarray(poses, float)
+    worst = 0.0
+    for step, target in planned_substeps(poses, model):
+        if step.arm != arm_for(poses[step.obj]):
+            return np.inf
+        worst = max(worst, reach_error(model, step, poses, target))
+    return worst
+
+
+MAX_LAYOUT_DRAWS = 16
+
+
+def sample_reachable_layout(rng, model: mujoco.MjModel | None = None) -> tuple[np.ndarray, int]:
+    """(object poses [6, 7], draws) of a layout from envs.aloha.sample_layout in which the arm on
+    each object's side reaches its grasp and place (side_reach_error <= REACH_TOL), and how many
+    layouts were drawn for it: `rng` itself first, then keys split from it, up to
+    MAX_LAYOUT_DRAWS (the last is kept whatever its reach).
+
+    The reach regions keep most layouts reachable, but IK has no room in a few (an object near
+    the end of its region with its target beyond the other end): objects are placed where the arms
+    reach them, as a real kitchen scene is laid out. The filter needs IK, so it runs outside jit;
+    AlohaEnv.reset draws from the unfiltered sampler."""
+    import jax
+
+    from envs import aloha as A
+
+    model = mj_model() if model is None else model
+    key = rng
+    for draw in range(1, MAX_LAYOUT_DRAWS):
+        poses = np.asarray(A.sample_layout(key))
+        if side_reach_error(poses, model) <= REACH_TOL:
+            return poses, draw
+        rng, key = jax.random.split(rng)
+    return np.asarray(A.sample_layout(key)), MAX_LAYOUT_DRAWS
 
 
 def run_episode(poses, engine=None, steps: list[SubStep] | None = None, attempts: int = 3) -> dict:

@@ -3,7 +3,9 @@ engine: prints a table and writes a JSON record.
 
     python -m envs.aloha_measure_expert --episodes 100 --out results/aloha_expert.json
 
-Episode k starts from `envs.aloha.sample_layout(jax.random.key(seed + k))`, arms at home, and runs
+Episode k starts from `envs.aloha_expert.sample_reachable_layout(jax.random.key(seed + k))` (the
+layout of envs.aloha.sample_layout for that key, drawn again from keys split from it where the arm
+on an object's side cannot reach its grasp or place), arms at home, and runs
 `envs.aloha_expert.run_episode` (its plan of five labelled sub-steps, each tried up to --attempts
 times). Recorded: the success rate with its 95% Wilson interval, the steps (50 Hz control steps) of
 the successful episodes, each placement's completion rate, the final reward, episodes/s and
@@ -15,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import platform
+import shlex
 import subprocess
 import sys
 import time
@@ -24,7 +27,7 @@ import numpy as np
 
 from envs import aloha as A
 from envs import aloha_tasks as T
-from envs.aloha_expert import run_episode
+from envs.aloha_expert import run_episode, sample_reachable_layout
 from eval.tables import wilson
 from vlp_jax.files import save_json
 
@@ -46,7 +49,7 @@ def measure(episodes: int, seed: int, attempts: int) -> dict:
     rows = []
     start = time.perf_counter()
     for s in seeds:
-        poses = np.asarray(A.sample_layout(jax.random.key(s)))
+        poses, draws = sample_reachable_layout(jax.random.key(s), engine.model)
         ep = run_episode(poses, engine, attempts=attempts)
         done = np.asarray(T.placements(A.object_poses(ep["qpos"][-1])))
         rows.append(
@@ -57,6 +60,7 @@ def measure(episodes: int, seed: int, attempts: int) -> dict:
                 steps=int(len(ep["action"])),
                 placements=done.astype(int).tolist(),
                 tries=ep["tries"].tolist(),
+                layout_draws=draws,
             )
         )
         r = rows[-1]
@@ -101,8 +105,9 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     record = measure(args.episodes, args.seed, args.attempts)
     record = dict(
-        command="python -m envs.aloha_measure_expert "
-        + " ".join(sys.argv[1:] if argv is None else argv),
+        command=shlex.join(
+            ["python", "-m", "envs.aloha_measure_expert", *(sys.argv[1:] if argv is None else argv)]
+        ),
         hardware=args.hardware,
         commit=_commit(),
         **record,

@@ -150,6 +150,11 @@ def _toward_arm(arm: str, point) -> np.ndarray:
 PAD_TABLE_CLEARANCE = 0.001
 
 
+# A cup is pinched this high (its centre of mass is at a third of its height, 2 cm): the lower the
+# pinch, the less the carry's accelerations turn the cup in the hand.
+CUP_GRASP_HEIGHT = 0.03
+
+
 def grasp_pose(obj: int, pose, arm: str, closing=None) -> tuple[np.ndarray, np.ndarray]:
     """(tool centre point [3], gripper frame [3, 3]) that grasps object `obj` at pose [7].
 
@@ -170,7 +175,7 @@ def grasp_pose(obj: int, pose, arm: str, closing=None) -> tuple[np.ndarray, np.n
             closing = np.cross([0.0, 0.0, 1.0], _toward_arm(arm, pos))
         normals = [rot @ p[1][:, 0] for p in wall_plates(C.CUP)]
         best = max(normals, key=lambda n: abs(n @ closing))
-        return pos + [0.0, 0.0, C.CUP["height"] - 0.015], top_down(best)
+        return pos + [0.0, 0.0, CUP_GRASP_HEIGHT], top_down(best)
     # At the centre of mass, with the pads' lower edges just clear of the table: pads pressed into
     # the table drag on it as they close and the handle slips out.
     axis = rot[:, 0]
@@ -334,7 +339,7 @@ class PickPlace:
             action = pp.act(qpos)                    # then step the world and read qpos
 
     Phases: open above the grasp, descend, close, lift; then, if the object rose with the gripper,
-    from its pose in the hand measured after the lift: carry it above its place, pause, lower,
+    from its pose in the hand measured after the lift: carry it above its place, lower, pause,
     open, rise and return home; if it did not (`failed`), open and return home. Descending, lifting, lowering
     and rising follow straight lines (`straight_line`); the moves between, high above the table,
     interpolate joints. The other arm holds its targets."""
@@ -345,7 +350,7 @@ class PickPlace:
         "close": 25,
         "lift": 40,
         "over": 60,
-        "settle": 25,  # held above the place: the swing of the carry dies down before lowering
+        "settle": 25,  # held at the place: the object comes to rest on it before the gripper opens
         "lower": 40,
         "open": 20,
         "rise": 30,
@@ -409,8 +414,8 @@ class PickPlace:
         lower = np.concatenate([line(above, goal, goal_rot, q_over)[:-1], q_place[None]])
         self.plan += [
             ("over", q_over[None], 0.0),
-            ("settle", q_over[None], 0.0),
             ("lower", lower, 0.0),
+            ("settle", q_place[None], 0.0),
             ("open", q_place[None], 1.0),
             ("rise", line(goal, goal + [0, 0, RISE], goal_rot, q_place), 1.0),
             ("home", home, 1.0),

@@ -24,6 +24,7 @@ from envs.aloha_expert import (
     gripper_rotation,
     plan_substeps,
     run_episode,
+    sample_reachable_layout,
     solve_grasp_ik,
     solve_ik,
     top_down,
@@ -154,6 +155,21 @@ def test_every_sampled_object_is_in_grasp_reach_of_the_arm_on_its_side():
             assert err < 5e-3, (obj, poses[obj, :2], err)
 
 
+def test_reachable_layouts_draw_again_where_the_arm_on_a_side_cannot_serve_it():
+    """Seed 0's layout is served as sampled; seed 4's puts the far bowl where only the arm across
+    the table reaches it, so it is drawn again, from a key split from the seed's."""
+    from envs.aloha_expert import REACH_TOL, sample_reachable_layout, side_reach_error
+
+    m = mj_model()
+    poses, draws = sample_reachable_layout(jax.random.key(0), m)
+    assert draws == 1
+    np.testing.assert_array_equal(poses, np.asarray(A.sample_layout(jax.random.key(0))))
+    assert side_reach_error(np.asarray(A.sample_layout(jax.random.key(4))), m) > REACH_TOL
+    poses, draws = sample_reachable_layout(jax.random.key(4), m)
+    assert draws > 1 and side_reach_error(poses, m) <= REACH_TOL
+    assert not np.array_equal(poses, np.asarray(A.sample_layout(jax.random.key(4))))
+
+
 # ---------------------------------------------------------------- C engine
 
 
@@ -222,10 +238,12 @@ def _grasp_and_lift(obj, xy, tcp, rot, arm="left", lift=0.12):
     return before, A.object_poses(qpos[-1])[obj, 2]
 
 
-def test_closing_the_gripper_and_lifting_lifts_cup_bowl_and_spoon():
+def test_closing_the_gripper_and_lifting_lifts_cup_bowl_and_utensils():
     """The gripper rises 0.12 m; the object must follow by more than 0.08 m (it may slip a bit)."""
-    # Cup: fingers straddle the whole cup, closing onto two opposite wall plates.
-    before, after = _grasp_and_lift(2, (-0.15, 0.0), (-0.15, 0.0, 0.045), top_down((1, 0, 0)))
+    # Cup: fingers straddle the whole cup, closing onto two opposite wall plates (grasp_pose).
+    cup = _far_layout()[2]
+    cup[:2] = (-0.15, 0.0)
+    before, after = _grasp_and_lift(2, (-0.15, 0.0), *grasp_pose(2, cup, "left"))
     assert after - before > 0.08, ("cup", before, after)
     # Bowl: fingers pinch the rim plate facing the arm, the gripper along the wall's slant.
     b = C.BOWL
@@ -236,11 +254,13 @@ def test_closing_the_gripper_and_lifting_lifts_cup_bowl_and_spoon():
     tcp = (0.0 - r, 0.0, 0.75 * b["height"])
     before, after = _grasp_and_lift(0, (0.0, 0.0), tcp, gripper_rotation(-slant, normal))
     assert after - before > 0.08, ("bowl", before, after)
-    # Spoon: the handle, top-down, from the other arm.
-    before, after = _grasp_and_lift(
-        4, (0.12, 0.0), (0.12, 0.0, 0.012), top_down((0, 1, 0)), arm="right"
-    )
-    assert after - before > 0.08, ("spoon", before, after)
+    # Spoon and fork: the handle at the centre of mass, top-down (grasp_pose), from the other arm.
+    for obj in C.UTENSILS:
+        pose = _far_layout()[obj]
+        pose[:2] = (0.12, 0.0)
+        tcp, rot = grasp_pose(obj, pose, "right")
+        before, after = _grasp_and_lift(obj, (0.12, 0.0), tcp, rot, arm="right")
+        assert after - before > 0.08, (C.OBJECTS[obj], before, after)
 
 
 def _full_stack():
@@ -304,9 +324,9 @@ def test_expert_stacks_the_kitchen_with_a_label_per_sub_step():
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [5, 7])
 def test_expert_stacks_seeded_layouts(seed):
-    """Whole episodes from sample_layout's seeds that the expert stacks (results/aloha_expert.json
+    """Whole episodes from sample_reachable_layout's seeds that the expert stacks (results/aloha_expert.json
     holds the rate over 100 seeds); a regression in grasping, carrying or placing shows here."""
-    poses = np.asarray(A.sample_layout(jax.random.key(seed)))
+    poses, _ = sample_reachable_layout(jax.random.key(seed))
     ep = run_episode(poses)
     assert ep["reward"][-1] == 100.0
     assert len(ep["texts"]) == 5 and np.all(ep["tries"] >= 1)
@@ -340,6 +360,41 @@ def test_utensil_goes_in_head_down_with_the_gripper_pointing_away_from_the_arm()
         # spoon's pitch on the table (its head is thicker than its handle, 2.5 degrees).
         handle = goal_rot @ (rot.T @ quat_to_mat(spoon[3:])[:, 0])
         assert handle[2] == pytest.approx(-np.cos(A.utensil_rest(4)[1]), abs=1e-6)
+
+
+def test_utensils_are_grasped_at_the_centre_of_mass_with_the_pads_clear_of_the_table():
+    from envs.aloha_expert import PAD_TABLE_CLEARANCE, quat_to_mat
+
+    for obj in C.UTENSILS:
+        pose = _far_layout()[obj].copy()
+        yaw = 0.7
+        pose[3:] = [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
+        tcp, rot = grasp_pose(obj, pose, "left")
+        axis = quat_to_mat(pose[3:])[:, 0]
+        np.testing.assert_allclose(tcp[:2], pose[:2] + C.UTENSIL_COM_X * axis[:2], atol=1e-9)
+        assert tcp[2] - C.PAD_HALF[0] == pytest.approx(PAD_TABLE_CLEARANCE), "pads' tips"
+        assert abs(rot[:, 1] @ axis) < 1e-9, "closing across the handle"
+        assert tcp[2] - C.PAD_HALF[0] < pose[2], "the pads' tips below the handle's centre line"
+
+
+def test_a_cup_tilted_in_the_hand_is_placed_upright():
+    from envs.aloha_expert import DROP, SubStep, mat_to_quat, place_tcp, quat_to_mat, slot_offset
+
+    bowl = np.array([0.0, 0.05, 0.012, 1, 0, 0, 0])
+    cup = _far_layout()[2].copy()
+    cup[:3] = (-0.15, 0.0, 0.15)
+    tcp, rot = grasp_pose(2, cup, "left")
+    # The cup turns 15 degrees in the hand about the pinch axis (the gripper's y).
+    turn = np.array([[np.cos(0.26), 0, np.sin(0.26)], [0, 1, 0], [-np.sin(0.26), 0, np.cos(0.26)]])
+    cup_rot = rot @ turn @ rot.T @ quat_to_mat(cup[3:])
+    tilted = np.concatenate([cup[:3], mat_to_quat(cup_rot)])
+    assert cup_rot[2, 2] < np.cos(np.deg2rad(14))
+    goal, goal_rot = place_tcp(SubStep(2, 0, "left", slot=(-1.0, 0.0)), tcp, rot, tilted, bowl)
+    placed = goal_rot @ rot.T @ cup_rot  # the cup's rotation once the gripper is at the goal
+    assert placed[2, 2] == pytest.approx(1.0, abs=1e-9), "upright"
+    bottom = goal + goal_rot @ (rot.T @ (cup[:3] - tcp))
+    expected = bowl[:3] + [*slot_offset((-1.0, 0.0), bowl), C.BOWL["base_thickness"] + DROP]
+    np.testing.assert_allclose(bottom, expected, atol=1e-9)
 
 
 # ---------------------------------------------------------------- MJX (one compile)

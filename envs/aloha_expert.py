@@ -289,17 +289,29 @@ def _grasp(model, step: SubStep, poses, q_from):
     """The grasp of `step.obj` at `poses` [6, 7]: (tool centre point [3], gripper frame [3, 3],
     pre-grasp joints [6], grasp joints [6], worst IK error of the two in m)."""
     # A cup closes across the line from the bowl's centre to its slot, so that neither finger
-    # enters the other cup's slot.
-    closing = None
+    # enters the other cup's slot; where IK cannot reach that pair of wall plates (it stalls in a
+    # local minimum for some frames near the arm's base), the next pair round the cup, 60 degrees
+    # off, is tried.
+    closings = [None]
     if step.obj in C.CUPS:
         slot = slot_offset(step.slot, poses[step.target])
         closing = np.cross([0.0, 0.0, 1.0], [*slot, 0.0])
-    tcp, rot = grasp_pose(step.obj, poses[step.obj], step.arm, closing)
-    q_pre, pre_err, _, rot = solve_grasp_ik(
-        model, step.arm, tcp - rot[:, 0] * APPROACH, rot, q_from
-    )
-    q_grasp, grasp_err, _ = solve_ik(model, step.arm, tcp, rot, q_pre)
-    return tcp, rot, q_pre, q_grasp, max(pre_err, grasp_err)
+        rot = quat_to_mat(poses[step.obj][3:])
+        normals = [rot @ p[1][:, 0] for p in wall_plates(C.CUP)[: C.CUP["walls"] // 2]]
+        closings = sorted(normals, key=lambda n: -abs(n @ closing))
+    best = None
+    for closing in closings:
+        tcp, rot = grasp_pose(step.obj, poses[step.obj], step.arm, closing)
+        q_pre, pre_err, _, rot = solve_grasp_ik(
+            model, step.arm, tcp - rot[:, 0] * APPROACH, rot, q_from
+        )
+        q_grasp, grasp_err, _ = solve_ik(model, step.arm, tcp, rot, q_pre)
+        grasp = (tcp, rot, q_pre, q_grasp, max(pre_err, grasp_err))
+        if best is None or grasp[4] < best[4]:
+            best = grasp
+        if best[4] <= REACH_TOL:
+            break
+    return best
 
 
 def reach_error(model: mujoco.MjModel, step: SubStep, poses, target_pose=None) -> float:

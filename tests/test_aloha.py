@@ -292,7 +292,7 @@ def test_expert_stacks_the_kitchen_with_a_label_per_sub_step():
     the scripted expert does the five placements in order, one labelled sub-step each."""
     poses = _far_layout()
     poses[:4, :2] = [(-0.24, 0.08), (-0.02, 0.05), (-0.2, -0.13), (0.2, -0.08)]
-    poses[4:, :2] = [(0.3, 0.15), (0.32, -0.16)]
+    poses[4:, :2] = [(0.28, 0.15), (0.32, -0.16)]
     steps = plan_substeps(poses)
     assert [(s.obj, s.target, s.arm) for s in steps] == [
         (0, 1, "left"),

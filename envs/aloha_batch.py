@@ -25,17 +25,12 @@ import numpy as np
 from envs import aloha as A
 from envs import aloha_constants as C
 from envs import aloha_tasks as T
-from envs.aloha_expert import PickPlace, plan_substeps
+from envs.aloha_expert import PickPlace, plan_substeps, sample_reachable_layout
 from envs.aloha_generate import RECORD_EVERY, _renderer
 
 
 def _positive_int(x) -> bool:
     return isinstance(x, int) and not isinstance(x, bool) and x >= 1
-
-
-@functools.cache
-def _layouts():
-    return jax.jit(jax.vmap(A.sample_layout))
 
 
 @functools.cache
@@ -75,10 +70,13 @@ class KitchenBatchEnv:
         self.task = T.TASK
 
     def reset(self, seed: int) -> dict:
-        """Fresh layouts (world i: key i of PRNGKey(seed) split N ways), arms at home, at rest;
+        """Fresh layouts (world i: `sample_reachable_layout` from key i of PRNGKey(seed) split N
+        ways, as the dataset and the expert's measurement draw them), arms at home, at rest;
         world i's goal is GOAL_TEMPLATES[(seed + i) % 2]."""
         keys = jax.random.split(jax.random.PRNGKey(seed), self.num_envs)
-        poses = np.asarray(_layouts()(keys))  # [N, 6, 7]
+        poses = np.stack(
+            [sample_reachable_layout(k, self.engine.model)[0] for k in keys]
+        )  # [N, 6, 7]
         self._target = np.tile(C.HOME_ACTION, (self.num_envs, 1)).astype(np.float32)  # [N, 14]
         self._qpos = np.stack([np.asarray(A.qpos_from(C.HOME_ACTION, p)) for p in poses])
         self._qvel = np.zeros((self.num_envs, self.engine.model.nv), np.float32)

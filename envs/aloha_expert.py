@@ -255,12 +255,13 @@ def place_tcp(step: SubStep, tcp_pos, tcp_rot, obj_pose, target_pose):
     [3, 3]), from the grasp as it is (tool centre point and frame, object pose [7]) and the target's
     pose [7].
 
-    A bowl keeps the rotation it is carried in and a cup is turned upright; each is released DROP
-    above its rest: a bowl on the other's base, a cup on the top bowl's floor at `step.slot`. A utensil goes in head
-    down, its head's centre DROP above the cup's floor, with the gripper level and pointing away
-    from the arm's base through the cup: the handle is grasped across, so turning it upright turns
-    the gripper level, and of the level frames this is the one the arm reaches over the middle of
-    the table (a turn about the handle's normal alone can point the gripper back at the arm)."""
+    A bowl keeps the rotation it is carried in and a cup is turned upright; each is released
+    DROP above its rest: a bowl on the other's base, a cup on the top bowl's floor at
+    `step.slot`. A utensil goes in head down, its head's centre DROP above the cup's floor, with
+    the gripper level and pointing away from the arm's base through the cup: the handle is
+    grasped across, so turning it upright turns the gripper level, and of the level frames this
+    is the one the arm reaches over the middle of the table (a turn about the handle's normal
+    alone can point the gripper back at the arm)."""
     tcp_pos, tcp_rot = np.asarray(tcp_pos, float), np.asarray(tcp_rot, float)
     obj_pos, obj_rot = np.asarray(obj_pose[:3], float), quat_to_mat(obj_pose[3:])
     target = np.asarray(target_pose[:3], float)
@@ -350,11 +351,11 @@ class PickPlace:
         while not pp.done:
             action = pp.act(qpos)                    # then step the world and read qpos
 
-    Phases: open above the grasp, descend, close, lift; then, if the object rose with the gripper,
-    from its pose in the hand measured after the lift: carry it above its place, lower, pause,
-    open, rise and return home; if it did not (`failed`), open and return home. Descending, lifting, lowering
-    and rising follow straight lines (`straight_line`); the moves between, high above the table,
-    interpolate joints. The other arm holds its targets."""
+    Phases: open above the grasp, descend, close, lift; then, if the object rose with the
+    gripper, from its pose in the hand measured after the lift: carry it above its place, lower,
+    pause, open, rise and return home; if it did not (`failed`), open and return home.
+    Descending, lifting, lowering and rising follow straight lines (`straight_line`); the moves
+    between, high above the table, interpolate joints. The other arm holds its targets."""
 
     PHASE_STEPS = {
         "pre": 40,

@@ -58,8 +58,9 @@ def first_frame(seed: int, image_shape=C.IMAGE_SHAPE, supersample: int = 2) -> n
     """The four views of a fresh layout (seed `seed`, arms at home) as one frame uint8
     [H, W, 12], the views concatenated on channels as the models take them."""
     from envs import aloha as A
+    from envs.aloha_expert import sample_reachable_layout
 
-    poses = A.sample_layout(jax.random.PRNGKey(seed))
+    poses, _ = sample_reachable_layout(jax.random.PRNGKey(seed))
     views = np.asarray(
         _renderer(tuple(image_shape), supersample)(A.qpos_from(C.HOME_ACTION, poses))
     )
@@ -113,7 +114,7 @@ def episodes(config, num_episodes: int, seed: int, stats: dict) -> Iterator[dict
     """`num_episodes` finished expert episodes of the kitchen, from layouts drawn from seeds
     seed * 1_000_003 + k (k = 0, 1, ...), on MuJoCo's C engine; `stats` counts the attempts."""
     from envs import aloha as A
-    from envs.aloha_expert import run_episode
+    from envs.aloha_expert import run_episode, sample_reachable_layout
 
     engine = A.CEngine(num_threads=1)
     written = 0
@@ -121,8 +122,8 @@ def episodes(config, num_episodes: int, seed: int, stats: dict) -> Iterator[dict
         if written == num_episodes:
             return
         episode_seed = seed * 1_000_003 + k
-        key = jax.random.PRNGKey(episode_seed)
-        poses = np.asarray(A.sample_layout(key))
+        # The layouts the arms reach (the scene's layout distribution, as the expert is measured).
+        poses, _ = sample_reachable_layout(jax.random.PRNGKey(episode_seed), engine.model)
         run = run_episode(poses, engine)
         stats["attempted"] += 1
         if float(run["reward"][-1]) < 100.0 or len(run["action"]) > config.max_steps:

@@ -27,7 +27,6 @@ from envs.aloha_expert import (
     sample_reachable_layout,
     solve_grasp_ik,
     solve_ik,
-    top_down,
 )
 from envs.aloha_render import camera_rays, project
 from envs.aloha_scene import WALL_CLEARANCE, mj_model, wall_plates
@@ -324,8 +323,9 @@ def test_expert_stacks_the_kitchen_with_a_label_per_sub_step():
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [5, 7])
 def test_expert_stacks_seeded_layouts(seed):
-    """Whole episodes from sample_reachable_layout's seeds that the expert stacks (results/aloha_expert.json
-    holds the rate over 100 seeds); a regression in grasping, carrying or placing shows here."""
+    """Whole episodes from sample_reachable_layout's seeds that the expert stacks
+    (results/aloha_expert.json holds the rate over 100 seeds); a regression in grasping, carrying
+    or placing shows here."""
     poses, _ = sample_reachable_layout(jax.random.key(seed))
     ep = run_episode(poses)
     assert ep["reward"][-1] == 100.0

@@ -8,6 +8,9 @@ import sys
 
 import pytest
 
+# Every case starts a Python process (about 2 s of imports each): the slow tier.
+pytestmark = pytest.mark.slow
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ENV = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": ROOT}
 

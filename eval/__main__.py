@@ -89,21 +89,29 @@ def parse_overrides(items, loop_allowed: bool) -> tuple[dict, dict]:
     return plan_config.parse_overrides(items, PlanConfig)[0], {}
 
 
-def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m eval", description=__doc__.split("\n")[0])
+def add_model_args(p: argparse.ArgumentParser, workdir_help: str, random_help: str) -> None:
+    """Where an evaluation's models come from: exactly one of --workdir (trained) or
+    --random-models (untrained, `random_help` names their sizes); also --out."""
     models = p.add_mutually_exclusive_group(required=True)
-    models.add_argument("--workdir", help="training workdir holding every trained model")
+    models.add_argument("--workdir", help=workdir_help)
     models.add_argument(
         "--random-models",
         action="store_true",
-        help="untrained tiny models (tests the machinery, not the method)",
+        help=f"untrained {random_help} (tests the machinery, not the method)",
     )
+    p.add_argument("--out", default="results")
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m eval", description=__doc__.split("\n")[0])
+    add_model_args(p, "training workdir holding every trained model", "tiny models")
     experiments.add_argument(
-        p, default="", help_extra=" of its `tables` section; sets the defaults of the budget, "
-        "episode and sweep flags (no config: the paper's settings, 50 episodes)"
+        p,
+        default="",
+        help_extra=" of its `tables` section; sets the defaults of the budget, "
+        "episode and sweep flags (no config: the paper's settings, 50 episodes)",
     )
     p.add_argument("--episodes", type=int, help="episodes per (method, task) cell, every table")
-    p.add_argument("--out", default="results")
     p.add_argument("--methods", nargs="+", default=list(METHODS))
     p.add_argument("--tasks", nargs="+", default=list(T.TASKS))
     p.add_argument("--tables", nargs="+", default=list(TABLES))
@@ -148,7 +156,9 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="tasks of the action-extraction table (default Table 4's)",
     )
     sweeps.add_argument(
-        "--sweep-measures", nargs="+", choices=MEASURES,
+        "--sweep-measures",
+        nargs="+",
+        choices=MEASURES,
         help="video-plan accuracy and/or execution rows in the sweeps (default both)",
     )
     judge = p.add_argument_group("judge")
@@ -179,8 +189,14 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 # Without a config: the paper's budget (its planner settings unchanged).
 PAPER_BUDGET = dict(
-    budget_name=None, num_envs=10, search={}, video_plans={}, execution={},
-    episodes={t: 50 for t in TABLES}, horizons=TABLE3_HORIZONS, sweep_measures=MEASURES,
+    budget_name=None,
+    num_envs=10,
+    search={},
+    video_plans={},
+    execution={},
+    episodes={t: 50 for t in TABLES},
+    horizons=TABLE3_HORIZONS,
+    sweep_measures=MEASURES,
 )
 
 
@@ -411,7 +427,10 @@ def _method_table(runner, kind: str, stem: str, methods, tasks, title: str, char
         "execution": (TB.execution_cell, TB.execution_panels),
     }[kind]
     md = TB.markdown_table(
-        f"{title}, budget {runner.args.budget_name}", data, cell, "method",
+        f"{title}, budget {runner.args.budget_name}",
+        data,
+        cell,
+        "method",
         _about(runner.args, runner, kind, note),
     )
     TB.write_table(runner.args.out, stem, data, md)
@@ -421,8 +440,13 @@ def _method_table(runner, kind: str, stem: str, methods, tasks, title: str, char
 
 def video_accuracy_table(runner: Runner, methods, tasks) -> dict:
     return _method_table(
-        runner, "video", "video_accuracy", [m for m in methods if m in VIDEO_METHODS], tasks,
-        "Video-plan accuracy (judge)", "Video-plan accuracy",
+        runner,
+        "video",
+        "video_accuracy",
+        [m for m in methods if m in VIDEO_METHODS],
+        tasks,
+        "Video-plan accuracy (judge)",
+        "Video-plan accuracy",
         "Accuracy: a valid plan frame satisfies the goal by the judge's probed block poses; "
         "Wilson interval.",
     )
@@ -430,8 +454,13 @@ def video_accuracy_table(runner: Runner, methods, tasks) -> dict:
 
 def execution_table(runner: Runner, methods, tasks) -> dict:
     return _method_table(
-        runner, "execution", "execution", methods, tasks,
-        "Execution: reward / completion", "Execution",
+        runner,
+        "execution",
+        "execution",
+        methods,
+        tasks,
+        "Execution: reward / completion",
+        "Execution",
         "Reward 0-100 at the end (mean +- 1.96 s.e.); completion = success share (Wilson "
         "interval).",
     )

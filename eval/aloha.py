@@ -42,7 +42,7 @@ from envs import aloha_tasks as AT
 from envs.aloha_batch import KitchenBatchEnv
 from envs.aloha_generate import RECORD_EVERY
 from eval import tables as TB
-from eval.__main__ import EVAL_SEED_BASE
+from eval.__main__ import EVAL_SEED_BASE, add_model_args
 from eval.closed_loop import LoopConfig, execution_loop, run_episodes
 from eval.methods import VIDEO_METHODS, check_method, replanner
 from eval.models import EvalModels, load_models, random_models
@@ -62,16 +62,11 @@ SETTING_NOTE = (
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m eval.aloha", description=__doc__.split("\n")[0])
-    models = p.add_mutually_exclusive_group(required=True)
-    models.add_argument("--workdir", help="training workdir of a kitchen experiment")
-    models.add_argument(
-        "--random-models",
-        action="store_true",
-        help="untrained models of the experiment's sizes (tests the machinery, not the method)",
+    add_model_args(
+        p, "training workdir of a kitchen experiment", "models of the experiment's sizes"
     )
     experiments.add_argument(p, default="aloha_cpu", help_extra=" (its data and plan sections)")
     p.add_argument("--episodes", type=int, default=10, help="episodes per method")
-    p.add_argument("--out", default="results")
     p.add_argument("--methods", nargs="+", default=list(METHODS))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(

@@ -22,19 +22,18 @@ centre, a utensil's handle centre).
 
 from __future__ import annotations
 
-import os
-
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 from mujoco import mjx
 
 from envs import aloha_constants as C
 from envs import aloha_tasks as T
+from envs import physics
 from envs.aloha_render import render
 from envs.aloha_scene import mj_model
 from envs.base import Env, State
+from envs.physics import physics_step
 
 ARM_QPOS = np.r_[0:6, 8:14]  # the 12 arm joints in qpos
 FINGER_QPOS = np.array([6, 7, 14, 15])  # left arm's two fingers, then the right arm's
@@ -313,7 +312,7 @@ class AlohaEnv(Env):
         low, high = jnp.asarray(C.ACTION_LOW), jnp.asarray(C.ACTION_HIGH)
         valid = jnp.all(jnp.isfinite(action) & (action >= low) & (action <= high))
         target = next_target(state.info["target"], action)
-        data = physics_step(self.sys, state.pipeline_state, ctrl_from_action(target))
+        data = physics_step(self.sys, state.pipeline_state, ctrl_from_action(target), C.N_SUBSTEPS)
         poses = object_poses(data.qpos)
         reward, success = T.score(poses)
         info = dict(state.info, step=state.info["step"] + 1, target=target)
@@ -325,55 +324,11 @@ class AlohaEnv(Env):
         return State(data, obs, reward, success.astype(jnp.float32), metrics, info)
 
 
-def physics_step(sys: mjx.Model, data: mjx.Data, ctrl: jax.Array) -> mjx.Data:
-    """One control step: N_SUBSTEPS physics steps toward `ctrl` [16], in a lax.scan."""
-    data = data.replace(ctrl=ctrl)
-
-    def substep(d, _):
-        return mjx.step(sys, d), None
-
-    data, _ = jax.lax.scan(substep, data, None, length=C.N_SUBSTEPS)
-    return data
-
-
 # ---------------------------------------------------------------- the C-engine route (CPU)
 
 
-class CEngine:
-    """Batched stepping of an MJCF with MuJoCo's C engine (numpy in, numpy out).
+class CEngine(physics.CEngine):
+    """The kitchen's MJCF on the C engine, `C.N_SUBSTEPS` physics steps per 50 Hz control step."""
 
-    Each call runs `n_substeps` physics steps per world from (qpos, qvel) with a fixed control,
-    over `num_threads` threads (`mujoco.rollout`)."""
-
-    def __init__(self, model=None, n_substeps=C.N_SUBSTEPS, num_threads: int | None = None):
-        from mujoco import rollout
-
-        self._rollout = rollout
-        self.model = mj_model() if model is None else model
-        self.n_substeps = n_substeps
-        self.num_threads = num_threads or max(1, os.cpu_count() or 1)
-        self._datas = [mujoco.MjData(self.model) for _ in range(self.num_threads)]
-        self._nstate = mujoco.mj_stateSize(self.model, mujoco.mjtState.mjSTATE_FULLPHYSICS)
-        # The full physics state is [time, qpos, qvel, act, plugin state].
-        self._qpos_at = mujoco.mj_stateSize(self.model, mujoco.mjtState.mjSTATE_TIME)
-        self._qvel_at = self._qpos_at + self.model.nq
-
-    def step(self, qpos: np.ndarray, qvel: np.ndarray, ctrl: np.ndarray):
-        """qpos [N, nq], qvel [N, nv], ctrl [N, nu] -> (qpos, qvel) after one control step."""
-        n, nq, nv = qpos.shape[0], self.model.nq, self.model.nv
-        state = np.zeros((n, self._nstate))
-        state[:, self._qpos_at : self._qpos_at + nq] = qpos
-        state[:, self._qvel_at : self._qvel_at + nv] = qvel
-        ctrl = np.repeat(np.asarray(ctrl, np.float64)[:, None, :], self.n_substeps, axis=1)
-        out, _ = self._rollout.rollout(
-            self.model,
-            self._datas[: min(self.num_threads, n)],
-            state,
-            ctrl,
-            nstep=self.n_substeps,
-        )
-        last = out[:, -1]
-        return (
-            last[:, self._qpos_at : self._qpos_at + nq].astype(np.float32),
-            last[:, self._qvel_at : self._qvel_at + nv].astype(np.float32),
-        )
+    def __init__(self, num_threads: int | None = None):
+        super().__init__(mj_model(), C.N_SUBSTEPS, num_threads)

@@ -27,9 +27,11 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
+from envs import physics
 from envs import tabletop_constants as C
 from envs import tasks as T
-from envs.base import Env, State
+from envs.base import Env, State, check_batch_args
+from envs.physics import physics_step
 from envs.render import render
 
 ASSET = os.path.join(os.path.dirname(__file__), "assets", "tabletop.xml")
@@ -219,17 +221,6 @@ class TabletopEnv(Env):
 # state`, pure JAX functions of one world (vmap for batches); the state has `qpos` [26].
 
 
-def physics_step(sys: mjx.Model, data: mjx.Data, setpoint: jax.Array) -> mjx.Data:
-    """One control step: CTRL_DT / SIM_DT physics substeps toward the setpoint, in a lax.scan."""
-    data = data.replace(ctrl=setpoint)
-
-    def substep(d, _):
-        return mjx.step(sys, d), None
-
-    data, _ = jax.lax.scan(substep, data, None, length=C.N_SUBSTEPS)
-    return data
-
-
 class MjxPhysics:
     """MJX: the physics state is `mjx.Data`, stepped inside jit (the accelerator route)."""
 
@@ -241,7 +232,7 @@ class MjxPhysics:
         return mjx.forward(self.sys, data)
 
     def step(self, data: mjx.Data, setpoint: jax.Array) -> mjx.Data:
-        return physics_step(self.sys, data, setpoint)
+        return physics_step(self.sys, data, setpoint, C.N_SUBSTEPS)
 
 
 @struct.dataclass
@@ -286,46 +277,14 @@ class CEnginePhysics:
 # ---------------------------------------------------------------- the C engine (CPU)
 
 
-class CEngine:
-    """Batched stepping of the same MJCF with MuJoCo's C engine (numpy in, numpy out)."""
+class CEngine(physics.CEngine):
+    """The tabletop's MJCF on the C engine, `C.N_SUBSTEPS` physics steps per control step."""
 
     def __init__(self, num_threads: int | None = None):
-        from mujoco import rollout
-
-        self._rollout = rollout
-        self.model = mj_model()
-        self.num_threads = num_threads or max(1, os.cpu_count() or 1)
-        self._datas = [mujoco.MjData(self.model) for _ in range(self.num_threads)]
-        self._nstate = mujoco.mj_stateSize(self.model, mujoco.mjtState.mjSTATE_FULLPHYSICS)
-        probe = mujoco.MjData(self.model)
-        probe.qpos[:] = np.arange(self.model.nq) + 1.0
-        probe.qvel[:] = -(np.arange(self.model.nv) + 1.0)
-        state = np.zeros(self._nstate)
-        mujoco.mj_getState(self.model, probe, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
-        self._qpos_idx = np.array([np.flatnonzero(state == v)[0] for v in probe.qpos])
-        self._qvel_idx = np.array([np.flatnonzero(state == v)[0] for v in probe.qvel])
-
-    def step(self, qpos: np.ndarray, qvel: np.ndarray, setpoint: np.ndarray):
-        """qpos [N, nq], qvel [N, nv], setpoint [N, 2] -> (qpos, qvel) after one control step."""
-        n = qpos.shape[0]
-        state = np.zeros((n, self._nstate))
-        state[:, self._qpos_idx] = qpos
-        state[:, self._qvel_idx] = qvel
-        ctrl = np.repeat(np.asarray(setpoint, np.float64)[:, None, :], C.N_SUBSTEPS, axis=1)
-        out, _ = self._rollout.rollout(
-            self.model, self._datas[: min(self.num_threads, n)], state, ctrl, nstep=C.N_SUBSTEPS
-        )
-        last = out[:, -1]
-        return last[:, self._qpos_idx].astype(np.float32), last[:, self._qvel_idx].astype(
-            np.float32
-        )
+        super().__init__(mj_model(), C.N_SUBSTEPS, num_threads)
 
 
 # ---------------------------------------------------------------- a batched numpy-facing world
-
-
-def _positive_int(value) -> bool:
-    return isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 1
 
 
 class BatchEnv:
@@ -353,12 +312,7 @@ class BatchEnv:
         held_out_goals: bool = False,
     ):
         check_backend(backend)
-        if not _positive_int(num_envs):
-            raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
-        if len(tuple(image_shape)) != 2 or not all(map(_positive_int, image_shape)):
-            raise ValueError(f"image_shape must be two ints >= 1 (H, W), got {image_shape!r}")
-        if not _positive_int(supersample):
-            raise ValueError(f"supersample must be an int >= 1, got {supersample!r}")
+        check_batch_args(num_envs, image_shape, supersample)
         self.task_id = T.task_index(task)
         self.task, self.num_envs, self.backend = task, num_envs, backend
         self.image_shape, self.supersample = tuple(image_shape), supersample

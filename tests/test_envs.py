@@ -162,7 +162,8 @@ def test_mjx_and_c_engine_agree_on_the_same_actions():
     env = TabletopEnv("group_by_color")
     from mujoco import mjx
 
-    from envs.tabletop import physics_step, qpos_from
+    from envs.physics import physics_step
+    from envs.tabletop import qpos_from
 
     def run(p, e, actions):
         d = mjx.forward(env.sys, mjx.make_data(env.sys).replace(qpos=qpos_from(p, e), ctrl=e))
@@ -170,7 +171,7 @@ def test_mjx_and_c_engine_agree_on_the_same_actions():
         def f(carry, a):
             d, s = carry
             s = clip_setpoint(s, a)
-            d = physics_step(env.sys, d, s)
+            d = physics_step(env.sys, d, s, C.N_SUBSTEPS)
             return (d, s), d.qpos
 
         return jax.lax.scan(f, (d, e), actions)[1]

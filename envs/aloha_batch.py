@@ -27,10 +27,7 @@ from envs import aloha_constants as C
 from envs import aloha_tasks as T
 from envs.aloha_expert import PickPlace, plan_substeps, sample_reachable_layout
 from envs.aloha_generate import RECORD_EVERY, _renderer
-
-
-def _positive_int(x) -> bool:
-    return isinstance(x, int) and not isinstance(x, bool) and x >= 1
+from envs.base import check_batch_args
 
 
 @functools.cache
@@ -58,12 +55,7 @@ class KitchenBatchEnv:
         supersample: int = 1,
         num_threads: int | None = None,
     ):
-        if not _positive_int(num_envs):
-            raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
-        if len(tuple(image_shape)) != 2 or not all(map(_positive_int, image_shape)):
-            raise ValueError(f"image_shape must be two ints >= 1 (H, W), got {image_shape!r}")
-        if not _positive_int(supersample):
-            raise ValueError(f"supersample must be an int >= 1, got {supersample!r}")
+        check_batch_args(num_envs, image_shape, supersample)
         self.num_envs = num_envs
         self.image_shape, self.supersample = tuple(image_shape), supersample
         self.engine = A.CEngine(num_threads=num_threads)

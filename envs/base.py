@@ -14,6 +14,7 @@ from collections.abc import Mapping
 from typing import Any
 
 import jax
+import numpy as np
 from flax import struct
 
 
@@ -58,3 +59,18 @@ class Env(abc.ABC):
     @property
     def unwrapped(self) -> Env:
         return self
+
+
+def _positive_int(value) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 1
+
+
+def check_batch_args(num_envs, image_shape, supersample) -> None:
+    """Raises ValueError unless a batch env's `num_envs`, `image_shape` (H, W) and `supersample`
+    are ints >= 1: checked where the numpy-facing envs are built, before anything compiles."""
+    if not _positive_int(num_envs):
+        raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
+    if len(tuple(image_shape)) != 2 or not all(map(_positive_int, image_shape)):
+        raise ValueError(f"image_shape must be two ints >= 1 (H, W), got {image_shape!r}")
+    if not _positive_int(supersample):
+        raise ValueError(f"supersample must be an int >= 1, got {supersample!r}")

@@ -16,9 +16,7 @@ Render rows count frames: one frame is one view; an observation is four.
 
 from __future__ import annotations
 
-import argparse
 import os
-import time
 
 import jax
 import jax.numpy as jnp
@@ -27,15 +25,8 @@ import numpy as np
 from envs import aloha as A
 from envs import aloha_constants as C
 from envs.aloha_render import GLRenderer, RayRenderer
+from envs.bench import bench_parser, device_name, seconds_per_call
 from vlp_jax.files import save_json
-
-
-def _timeit(fn, repeats):
-    fn()  # compile / warm up
-    start = time.perf_counter()
-    for _ in range(repeats):
-        fn()
-    return (time.perf_counter() - start) / repeats
 
 
 def _qpos(n):
@@ -54,7 +45,7 @@ def bench_c_engine(n, steps, threads):
         for _ in range(steps):
             q, v = engine.step(q, v, ctrl)
 
-    return n * steps / _timeit(run, 2)
+    return n * steps / seconds_per_call(run, 2)
 
 
 def bench_mjx(n, steps):
@@ -69,13 +60,13 @@ def bench_mjx(n, steps):
 
         return jax.lax.scan(body, state, None, length=steps)[0]
 
-    return n * steps / _timeit(lambda: jax.block_until_ready(run(state)), 2)
+    return n * steps / seconds_per_call(lambda: jax.block_until_ready(run(state)), 2)
 
 
 def bench_ray(n, shape, supersample):
     renderer = RayRenderer(*shape, supersample=supersample)
     qpos = jnp.asarray(_qpos(n))
-    seconds = _timeit(lambda: jax.block_until_ready(renderer(qpos)), 3)
+    seconds = seconds_per_call(lambda: jax.block_until_ready(renderer(qpos)), 3)
     return n * len(C.CAMERAS) / seconds
 
 
@@ -97,24 +88,17 @@ def bench_gl(n, shape):
         for q in qpos:
             renderer(q)
 
-    seconds = _timeit(run, 2)
+    seconds = seconds_per_call(run, 2)
     renderer.close()
     return n * len(C.CAMERAS) / seconds
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--batches", default="1,16")
-    parser.add_argument("--steps", type=int, default=10, help="control steps per timed call")
+    parser = bench_parser(__doc__, "1,16")
     parser.add_argument("--mjx", action="store_true", help="add MJX rows (slow to compile on CPU)")
-    parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
-    batches = [int(b) for b in args.batches.split(",")]
-    device = jax.devices()[0]
-    device_name = f"{device.platform}:{getattr(device, 'device_kind', '')} ({os.cpu_count()} cpus)"
-    print(f"device: {device_name}")
+    device = device_name()
+    print(f"device: {device}")
     print(f"{'row':18s} {'batch':>6s} {'per second':>12s}")
     rows = []
 
@@ -123,7 +107,7 @@ def main(argv=None):
         rows.append({"row": name, "batch": batch, "per_s": per_s, "unit": unit})
         print(f"{name:18s} {batch:6d} {per_s:12.1f}  {unit}/s", flush=True)
         if args.out:
-            info = {"device": device_name, "gl": gl, "command": "python -m envs.aloha_bench"}
+            info = {"device": device, "gl": gl, "command": "python -m envs.aloha_bench"}
             save_json(args.out, {**info, "args": vars(args), "rows": rows}, indent=2)
 
     try:
@@ -132,7 +116,7 @@ def main(argv=None):
         gl = f"unavailable ({type(e).__name__}: {e})"
     print(f"MuJoCo GL: {gl}")
     h, w = C.IMAGE_SHAPE
-    for n in batches:
+    for n in args.batches:
         for threads in sorted({1, os.cpu_count() or 1}):
             record(f"C engine {threads}t", n, bench_c_engine(n, args.steps, threads), "world steps")
         if args.mjx:

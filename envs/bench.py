@@ -15,6 +15,7 @@ A world step is one 10 Hz control step (5 physics substeps). Ratios are against 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import jax
@@ -28,7 +29,8 @@ from envs.tabletop import CEngine, TabletopEnv, mj_model, sample_layout
 from vlp_jax.files import save_json
 
 
-def _timeit(fn, repeats):
+def seconds_per_call(fn, repeats):
+    """Mean wall seconds of `fn()` over `repeats` calls, after one uncounted call."""
     fn()  # compile / warm up
     start = time.perf_counter()
     for _ in range(repeats):
@@ -48,7 +50,7 @@ def bench_mujoco_loop(steps):
             for _ in range(C.N_SUBSTEPS):
                 mujoco.mj_step(m, d)
 
-    return steps / _timeit(run, 2)
+    return steps / seconds_per_call(run, 2)
 
 
 def _layouts(n):
@@ -67,7 +69,7 @@ def bench_c_engine(n, steps):
         for _ in range(steps):
             q, v = engine.step(q, v, q[:, :2] + 0.02)
 
-    return n * steps / _timeit(run, 2)
+    return n * steps / seconds_per_call(run, 2)
 
 
 def bench_mjx(n, steps):
@@ -81,13 +83,13 @@ def bench_mjx(n, steps):
 
         return jax.lax.scan(body, state, None, length=steps)[0]
 
-    return n * steps / _timeit(lambda: jax.block_until_ready(run(state)), 2)
+    return n * steps / seconds_per_call(lambda: jax.block_until_ready(run(state)), 2)
 
 
 def bench_render(n, shape):
     poses, pusher = _layouts(n)
     fn = lambda: jax.block_until_ready(render(poses, pusher, height=shape[0], width=shape[1]))
-    return n / _timeit(fn, 3)
+    return n / seconds_per_call(fn, 3)
 
 
 def bench_ray(n, shape):
@@ -111,24 +113,38 @@ def bench_ray(n, shape):
 
         return jax.vmap(one)(poses, pusher)
 
-    return n / _timeit(lambda: jax.block_until_ready(run(poses, pusher)), 2)
+    return n / seconds_per_call(lambda: jax.block_until_ready(run(poses, pusher)), 2)
+
+
+def bench_parser(doc: str, batches: str) -> argparse.ArgumentParser:
+    """The flags every physics/render benchmark takes: --batches (comma-separated world counts,
+    default `batches`), --steps (control steps per timed call) and --out (a JSON of the rows)."""
+    parser = argparse.ArgumentParser(
+        description=doc, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--batches", type=lambda text: [int(b) for b in text.split(",")], default=batches
+    )
+    parser.add_argument("--steps", type=int, default=10, help="control steps per timed call")
+    parser.add_argument("--out", default=None)
+    return parser
+
+
+def device_name() -> str:
+    """The device the rows were measured on, with the host's core count (C-engine rows scale
+    with it)."""
+    device = jax.devices()[0]
+    return f"{device.platform}:{getattr(device, 'device_kind', '')} ({os.cpu_count()} cpus)"
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--batches", default="1,16,64,256")
-    parser.add_argument("--steps", type=int, default=10, help="control steps per timed MJX/C call")
+    parser = bench_parser(__doc__, "1,16,64,256")
     parser.add_argument(
         "--no-mjx", action="store_true", help="skip MJX rows (slow to compile on CPU)"
     )
-    parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
-    batches = [int(b) for b in args.batches.split(",")]
-    device = jax.devices()[0]
-    device_name = f"{device.platform}:{getattr(device, 'device_kind', '')}"
-    print(f"device: {device_name}")
+    device = device_name()
+    print(f"device: {device}")
     print(f"{'row':16s} {'batch':>6s} {'per second':>12s} {'vs mujoco loop':>15s}")
     rows = []
     base = bench_mujoco_loop(50)
@@ -148,10 +164,10 @@ def main(argv=None):
         )
         print(f"{name:16s} {batch:6d} {per_s:12.0f} {ratio:15.2f}  {unit}/s", flush=True)
         if args.out:
-            save_json(args.out, {"device": device_name, "rows": rows}, indent=2)
+            save_json(args.out, {"device": device, "rows": rows}, indent=2)
 
     record("mujoco loop", 1, base)
-    for n in batches:
+    for n in args.batches:
         record("C engine", n, bench_c_engine(n, args.steps))
         if not args.no_mjx:
             record("MJX step", n, bench_mjx(n, args.steps))

@@ -35,58 +35,21 @@ LINK_OFFSETS = {
     "wrist": (0.1, 0.0, 0.0),
     "gripper": (0.069744, 0.0, 0.0),
 }
-JOINT_AXES = {
-    "waist": (0, 0, 1),
-    "shoulder": (0, 1, 0),
-    "elbow": (0, 1, 0),
-    "forearm_roll": (1, 0, 0),
-    "wrist_angle": (0, 1, 0),
-    "wrist_rotate": (1, 0, 0),
+# Per joint, one row: axis; range of the real arm (Interbotix vx300s), also the actuator's control
+# range; position-servo gain kp (N m / rad), damping (N m s / rad), armature (kg m^2) and force
+# limit (N m), after Menagerie's identified ALOHA model. Gravity is compensated on the arm bodies
+# (gravcomp), as the real servos' holding torque does, so a fixed target holds a fixed pose.
+_JOINT_TABLE = {
+    "waist": ((0, 0, 1), (-3.14158, 3.14158), 43.0, 5.76, 0.05, 35.0),
+    "shoulder": ((0, 1, 0), (-1.85005, 1.25664), 265.0, 20.0, 0.395, 144.0),
+    "elbow": ((0, 1, 0), (-1.76278, 1.6057), 227.0, 18.49, 0.383, 59.0),
+    "forearm_roll": ((1, 0, 0), (-3.14158, 3.14158), 78.0, 6.78, 0.14, 22.0),
+    "wrist_angle": ((0, 1, 0), (-1.8675, 2.23402), 37.0, 6.28, 0.05, 35.0),
+    "wrist_rotate": ((1, 0, 0), (-3.14158, 3.14158), 10.4, 1.2, 0.02, 35.0),
 }
-# Joint ranges of the real arm (Interbotix vx300s), also the actuators' control ranges.
-JOINT_RANGES = {
-    "waist": (-3.14158, 3.14158),
-    "shoulder": (-1.85005, 1.25664),
-    "elbow": (-1.76278, 1.6057),
-    "forearm_roll": (-3.14158, 3.14158),
-    "wrist_angle": (-1.8675, 2.23402),
-    "wrist_rotate": (-3.14158, 3.14158),
-}
-# Position-servo gains (N m / rad), joint damping (N m s / rad) and armature (kg m^2), after
-# Menagerie's identified ALOHA model; gravity is compensated on the arm bodies (gravcomp), as
-# the real servos' holding torque does, so a fixed target holds a fixed pose.
-JOINT_KP = {
-    "waist": 43.0,
-    "shoulder": 265.0,
-    "elbow": 227.0,
-    "forearm_roll": 78.0,
-    "wrist_angle": 37.0,
-    "wrist_rotate": 10.4,
-}
-JOINT_DAMPING = {
-    "waist": 5.76,
-    "shoulder": 20.0,
-    "elbow": 18.49,
-    "forearm_roll": 6.78,
-    "wrist_angle": 6.28,
-    "wrist_rotate": 1.2,
-}
-JOINT_ARMATURE = {
-    "waist": 0.05,
-    "shoulder": 0.395,
-    "elbow": 0.383,
-    "forearm_roll": 0.14,
-    "wrist_angle": 0.05,
-    "wrist_rotate": 0.02,
-}
-JOINT_FORCE_LIMIT = {
-    "waist": 35.0,
-    "shoulder": 144.0,
-    "elbow": 59.0,
-    "forearm_roll": 22.0,
-    "wrist_angle": 35.0,
-    "wrist_rotate": 35.0,
-}
+JOINT_AXES, JOINT_RANGES, JOINT_KP, JOINT_DAMPING, JOINT_ARMATURE, JOINT_FORCE_LIMIT = (
+    {j: row[k] for j, row in _JOINT_TABLE.items()} for k in range(6)
+)
 # (mass, diagonal inertia) of each moving link, rounded from the vx300s' identified inertials.
 LINK_INERTIA = {
     "shoulder": (0.80, (0.0012, 0.0011, 0.0009)),

@@ -172,18 +172,26 @@ def test_reachable_layouts_draw_again_where_the_arm_on_a_side_cannot_serve_it():
 # ---------------------------------------------------------------- C engine
 
 
-def _far_layout():
-    """Objects upright and apart, away from the middle of the table."""
+def _upright(xy):
+    """Poses [6, 7] of the objects at `xy` [6, 2] on the table plane, unrotated."""
     poses = np.zeros((C.NUM_OBJECTS, 7), np.float32)
     poses[:, 3] = 1.0
-    poses[:, :2] = [
-        (-0.3, 0.16),
-        (0.3, 0.16),
-        (0.0, 0.19),
-        (0.32, -0.12),
-        (-0.3, -0.14),
-        (0.0, -0.15),
-    ]
+    poses[:, :2] = xy
+    return poses
+
+
+def _far_layout():
+    """Objects upright and apart, away from the middle of the table."""
+    poses = _upright(
+        [
+            (-0.3, 0.16),
+            (0.3, 0.16),
+            (0.0, 0.19),
+            (0.32, -0.12),
+            (-0.3, -0.14),
+            (0.0, -0.15),
+        ]
+    )
     for i in C.UTENSILS:
         z, pitch = A.utensil_rest(i)
         poses[i, 2] = z
@@ -540,17 +548,16 @@ def test_mujoco_gl_renderer_views_when_egl_works():
 
 
 def _apart():
-    poses = np.zeros((C.NUM_OBJECTS, 7), np.float32)
-    poses[:, 3] = 1.0
-    poses[:, :2] = [
-        (-0.25, 0.1),
-        (0.25, 0.1),
-        (-0.1, -0.1),
-        (0.1, -0.1),
-        (-0.3, -0.15),
-        (0.3, -0.15),
-    ]
-    return poses
+    return _upright(
+        [
+            (-0.25, 0.1),
+            (0.25, 0.1),
+            (-0.1, -0.1),
+            (0.1, -0.1),
+            (-0.3, -0.15),
+            (0.3, -0.15),
+        ]
+    )
 
 
 def _tilted(deg, axis=(1.0, 0.0, 0.0)):
@@ -705,8 +712,12 @@ def test_an_expert_run_becomes_a_dataset_episode_that_round_trips(tmp_path):
     qpos = np.repeat(qpos0[None], ticks + 1, axis=0)
     action = np.repeat(C.HOME_ACTION[None], ticks, axis=0).copy()
     action[:, 0] = np.linspace(0.0, 0.5, ticks)  # a distinct target at every tick
-    run = {"qpos": qpos, "action": action, "instruction": np.r_[[0] * 7, [1] * 5],
-           "texts": ["put the blue bowl in the red bowl", "put the green cup in the blue bowl"]}
+    run = {
+        "qpos": qpos,
+        "action": action,
+        "instruction": np.r_[[0] * 7, [1] * 5],
+        "texts": ["put the blue bowl in the red bowl", "put the green cup in the blue bowl"],
+    }
     ep = G.episode_from_run(run, T.GOAL_TEMPLATES[0], 7, (8, 12), 1)
     assert ep["image"].shape == (3, 4, 8, 12, 3) and ep["image"].dtype == np.uint8
     np.testing.assert_allclose(ep["action"][:, 0], action[[4, 9, 11], 0])

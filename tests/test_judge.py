@@ -48,6 +48,7 @@ def _high_frequency(images):
     return np.abs(np.diff(images, axis=2)).mean(axis=(1, 2, 3))
 
 
+@pytest.mark.slow
 def test_degenerate_fixtures_are_what_they_claim(boards, frames):
     clean, _, _ = boards
     blocks = _block_pixels(clean)

@@ -369,6 +369,7 @@ def test_a_four_view_bundle_plans_on_twelve_channel_frames(four_view_bundle, fou
         plan(four_view_bundle, VIEWS_IMAGES[..., :3], VIEWS_GOALS, VIEWS_CONFIG, KEYS)
 
 
+@pytest.mark.slow
 def test_views_are_shown_side_by_side(four_view_plan, tmp_path):
     from PIL import Image
 

@@ -94,6 +94,7 @@ def test_bad_inputs_raise():
             fn()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["goal", "language"])
 def test_a_four_view_bimanual_policy(kind):
     """The bimanual scene: 12-channel observations and goal images (4 views), 14-dim actions."""

@@ -8,6 +8,7 @@ import pytest
 from train import scaling
 
 
+@pytest.mark.slow
 def test_scaling_writes_train_and_plan_rows(tmp_path):
     out = tmp_path / "scaling.json"
     # goal_policy: the tiny model whose train step compiles fastest (the video model's takes ~30 s

@@ -237,6 +237,7 @@ def _param_shapes(config):
     return {jax.tree_util.keystr(path): x.shape for path, x in leaves}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("arch", ["unet", "dit"])
 def test_four_views_are_generated_at_once_as_twelve_channels(arch):
     """A 4-view scene (channels = 12): loss, sampler and FLOPs of both denoisers on 12-channel

@@ -27,6 +27,7 @@ from __future__ import annotations
 import ast
 import importlib.util
 import os
+import sys
 
 import ml_collections
 
@@ -75,9 +76,11 @@ def load(spec: str) -> ml_collections.ConfigDict:
     return config
 
 
-def split_overrides(argv: list[str]) -> tuple[list[str], list[str]]:
+def split_overrides(argv: list[str] | None) -> tuple[list[str], list[str]]:
     """(argv without the overrides, ["KEY=VALUE", ...]) from `--config.KEY=VALUE` or
-    `--config.KEY VALUE` arguments, so argparse sees only its own flags."""
+    `--config.KEY VALUE` arguments, so argparse sees only its own flags; argv None is the
+    process's command line (sys.argv[1:])."""
+    argv = sys.argv[1:] if argv is None else list(argv)
     rest, overrides, i = [], [], 0
     while i < len(argv):
         arg = argv[i]

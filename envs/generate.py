@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 from collections.abc import Iterator
 
@@ -215,7 +214,7 @@ def main(argv=None):
     parser.add_argument("--storage", choices=("rlds", "flat"), default="rlds")
     parser.add_argument("--validation-episodes", type=int, default=None)
     parser.add_argument("--overwrite", action="store_true")
-    argv, overrides = experiments.split_overrides(sys.argv[1:] if argv is None else list(argv))
+    argv, overrides = experiments.split_overrides(argv)
     args = parser.parse_args(argv)
     if args.episodes is not None and args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")

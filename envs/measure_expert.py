@@ -35,7 +35,7 @@ def main(argv=None):
     parser.add_argument("--backend", choices=("cpu", "mjx"), help="default: the config's")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="results/expert.json")
-    rest, overrides = experiments.split_overrides(sys.argv[1:] if argv is None else list(argv))
+    rest, overrides = experiments.split_overrides(argv)
     args = parser.parse_args(rest)
     data = experiments.section(args.config, "data", overrides)
     args.max_steps = args.max_steps or int(data.max_steps)

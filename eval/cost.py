@@ -65,18 +65,19 @@ def main(argv=None) -> dict:
     p.add_argument("--cpu-execution", nargs="+", metavar="KEY=VALUE")
     p.add_argument("--cpu-video-plans", nargs="+", metavar="KEY=VALUE")
     p.add_argument("--skip-paper", action="store_true", help="do not time the paper's settings")
-    rest, overrides = experiments.split_overrides(sys.argv[1:] if argv is None else list(argv))
+    rest, overrides = experiments.split_overrides(argv)
     args = p.parse_args(rest)
     budget = experiments.section(args.config, "tables", overrides)
     budget = {} if budget is None else budget.to_dict()
-    execution = {**budget.get("search", {}), **budget.get("execution", {})}
+    # The execution items hold the loop's step budget beside the planner fields; it is a flag here.
+    items = TB.budget_items(budget, "execution")
+    steps = [i for i in items if i.startswith("max_steps=")]
     if args.max_steps is None:
-        args.max_steps = int(execution.pop("max_steps", 400))
-    execution.pop("max_steps", None)
+        args.max_steps = int(steps[-1].split("=", 1)[1]) if steps else 400
     if args.cpu_execution is None:
-        args.cpu_execution = [f"{k}={v}" for k, v in execution.items()] if budget else []
+        args.cpu_execution = [i for i in items if i not in steps]
     if args.cpu_video_plans is None:
-        args.cpu_video_plans = TB.budget_items(budget, "video_plans") if budget else []
+        args.cpu_video_plans = TB.budget_items(budget, "video_plans")
     if args.boards < 1 or args.max_steps < 1 or args.episodes < 1:
         raise ValueError("--boards, --max-steps and --episodes must be >= 1")
     if not os.path.isdir(args.workdir):

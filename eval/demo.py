@@ -160,7 +160,7 @@ def main(argv=None) -> int:
         help="control steps per plan frame (default: the clips' frame stride)",
     )
     parser.add_argument("--max-steps", type=int, default=200)
-    rest, overrides = experiments.split_overrides(sys.argv[1:] if argv is None else list(argv))
+    rest, overrides = experiments.split_overrides(argv)
     args = parser.parse_args(rest)
     search = experiments.section(args.config, "plan", overrides).to_dict()
     task_names = [t for t in args.tasks.split(",") if t]

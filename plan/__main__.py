@@ -138,7 +138,7 @@ def main(argv=None) -> None:
     add_plan_flags(parser)
     parser.add_argument("--no-value", action="store_true", help="VLP without the value function")
     parser.add_argument("--seed", type=int, default=0, help="planner rng seed")
-    rest, overrides = experiments.split_overrides(sys.argv[1:] if argv is None else list(argv))
+    rest, overrides = experiments.split_overrides(argv)
     args = parser.parse_args(rest)
 
     search = experiments.section(args.config, "plan", overrides)

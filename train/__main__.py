@@ -115,7 +115,7 @@ def main(argv=None) -> None:
     experiments.add_argument(parser)
     parser.add_argument("--workdir", required=True, help="e.g. workdirs/<config>")
     parser.add_argument("--data", default=None, help="dataset directory (default data/<config>)")
-    argv, overrides = experiments.split_overrides(sys.argv[1:] if argv is None else list(argv))
+    argv, overrides = experiments.split_overrides(argv)
     args = parser.parse_args(argv)
     models = GROUPS.get(args.model, (args.model,))
     summary = run(models, args.config, args.workdir, args.data, overrides)

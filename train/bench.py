@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 import time
 
 import jax
@@ -261,7 +260,7 @@ def main(argv=None) -> list[dict]:
         help="clips or actions sampled at once (default 32; 2 on CPU)",
     )
     parser.add_argument("--out", help="write the rows as JSON here")
-    rest, overrides = experiments.split_overrides(sys.argv[1:] if argv is None else list(argv))
+    rest, overrides = experiments.split_overrides(argv)
     args = parser.parse_args(rest)
     models = [m for m in args.models.split(",") if m]
     unknown = sorted(set(models) - set(MODELS))

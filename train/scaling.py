@@ -31,7 +31,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
-import sys
 
 import jax
 import numpy as np
@@ -139,7 +138,7 @@ def main(argv=None) -> list[dict]:
     parser.add_argument("--problems-per-device", type=int, default=1)
     add_plan_flags(parser, defaults=SCALING_PLAN, fields=tuple(SCALING_PLAN))
     parser.add_argument("--out", help="write the rows as JSON here")
-    rest, overrides = experiments.split_overrides(sys.argv[1:] if argv is None else list(argv))
+    rest, overrides = experiments.split_overrides(argv)
     args = parser.parse_args(rest)
     for name in (
         "per_device_batch", "steps", "repeats", "width", "clip_len", "problems_per_device",

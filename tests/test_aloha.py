@@ -1,8 +1,8 @@
 """The bimanual ALOHA-style kitchen scene: MJCF on both engines, grasping, views, score, actions.
 
-One MJX program is compiled (module fixture `mjx_rollout`: two worlds vmapped through
-`AlohaEnv.init_state` and a scan of `AlohaEnv.step`); everything else runs on MuJoCo's C engine or
-in small jitted functions.
+Two MJX programs are compiled (module fixture `mjx_rollout`: two worlds vmapped through
+`AlohaEnv.init_state` and a scan of `AlohaEnv.step`; and the grasp-and-lift, physics only);
+everything else runs on MuJoCo's C engine or in small jitted functions.
 """
 
 import os
@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from mujoco import mjx
 
 from envs import aloha as A
 from envs import aloha_constants as C
@@ -30,6 +31,7 @@ from envs.aloha_expert import (
 )
 from envs.aloha_render import camera_rays, project
 from envs.aloha_scene import WALL_CLEARANCE, mj_model, wall_plates
+from envs.physics import physics_step
 
 # ---------------------------------------------------------------- scene
 
@@ -221,8 +223,9 @@ def test_objects_rest_and_arms_hold_their_targets():
     np.testing.assert_allclose(A.joints_from_qpos(qpos[-1]), C.HOME_ACTION, atol=2e-3)
 
 
-def _grasp_and_lift(obj, xy, tcp, rot, arm="left", lift=0.12):
-    """Open gripper above, descend, close, lift: the object's height before and after the lift."""
+def _lift_actions(obj, xy, tcp, rot, arm="left", lift=0.12):
+    """Open gripper above, descend, close, lift: the layout [6, 7] with `obj` at `xy` and the
+    actions [135, 14]; the lift starts at step 95."""
     m = mj_model()
     poses = _far_layout()
     poses[obj, :2] = xy
@@ -240,9 +243,17 @@ def _grasp_and_lift(obj, xy, tcp, rot, arm="left", lift=0.12):
         for s in range(n):
             a = start + (end - start) * (s + 1) / n
             actions.append(a)
-    qpos = _c_rollout(poses, actions)
-    before = A.object_poses(qpos[94])[obj, 2]
-    return before, A.object_poses(qpos[-1])[obj, 2]
+    return poses, np.stack(actions).astype(np.float32)
+
+
+_LIFT_START = 94  # the last step before the lift
+
+
+def _grasp_and_lift(obj, xy, tcp, rot, arm="left", lift=0.12):
+    """The object's height before and after the lift, on the C engine."""
+    poses, actions = _lift_actions(obj, xy, tcp, rot, arm, lift)
+    z = A.object_poses(_c_rollout(poses, actions))[:, obj, 2]
+    return z[_LIFT_START], z[-1]
 
 
 def test_closing_the_gripper_and_lifting_lifts_cup_bowl_and_utensils():
@@ -268,6 +279,49 @@ def test_closing_the_gripper_and_lifting_lifts_cup_bowl_and_utensils():
         tcp, rot = grasp_pose(obj, pose, "right")
         before, after = _grasp_and_lift(obj, (0.12, 0.0), tcp, rot, arm="right")
         assert after - before > 0.08, (C.OBJECTS[obj], before, after)
+
+
+@pytest.mark.slow
+def test_closing_the_gripper_and_lifting_lifts_cup_and_spoon_in_mjx():
+    """The same grasp and lift on MJX (physics only, two worlds vmapped): the cup (left arm) and the
+    spoon (right arm) rise by more than 0.08 m, and within 2 mm of the C engine's heights."""
+    cup = _far_layout()[2]
+    cup[:2] = (-0.15, 0.0)
+    spoon = _far_layout()[C.UTENSILS[0]]
+    spoon[:2] = (0.12, 0.0)
+    cases = [
+        (2, _lift_actions(2, (-0.15, 0.0), *grasp_pose(2, cup, "left"))),
+        (
+            C.UTENSILS[0],
+            _lift_actions(
+                C.UTENSILS[0], (0.12, 0.0), *grasp_pose(C.UTENSILS[0], spoon, "right"), arm="right"
+            ),
+        ),
+    ]
+    env = A.AlohaEnv()
+
+    def run(poses, actions):
+        target = jnp.asarray(C.HOME_ACTION, jnp.float32)
+        data = mjx.make_data(env.sys).replace(
+            qpos=A.qpos_from(target, poses), ctrl=A.ctrl_from_action(target)
+        )
+
+        def body(carry, a):
+            data, target = carry
+            target = A.next_target(target, a)
+            data = physics_step(env.sys, data, A.ctrl_from_action(target), C.N_SUBSTEPS)
+            return (data, target), data.qpos
+
+        return jax.lax.scan(body, (data, target), actions)[1]
+
+    layouts = np.stack([poses for _, (poses, _) in cases])
+    actions = np.stack([acts for _, (_, acts) in cases])
+    qpos = np.asarray(jax.jit(jax.vmap(run))(layouts, actions))
+    for w, (obj, (poses, acts)) in enumerate(cases):
+        z = A.object_poses(qpos[w])[:, obj, 2]
+        assert z[-1] - z[_LIFT_START] > 0.08, (C.OBJECTS[obj], z[_LIFT_START], z[-1])
+        z_c = A.object_poses(_c_rollout(poses, acts))[:, obj, 2]
+        np.testing.assert_allclose(z[[_LIFT_START, -1]], z_c[[_LIFT_START, -1]], atol=2e-3)
 
 
 def _full_stack():

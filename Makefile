@@ -8,6 +8,12 @@ LOCK   := requirements.lock
 # train-report and plan targets.
 CONFIG ?= tiny
 WORKDIR ?= workdirs/$(CONFIG)
+# The goal `make plan` plans for: the kitchen's for the aloha_* experiments.
+ifneq ($(findstring aloha,$(CONFIG)),)
+GOAL ?= stack the bowls, then put the cups in the bowls and the utensils in the cups
+else
+GOAL ?= group the blocks by color
+endif
 
 .PHONY: help demo demo-expert test test-fast data expert train train-video train-vlm train-policy \
         train-baselines bundle train-report plan judge eval eval-cost bench bench-env bench-planner \
@@ -23,7 +29,7 @@ help:
 	@echo "make train       CONFIG=...  every model (train-video, train-vlm, train-policy, train-baselines)"
 	@echo "make bundle      CONFIG=cpu  export workdirs/<config> as bundles/<config> (EMA, bf16)"
 	@echo "make train-report CONFIG=cpu held-out metrics vs trivial baselines -> results/train_<config>.json"
-	@echo "make plan        plan for a fresh board with a trained bundle (WORKDIR=...)"
+	@echo "make plan        plan from a fresh reset with a trained workdir -> results/plan/<config> (GOAL=...)"
 	@echo "make judge       train the video-plan judge -> results/judge.npz, results/judge.json"
 	@echo "make eval        the tables from bundles/cpu -> results/ (EVAL_CONFIG=cpu|paper, resumable)"
 	@echo "make eval-cost   what one replan costs here -> results/replan_cost.json"
@@ -83,7 +89,7 @@ train-video train-vlm train-policy train-baselines: train-%: $(STAMP)
 
 plan: $(STAMP)
 	$(PY) -m plan --config $(CONFIG) --bundle $(WORKDIR) --reset-seed 0 \
-	    --goal "group the blocks by color" --out results/plan
+	    --goal "$(GOAL)" --out results/plan/$(CONFIG)
 
 judge: $(STAMP)
 	$(PY) -m eval.judge --out results/judge.npz

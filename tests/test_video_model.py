@@ -121,6 +121,22 @@ def test_superres_shapes(config):
         superres.sr_init(config, jax.random.key(0))
 
 
+@pytest.mark.parametrize(
+    "key, value, message",
+    [
+        ("stage", "decoder", "expected a 'video' stage config"),
+        ("text_source", "caption", "'action' or 'goal'"),
+        ("dtype", "float16", "'float32' or 'bfloat16'"),
+        ("arch", "mlp", "'unet' or 'dit'"),
+    ],
+)
+def test_init_rejects_a_config_the_networks_cannot_take(config, key, value, message):
+    bad = config.copy_and_resolve_references()
+    bad[key] = value
+    with pytest.raises(ValueError, match=message):
+        video.init(bad, jax.random.key(0))
+
+
 def test_bad_inputs_raise(config, param_shapes):
     params = param_shapes  # every check runs before the params are read
     b = _batch(config)

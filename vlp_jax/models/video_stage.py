@@ -128,6 +128,7 @@ def networks(config: ml_collections.ConfigDict) -> tuple[TextEncoder, VideoUNet 
 
 def init(config: ml_collections.ConfigDict, rng: jax.Array) -> dict:
     """Float32 params {"text_encoder": ..., "denoiser": ...} of either stage."""
+    check_config(config)
     text, unet = networks(config)
     k_text, k_unet = jax.random.split(rng)
     tokens = jnp.ones((1, config.text.max_len), jnp.int32)  # [1, L]

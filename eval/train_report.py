@@ -7,7 +7,8 @@ video models' PSNR/SSIM beside the copy-the-first-frame baseline, the VLM's next
 exact match beside the majority instruction and its steps-to-go MAE beside a constant, the
 policies' action error beside the zero action. It adds what only the state probe can say: the
 block-position error of each sampled clip's last frame against the true last frame, beside the
-same error of the first frame held (the copy baseline). Every model row says whether it beats
+same error of the first frame held (the copy baseline) (tabletop workdirs only: the probe reads blocks;
+another scene's report says so and skips it). Every model row says whether it beats
 its baseline. The file names the device, command, commit, seed and training wall time.
 """
 
@@ -132,23 +133,32 @@ def main(argv=None) -> None:
         raise FileNotFoundError(f"no {summary_path}: train first (`make train CONFIG=cpu`)")
     with open(summary_path) as f:
         summary = json.load(f)
-    if args.probe:
-        probe = judge.StateProbe.load(args.probe)
+    # The state probe reads the tabletop's blocks: other scenes' clips are not probed.
+    domains = {data.dataset_domain(e["data"]).name
+               for e in summary.values() if "data" in e}
+    probe = None
+    if domains <= {"tabletop"}:
+        if args.probe:
+            probe = judge.StateProbe.load(args.probe)
+        else:
+            print(f"training the state probe ({args.probe_steps} steps)")
+            probe = judge.train_probe(jax.random.key(args.seed), args.probe_steps, progress=True)
     else:
-        print(f"training the state probe ({args.probe_steps} steps)")
-        probe = judge.train_probe(jax.random.key(args.seed), args.probe_steps, progress=True)
+        print(f"no state probe: it reads tabletop blocks, the data is of {sorted(domains)}")
+    experiment = next((e["config"] for e in summary.values() if "config" in e), "cpu")
     models = {}
     for name, entry in summary.items():
         row = {"held_out": entry["held_out"], "steps": entry["steps"], "wall_s": entry["wall_s"],
                "comparisons": comparisons(name, entry["held_out"])}
-        if _family(name) == "video":
+        if _family(name) == "video" and probe is not None:
             print(f"probing {args.clips} sampled {name} clips")
             row["state_probe"] = probe_last_frames(args.workdir, name, probe, args.clips,
                                                    args.seed)
         models[name] = row
     report = {
-        "command": "make train CONFIG=cpu; python -m eval.train_report " + " ".join(
+        "command": f"make train CONFIG={experiment}; python -m eval.train_report " + " ".join(
             argv if argv is not None else sys.argv[1:]),
+        "domain": sorted(domains),
         "workdir": args.workdir,
         "device": common.device_description(),
         "cpu": _cpu_name(),

@@ -313,3 +313,32 @@ def test_every_family_trains_on_four_view_frames(tmp_path):
     wrong = tiny("goal_policy", path)
     with pytest.raises(ValueError, match="12-channel frames .* reads 3"):
         policy_train.train_and_evaluate(wrong, str(tmp_path / "w" / "wrong"))
+
+
+def test_train_report_of_a_kitchen_workdir_compares_without_the_block_probe(tmp_path, capsys):
+    """The state probe reads tabletop blocks: a kitchen workdir's report skips it (no probe is
+    trained), still compares every model with its baseline, and names the workdir's experiment."""
+    from eval import train_report
+
+    path = _four_view_dataset(str(tmp_path / "kitchen"))
+    assert data.dataset_domain(path).name == "four_views"
+    held_out = {
+        "video": {"psnr": 19.0, "ssim": 0.5, "copy_first_psnr": 21.4, "copy_first_ssim": 0.77},
+        "goal_policy": {"action_mae_m": 0.29, "zero_action_mae_m": 0.57},
+    }
+    summary = {
+        name: {"held_out": h, "steps": 5, "wall_s": 1.0, "config": "aloha_cpu", "data": path}
+        for name, h in held_out.items()
+    }
+    workdir = tmp_path / "w"
+    workdir.mkdir()
+    (workdir / "train_summary.json").write_text(json.dumps(summary))
+    out = tmp_path / "report.json"
+    train_report.main(["--workdir", str(workdir), "--out", str(out)])
+    assert "no state probe" in capsys.readouterr().out
+    report = json.loads(out.read_text())
+    assert report["command"].startswith("make train CONFIG=aloha_cpu;")
+    assert report["domain"] == ["four_views"]
+    assert "state_probe" not in report["models"]["video"]
+    beats = {m: [c["beats_baseline"] for c in r["comparisons"]] for m, r in report["models"].items()}
+    assert beats == {"video": [False, False], "goal_policy": [True]}

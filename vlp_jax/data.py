@@ -689,6 +689,11 @@ def _read_marker(path: str) -> dict:
     return marker
 
 
+def dataset_domain(path: str | os.PathLike) -> Domain:
+    """The scene of the dataset at `path` (RLDS or flat), read from its marker."""
+    return _read_marker(os.fspath(path))["domain"]
+
+
 def _get(tree: Mapping, path: Sequence[str]):
     for part in path:
         tree = tree[part]

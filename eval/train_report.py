@@ -7,8 +7,8 @@ video models' PSNR/SSIM beside the copy-the-first-frame baseline, the VLM's next
 exact match beside the majority instruction and its steps-to-go MAE beside a constant, the
 policies' action error beside the zero action. It adds what only the state probe can say: the
 block-position error of each sampled clip's last frame against the true last frame, beside the
-same error of the first frame held (the copy baseline) (tabletop workdirs only: the probe reads blocks;
-another scene's report says so and skips it). Every model row says whether it beats
+same error of the first frame held (the copy baseline); tabletop workdirs only, as the probe
+reads blocks (another scene's report says so and skips it). Every model row says whether it beats
 its baseline. The file names the device, command, commit, seed and training wall time.
 """
 

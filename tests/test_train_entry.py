@@ -340,5 +340,6 @@ def test_train_report_of_a_kitchen_workdir_compares_without_the_block_probe(tmp_
     assert report["command"].startswith("make train CONFIG=aloha_cpu;")
     assert report["domain"] == ["four_views"]
     assert "state_probe" not in report["models"]["video"]
-    beats = {m: [c["beats_baseline"] for c in r["comparisons"]] for m, r in report["models"].items()}
+    models = report["models"]
+    beats = {m: [c["beats_baseline"] for c in r["comparisons"]] for m, r in models.items()}
     assert beats == {"video": [False, False], "goal_policy": [True]}

@@ -25,12 +25,14 @@ def test_every_experiment_builds_and_keys_each_network_as_its_module_reads_it(na
     assert {"train_episodes", "validation_episodes", "backend", "max_steps"} <= set(exp.data)
 
 
-def test_the_cpu_file_reproduces_the_shipped_bundle():
-    """bundles/cpu was trained before the configs became files: its saved network configs are
-    what configs/cpu.py builds (the tokenizer sets the vocabulary sizes)."""
+@pytest.mark.parametrize("name", ["cpu", "aloha_cpu"])
+def test_the_config_file_reproduces_the_shipped_bundle(name):
+    """bundles/cpu was trained before the configs became files, bundles/aloha_cpu after: their
+    saved network configs are what configs/<name>.py builds (the tokenizer sets the vocabulary
+    sizes)."""
     for model in ("video", "vlm", "goal_policy"):
-        saved = bundle.load_model("bundles/cpu", model).config.to_dict()
-        code = experiments.network("cpu", model).to_dict()
+        saved = bundle.load_model(f"bundles/{name}", model).config.to_dict()
+        code = experiments.network(name, model).to_dict()
         if model == "video":
             saved["text"].pop("vocab_size"), code["text"].pop("vocab_size")
         else:

@@ -39,7 +39,8 @@ _COMPARISONS = {
         ("exact_match", "majority_exact_match", True),
         ("value_mae_steps", "constant_value_mae_steps", False),
     ],
-    "policy": [("action_mae_m", "zero_action_mae_m", False)],
+    "policy": [("action_mae_m", "zero_action_mae_m", False),
+               ("action_mae_m", "hold_joints_mae", False)],
 }
 
 
@@ -64,6 +65,17 @@ def comparisons(model: str, held_out: dict) -> list[dict]:
                 ),
             })
     return rows
+
+
+def hold_joints_mae(path: str) -> float | None:
+    """Mean |action - joints| over the validation split of a scene whose actions are joint
+    targets (the kitchen): the error of commanding the joints where they are, the trivial baseline
+    of an absolute-target policy. None for a scene without joint state (the tabletop)."""
+    ds = data.load_flat(path, data.EVAL_SPLIT, progress=False)
+    joints = ds.state.get("joints")
+    if joints is None or joints.shape[1:] != ds.action.shape[1:]:
+        return None
+    return float(np.abs(ds.action - joints).mean())
 
 
 def probe_last_frames(workdir: str, name: str, probe, num_clips: int, seed: int) -> dict:
@@ -147,7 +159,13 @@ def main(argv=None) -> None:
         print(f"no state probe: it reads tabletop blocks, the data is of {sorted(domains)}")
     experiment = next((e["config"] for e in summary.values() if "config" in e), "cpu")
     models = {}
+    hold = {}
     for name, entry in summary.items():
+        if _family(name) == "policy" and "data" in entry:
+            if entry["data"] not in hold:
+                hold[entry["data"]] = hold_joints_mae(entry["data"])
+            if hold[entry["data"]] is not None:
+                entry["held_out"] = entry["held_out"] | {"hold_joints_mae": hold[entry["data"]]}
         row = {"held_out": entry["held_out"], "steps": entry["steps"], "wall_s": entry["wall_s"],
                "comparisons": comparisons(name, entry["held_out"])}
         if _family(name) == "video" and probe is not None:

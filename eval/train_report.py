@@ -186,11 +186,11 @@ def main(argv=None) -> None:
         "models": models,
     }
     save_json(args.out, report)
-    print(f"{'model':<18} {'metric':<18} {'value':>9} {'baseline':>9}  beats")
+    print(f"{'model':<18} {'metric':<18} {'value':>9} {'baseline':>9}  {'beats':<5}  baseline")
     for name, row in models.items():
         for c in row["comparisons"]:
             print(f"{name:<18} {c['metric']:<18} {c['value']:>9.4f} {c['baseline_value']:>9.4f}"
-                  f"  {c['beats_baseline']}")
+                  f"  {c['beats_baseline']!s:<5}  {c['baseline']}")
         if "state_probe" in row:
             p = row["state_probe"]
             print(f"{name:<18} {'last-frame err m':<18} {p['last_frame_block_error_m']:>9.4f} "

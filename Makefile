@@ -113,11 +113,15 @@ eval-cost: $(STAMP)
 .PHONY: eval-aloha
 ALOHA_EVAL_CONFIG  ?= aloha_cpu
 ALOHA_EVAL_WORKDIR ?= workdirs/$(ALOHA_EVAL_CONFIG)
-ALOHA_EVAL_EPISODES ?= 10
+# Five episodes per method and a greedy search (one beam, H 1: A 2 x D 2 clips per replan) fit
+# the 2-core CPU in about 45 min; the execution setting's B 2, H 2 (16 clips per replan) takes
+# about an hour per five episodes there.
+ALOHA_EVAL_EPISODES ?= 5
+ALOHA_EVAL_EXECUTION ?= beams=1 horizon=1
 
 eval-aloha: $(STAMP)
 	$(PY) -m eval.aloha --config $(ALOHA_EVAL_CONFIG) --workdir $(ALOHA_EVAL_WORKDIR) \
-	    --episodes $(ALOHA_EVAL_EPISODES) --out $(EVAL_OUT)
+	    --episodes $(ALOHA_EVAL_EPISODES) --execution $(ALOHA_EVAL_EXECUTION) --out $(EVAL_OUT)
 
 bench: bench-env bench-planner
 

@@ -52,6 +52,7 @@ from vlp_jax import errors, files, viz
 
 METHODS = ("expert", "noop", "unipi", "vlp_no_value", "vlp")
 STEM = "aloha_execution"
+GIF_FRAMES = 60  # per GIF: a 600-step episode at every 10th step (about 1 MB)
 SETTING_NOTE = (
     "Setting: a simulated bimanual ALOHA-style kitchen (MuJoCo, two ViperX-300-like arms, two "
     "bowls, two cups, a spoon and a fork; four {h}x{w} views from an analytic renderer) with "
@@ -181,7 +182,7 @@ class Runner:
     def _gif(self, method: str, batch: int, res) -> None:
         rec = res.record
         frames = np.concatenate([rec["executed"], rec["plan_frame"]], axis=1)  # executed over plan
-        stride = max(1, len(frames) // 200)
+        stride = max(1, -(-len(frames) // GIF_FRAMES))  # at most GIF_FRAMES frames
         path = os.path.join(self.args.out, "gifs", f"aloha_{method}_{self.args.seed}_{batch}.gif")
         outcome = "success" if res.success[0] else f"reward {res.reward[0]:.0f}"
         captions = [f"{method}: {t} ({outcome})"[:90] for t in rec["text"][::stride]]

@@ -31,7 +31,7 @@ help:
 	@echo "make train-report CONFIG=cpu held-out metrics vs trivial baselines -> results/train_<config>.json"
 	@echo "make plan        plan from a fresh reset with a trained workdir -> results/plan/<config> (GOAL=...)"
 	@echo "make judge       train the video-plan judge -> results/judge.npz, results/judge.json"
-	@echo "make eval        the tables from bundles/cpu -> results/ (EVAL_CONFIG=cpu|paper, resumable)"
+	@echo "make eval        the tables from bundles/cpu -> results/ (EVAL_CONFIG=cpu|paper|aloha_cpu, resumable)"
 	@echo "make eval-cost   what one replan costs here -> results/replan_cost.json"
 	@echo "make bench       environment and planner throughput tables"
 	@echo "make gpu-wheels  .whl1/: the wheels a bare GPU machine needs (scripts/gpu_wheels.sh)"
@@ -103,20 +103,25 @@ EVAL_CONFIG ?= cpu
 EVAL_OUT    ?= results
 
 eval: $(STAMP)
+ifneq ($(findstring aloha,$(EVAL_CONFIG)),)
+	$(MAKE) eval-aloha ALOHA_EVAL_CONFIG=$(EVAL_CONFIG)
+else
 	$(PY) -m eval --config $(EVAL_CONFIG) --workdir $(EVAL_BUNDLE) --out $(EVAL_OUT)
+endif
 
 eval-cost: $(STAMP)
 	$(PY) -m eval.cost --config $(EVAL_CONFIG) --workdir $(EVAL_BUNDLE) \
 	    --out $(EVAL_OUT)/replan_cost.json
 
-# The kitchen's execution table (results/aloha_execution.*): python -m eval.aloha.
+# The kitchen's execution table (results/aloha_execution.*) from the shipped kitchen bundle:
+# `make eval-aloha` or `make eval EVAL_CONFIG=aloha_cpu` (python -m eval.aloha). Resumable.
 .PHONY: eval-aloha
 ALOHA_EVAL_CONFIG  ?= aloha_cpu
-ALOHA_EVAL_WORKDIR ?= workdirs/$(ALOHA_EVAL_CONFIG)
-# Five episodes per method and a greedy search (one beam, H 1: A 2 x D 2 clips per replan) fit
-# the 2-core CPU in about 45 min; the execution setting's B 2, H 2 (16 clips per replan) takes
-# about an hour per five episodes there.
-ALOHA_EVAL_EPISODES ?= 5
+ALOHA_EVAL_WORKDIR ?= bundles/$(ALOHA_EVAL_CONFIG)
+# Ten episodes per method with a greedy search (one beam, H 1: A 2 x D 2 clips per replan) take
+# about 25 min on the 2-core CPU (5 min per five episodes of a VLP method); the execution
+# setting's B 2, H 2 (16 clips per replan) is four times the clips.
+ALOHA_EVAL_EPISODES ?= 10
 ALOHA_EVAL_EXECUTION ?= beams=1 horizon=1
 
 eval-aloha: $(STAMP)

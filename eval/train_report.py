@@ -158,16 +158,16 @@ def main(argv=None) -> None:
     else:
         print(f"no state probe: it reads tabletop blocks, the data is of {sorted(domains)}")
     experiment = next((e["config"] for e in summary.values() if "config" in e), "cpu")
+    # Once per dataset the policies trained on (None where the scene has no joint state).
+    hold = {path: hold_joints_mae(path) for path in
+            {e["data"] for n, e in summary.items() if _family(n) == "policy" and "data" in e}}
     models = {}
-    hold = {}
     for name, entry in summary.items():
-        if _family(name) == "policy" and "data" in entry:
-            if entry["data"] not in hold:
-                hold[entry["data"]] = hold_joints_mae(entry["data"])
-            if hold[entry["data"]] is not None:
-                entry["held_out"] = entry["held_out"] | {"hold_joints_mae": hold[entry["data"]]}
-        row = {"held_out": entry["held_out"], "steps": entry["steps"], "wall_s": entry["wall_s"],
-               "comparisons": comparisons(name, entry["held_out"])}
+        held_out = dict(entry["held_out"])
+        if _family(name) == "policy" and hold.get(entry.get("data")) is not None:
+            held_out["hold_joints_mae"] = hold[entry["data"]]
+        row = {"held_out": held_out, "steps": entry["steps"], "wall_s": entry["wall_s"],
+               "comparisons": comparisons(name, held_out)}
         if _family(name) == "video" and probe is not None:
             print(f"probing {args.clips} sampled {name} clips")
             row["state_probe"] = probe_last_frames(args.workdir, name, probe, args.clips,

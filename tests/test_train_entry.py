@@ -344,7 +344,7 @@ def test_train_report_of_a_kitchen_workdir_compares_without_the_block_probe(tmp_
     beats = {m: [c["beats_baseline"] for c in r["comparisons"]] for m, r in models.items()}
     # The four-view data's joints are random draws, its actions others: holding the joints errs by
     # about E|x - y| for independent N(0, 1) and U(-1, 1) draws, far above the policy's 0.29.
-    hold = report["models"]["goal_policy"]["held_out"]["hold_joints_mae"]
+    hold = models["goal_policy"]["held_out"]["hold_joints_mae"]
     ds = data.load_flat(path, data.EVAL_SPLIT, progress=False)
     assert hold == pytest.approx(np.abs(ds.action - ds.state["joints"]).mean())
     assert hold > 0.5

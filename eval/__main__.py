@@ -203,6 +203,12 @@ PAPER_BUDGET = dict(
 def _apply_budget(args, overrides) -> None:
     """Fills the flags left unset from the `tables` section of --config (with its
     --config.KEY=VALUE overrides), else from PAPER_BUDGET; flags given win."""
+    experiment = experiments.load(args.config) if args.config else None
+    if experiment is not None and experiment.data.domain != "tabletop":
+        raise ValueError(
+            f"experiment {experiment.name!r} is not of the tabletop: its table is "
+            f"`python -m eval.aloha --config {args.config}` (make eval EVAL_CONFIG={args.config})"
+        )
     budget = experiments.section(args.config, "tables", overrides)
     budget = PAPER_BUDGET if budget is None else PAPER_BUDGET | budget.to_dict()
     unknown = sorted(set(budget["episodes"]) - set(TABLES))

@@ -105,6 +105,8 @@ def test_a_torn_summary_is_set_aside_not_fatal(tmp_path, capsys):
     (["plan", "--stand-in", "--reset-seed", "0", "--goal", "g", "--out", "{tmp}/p",
       "--config", "cpu", "--config.beam=3"], "no key 'beam'"),
     (["eval", "--random-models", "--out", "{tmp}/e", "--config", "tiny"], "no 'tables' section"),
+    (["eval", "--random-models", "--out", "{tmp}/e", "--config", "aloha_cpu"],
+     "its table is `python -m eval.aloha --config aloha_cpu`"),
 ])
 def test_the_demo_report_and_judge_errors_are_one_line(tmp_path, argv, message):
     argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]

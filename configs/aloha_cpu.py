@@ -8,10 +8,10 @@ the tabletop's `cpu` sizes, on a 2-core x86-64 CPU, no GPU.
 Each dataset step is five 50 Hz control ticks (envs.aloha_generate); a frame holds the four views
 (top, front, left wrist, right wrist) concatenated on channels (12). The video model generates all
 four; the VLM policy and value read the top and front views (the first 6 channels), as in the
-paper; the policies regress the 14 joint targets (radians; grippers 0-1). The planner discards
-clips whose value jumps by more than 15 steps, the paper's ALOHA threshold. Networks and loops
-are configs/cpu.py's, with the kitchen's channels and action size, and smaller batches and held-out
-sets for frames four times as large.
+paper; the policies regress the 14 joint targets (radians; grippers 0-1) from the 14 joint
+positions. The planner discards clips whose value jumps by more than 15 steps, the paper's ALOHA
+threshold. Networks and loops are configs/cpu.py's, with the kitchen's channels and action size,
+and smaller batches and held-out sets for frames four times as large.
 """
 
 from configs import common, cpu
@@ -19,9 +19,12 @@ from configs import common, cpu
 
 def get_config():
     sizes = cpu.get_config().models
-    # Joint targets span about +-pi: the tanh head's bound. The kitchen's goals run to 18 words:
-    # 24 tokens leave room for BOS/EOS.
-    policy = dict(channels=12, action_dim=14, action_scale=3.2, text_len=24)
+    # The kitchen's goals run to 18 words: 24 tokens leave room for BOS/EOS. The policies read
+    # the 14 joint positions (ACT's observation) and regress each joint target as its offset
+    # from them (so the head's zero holds the arm), up to 1 rad (or the whole gripper range) per
+    # dataset step.
+    policy = dict(channels=12, action_dim=14, action_scale=1.0, text_len=24,
+                  state_keys=("joints",), state_dim=14, action_relative=True)
     video_eval = dict(num_examples=256, batch_size=64, num_clips=32)
     held_out = dict(num_examples=512, batch_size=128)
 

@@ -52,6 +52,14 @@ NETWORK = {
         dropout=0.0,
         vocab_size=128,  # language policies: the trainer sets the tokenizer's
         text_len=16,
+        # Full-resolution convs with coordinate channels and a spatial softmax, plus the
+        # effector's position and setpoint on the tabletop (Language Table's observation); see
+        # vlp_jax.models.policy. A scene with other proprioception sets its own.
+        arch="keypoints",
+        keypoints=32,
+        state_keys=("effector_translation", "effector_target"),
+        state_dim=4,
+        action_relative=False,
     ),
 }
 

@@ -108,6 +108,29 @@ class KitchenBatchEnv:
         """The scripted expert of every world, planned from the worlds as they are now."""
         return KitchenExpert(self.engine.model, self._qpos, self._target)
 
+    def expert_video(self, num_frames: int, stride: int, seed: int = 0) -> np.ndarray:
+        """The scripted expert's own future from the worlds as they are now: uint8 [N, 1 +
+        num_frames, H, W, 12], frame 0 the current views, then every `stride`-th dataset step of
+        the expert's rollout (a perfect video plan). The worlds are left as they were; the
+        expert is deterministic, so `seed` is unused."""
+        del seed
+        if not hasattr(self, "_qpos"):
+            raise RuntimeError("KitchenBatchEnv.expert_video before reset: call reset(seed) first")
+        if num_frames < 1 or stride < 1:
+            raise ValueError(f"num_frames and stride must be >= 1, got {num_frames}, {stride}")
+        saved = (self._qpos.copy(), self._qvel.copy(), self._target.copy())
+        obs = self._obs()
+        frames = [obs["image"]]
+        try:
+            expert = self.expert()
+            for t in range(num_frames * stride):
+                obs, _, _ = self.step(expert.act(obs))
+                if (t + 1) % stride == 0:
+                    frames.append(obs["image"])
+        finally:
+            self._qpos, self._qvel, self._target = saved
+        return np.stack(frames, axis=1)  # [N, 1 + num_frames, H, W, 12]
+
     def _obs(self) -> dict:
         n, (h, w) = self.num_envs, self.image_shape
         views = np.asarray(_renderer(self.image_shape, self.supersample)(self._qpos))

@@ -179,3 +179,8 @@ def act(task_id, argument, state: ExpertState, block_poses, pusher_xy, setpoint,
     action = action + state.noise * jax.random.normal(rng, (2,))
     action = jnp.where(solved, 0.0, action)
     return action.astype(jnp.float32), state, new_pid, solved
+
+
+# One expert step for N worlds: (task_id, argument [N], state, block poses [N, 8, 3], pusher
+# [N, 2], setpoint [N, 2], keys [N]) -> (actions [N, 2], state, primitive ids [N], done [N]).
+batch_act = jax.jit(jax.vmap(act, in_axes=(None, 0, 0, 0, 0, 0, 0)))

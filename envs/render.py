@@ -29,7 +29,7 @@ import numpy as np
 
 from envs import tabletop_constants as C
 
-MARGIN = 0.012  # metres of border drawn around the board
+MARGIN = C.IMAGE_MARGIN  # metres of border drawn around the board (the pusher's reach)
 CUBE_HALF_SIDE = 0.024
 MOON_RADIUS = 0.03
 MOON_BITE_OFFSET = 0.017  # centre offset of the disc removed from the moon, along its yaw

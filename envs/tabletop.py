@@ -27,6 +27,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
+from envs import expert as E
 from envs import physics
 from envs import tabletop_constants as C
 from envs import tasks as T
@@ -341,3 +342,32 @@ class BatchEnv:
         self._state = self._step(self._state, jnp.asarray(actions))
         s = self._state
         return jax.tree.map(np.asarray, s.obs), np.asarray(s.reward), np.asarray(s.done) > 0
+
+    def expert_video(self, num_frames: int, stride: int, seed: int = 0) -> np.ndarray:
+        """The scripted expert's own future from the worlds as they are now: uint8 [N, 1 +
+        num_frames, H, W, 3], frame 0 the current image, then every `stride`-th control step of
+        the expert's rollout (a perfect video plan). The worlds are left as they were; `seed`
+        draws the expert's speed and action noise."""
+        if not hasattr(self, "argument"):
+            raise RuntimeError("BatchEnv.expert_video before reset: call reset(seed) first")
+        if num_frames < 1 or stride < 1:
+            raise ValueError(f"num_frames and stride must be >= 1, got {num_frames}, {stride}")
+        saved = self._state
+        k_init, k_act = jax.random.split(jax.random.PRNGKey(seed))
+        expert = jax.vmap(E.init_state)(jax.random.split(k_init, self.num_envs))
+        argument = jnp.asarray(self.argument)
+        frames = [np.asarray(saved.obs["image"])]
+        try:
+            for t in range(num_frames * stride):
+                o = self._state.obs
+                keys = jax.random.split(jax.random.fold_in(k_act, t), self.num_envs)
+                action, expert, _, _ = E.batch_act(
+                    self.task_id, argument, expert, o["block_poses"],
+                    o["effector_translation"], o["effector_target"], keys,
+                )
+                self._state = self._step(self._state, action)
+                if (t + 1) % stride == 0:
+                    frames.append(np.asarray(self._state.obs["image"]))
+        finally:
+            self._state = saved
+        return np.stack(frames, axis=1)  # [N, 1 + num_frames, H, W, 3]

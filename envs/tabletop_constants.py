@@ -16,9 +16,13 @@ CTRL_DT = 0.1  # 10 Hz control
 SIM_DT = 0.02  # physics step; CTRL_DT / SIM_DT substeps in a lax.scan
 N_SUBSTEPS = int(round(CTRL_DT / SIM_DT))
 ACTION_LIMIT = 0.1  # |delta x|, |delta y| of the pusher target per control step
-# The pusher may move over the board's rim (it passes above the walls, as Language Table's arm
-# does), so that it can get behind a block lying against a wall.
-PUSHER_REACH_MARGIN = 0.04
+# The camera draws IMAGE_MARGIN of border around the board (envs.render). The pusher may move over
+# the board's rim (it passes above the walls, as Language Table's arm does) by exactly that much:
+# its centre never leaves the picture (as Language Table bounds its workspace inside the camera's
+# view), and a pusher on the rim touches a block lying against the wall (BLOCK_RADIUS + IMAGE_MARGIN
+# = BLOCK_RADIUS + PUSHER_RADIUS from the block's centre), so it can still get behind it.
+IMAGE_MARGIN = 0.012
+PUSHER_REACH_MARGIN = IMAGE_MARGIN
 PUSHER_X_RANGE = (X_MIN - PUSHER_REACH_MARGIN, X_MAX + PUSHER_REACH_MARGIN)
 PUSHER_Y_RANGE = (Y_MIN - PUSHER_REACH_MARGIN, Y_MAX + PUSHER_REACH_MARGIN)
 

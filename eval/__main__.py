@@ -49,7 +49,14 @@ from envs.tabletop import BatchEnv
 from eval import judge as J
 from eval import tables as TB
 from eval.closed_loop import EXTRACTIONS, LoopConfig, execution_loop, run_episodes
-from eval.methods import METHODS, VIDEO_METHODS, check_method, plan_video, replanner
+from eval.methods import (
+    METHODS,
+    ORACLE_METHODS,
+    VIDEO_METHODS,
+    check_method,
+    plan_video,
+    replanner,
+)
 from eval.models import EvalModels, load_models, random_models
 from plan import config as plan_config
 from plan.config import PlanConfig, describe, differences, setting
@@ -348,7 +355,7 @@ class Runner:
             video, _ = plan_video(method, self.models, obs["image"], env.goals, plan, rng)
             ok = J.judge_plan(self.probe(), video, env.task_id, env.argument)
             return [{"success": bool(s)} for s in ok]
-        record = method in VIDEO_METHODS and batch < self.args.gifs
+        record = method in VIDEO_METHODS + ORACLE_METHODS and batch < self.args.gifs
         res = run_episodes(
             env, reset_seed, replanner(method, self.models, loop, plan), loop, rng, record=record
         )

@@ -5,10 +5,12 @@ python -m eval.aloha --config aloha_cpu --workdir workdirs/aloha_cpu --episodes 
 python -m eval.aloha --config aloha_tiny --random-models --episodes 1 --max-steps 6 --out /tmp/r
                                                    (untrained tiny models: the machinery only)
 
-Writes OUT/aloha_execution.json, .md and .png (rows expert, noop, unipi, vlp_no_value, vlp by
+Writes OUT/aloha_execution.json, .md and .png (rows expert, noop, oracle_plan (the expert's own
+future views executed by the goal policy), oracle_plan_inverse, unipi, vlp_no_value, vlp by
 default; reward 0-100 = 20 per placement made, mean [95% CI]; completion = all five placements,
-Wilson 95% CI) and OUT/gifs/aloha_<method>_<seed>.gif for each video method: world 0 of the first
-batch, its four views side by side, the executed frames over the plan frame each step aimed at.
+Wilson 95% CI) and OUT/gifs/aloha_<method>_<seed>.gif for each video and oracle method: world 0
+of the first batch, its four views side by side, the executed frames over the plan frame each
+step aimed at.
 
 The worlds are `envs.aloha_batch.KitchenBatchEnv` (MuJoCo's C engine, one step = the dataset's
 step of RECORD_EVERY control ticks), rendered at the experiment's data.image_shape and
@@ -44,13 +46,15 @@ from envs.aloha_generate import RECORD_EVERY
 from eval import tables as TB
 from eval.__main__ import EVAL_SEED_BASE, add_model_args
 from eval.closed_loop import LoopConfig, execution_loop, run_episodes
-from eval.methods import VIDEO_METHODS, check_method, replanner
+from eval.methods import ORACLE_METHODS, VIDEO_METHODS, check_method, replanner
 from eval.models import EvalModels, load_models, random_models
 from plan import config as plan_config
 from plan.config import PlanConfig, describe, setting
 from vlp_jax import errors, files, viz
 
-METHODS = ("expert", "noop", "unipi", "vlp_no_value", "vlp")
+METHODS = (
+    "expert", "noop", "oracle_plan", "oracle_plan_inverse", "unipi", "vlp_no_value", "vlp",
+)
 STEM = "aloha_execution"
 GIF_FRAMES = 60  # per GIF: a 600-step episode at every 10th step (about 1 MB)
 SETTING_NOTE = (
@@ -150,7 +154,7 @@ class Runner:
             for batch in sorted({e // n for e in todo}):
                 reset_seed = EVAL_SEED_BASE + a.seed * 1_000_003 + batch
                 rng = jax.random.fold_in(jax.random.PRNGKey(a.seed), batch)
-                record = method in VIDEO_METHODS and batch < a.gifs
+                record = method in VIDEO_METHODS + ORACLE_METHODS and batch < a.gifs
                 res = run_episodes(self.env, reset_seed, replan, self.loop, rng, record=record)
                 if record:
                     self._gif(method, batch, res)

@@ -19,9 +19,10 @@ sized and idled as the tabletop (its task's score of obs["block_poses"], A = 2, 
 `video_chunk` turns a video plan into a chunk with one of three action extractions:
   every_frame       policy toward plan frame k for calls_per_frame steps, k = 1..K (default);
   last_frame        policy toward plan frame K for all K * calls_per_frame steps;
-  inverse_dynamics  inverse model on consecutive plan frames (k-1, k), its action repeated
-                    calls_per_frame times. The model is trained on frames `spacing` control steps
-                    apart to predict the mean action between them (`vlp_jax.data.sample_inverse`),
+  inverse_dynamics  inverse model on consecutive plan frames (k-1, k) (and the state when
+                    frame k's steps begin), its action repeated calls_per_frame times. The
+                    model is trained on frames `spacing` control steps apart to predict the mean
+                    action between them (`vlp_jax.data.sample_inverse`),
                     so it is applied only where plan frames are that far apart: calls_per_frame
                     must equal its spacing, or the chunk is refused.
 
@@ -127,10 +128,12 @@ def video_chunk(video, goal_policy, inverse, config: LoopConfig, text=None) -> C
     steps = np.arange(k * c)
     if config.extraction == "every_frame":
         frame_of_step = 1 + steps // c
-        act = lambda i, obs: goal_policy.act_images(obs["image"], video[:, frame_of_step[i]])
+        act = lambda i, obs: goal_policy.act_images(
+            obs["image"], video[:, frame_of_step[i]], obs
+        )
     elif config.extraction == "last_frame":
         frame_of_step = np.full(k * c, k)
-        act = lambda i, obs: goal_policy.act_images(obs["image"], video[:, k])
+        act = lambda i, obs: goal_policy.act_images(obs["image"], video[:, k], obs)
     else:
         spacing = getattr(inverse, "spacing", 1)
         if spacing != c:
@@ -140,11 +143,16 @@ def video_chunk(video, goal_policy, inverse, config: LoopConfig, text=None) -> C
                 f"the plan's frame spacing (`make train-policy`) or set calls_per_frame={spacing}"
             )
         frame_of_step = 1 + steps // c
-        n = video.shape[0]
-        flat = lambda x: x.reshape((n * k,) + x.shape[2:])
-        per_frame = inverse.act_images(flat(video[:, :k]), flat(video[:, 1 : k + 1]))
-        per_frame = per_frame.reshape(n, k, -1)  # [N, K, A]
-        act = lambda i, obs: per_frame[:, frame_of_step[i] - 1]
+        # Once per plan frame, on the frame pair (k - 1, k) and the state the world is in when
+        # that frame's steps begin (the state of frame k - 1 when the execution keeps pace), then
+        # repeated: the mean action over the frame's `spacing` steps, as it was trained.
+        held = {}
+
+        def act(i, obs):
+            f = int(frame_of_step[i])
+            if f not in held:
+                held[f] = inverse.act_images(video[:, f - 1], video[:, f], obs)
+            return held[f]
     return Chunk(k * c, act, video=video, frame_of_step=frame_of_step, text=text)
 
 

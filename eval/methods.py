@@ -11,6 +11,10 @@ Each `<method>(models, loop, plan_config) -> Replanner`; `replanner(name, ...)` 
                 language policy trained on short instructions, then a new text action.
   expert        the scripted expert on ground-truth poses (the upper bound); an env with its own
                 (`env.expert()`, the kitchen's) is run with that one.
+  oracle_plan   the scripted expert's own future frames from the worlds as they are (a perfect
+                video plan: `env.expert_video`), executed as a VLP plan is, by the goal policy
+                toward each of its first K frames; where the chain breaks when the video is right.
+  oracle_plan_inverse  the same frames through inverse dynamics.
   noop          the env's idle action for the whole budget (the tabletop's zeros; the kitchen's
                 arms holding still): the scene as it starts (the trivial baseline; a method that
                 moves nothing scores what it scores).
@@ -44,8 +48,12 @@ from plan.search import frames_to_uint8
 from plan.search import plan as vlp_plan
 from vlp_jax.models import layers
 
-METHODS = ("expert", "noop", "unipi", "lava_bc", "text_planner", "vlp_no_value", "vlp")
+METHODS = (
+    "expert", "noop", "oracle_plan", "oracle_plan_inverse", "unipi", "lava_bc", "text_planner",
+    "vlp_no_value", "vlp",
+)
 VIDEO_METHODS = ("unipi", "vlp_no_value", "vlp")
+ORACLE_METHODS = ("oracle_plan", "oracle_plan_inverse")  # plans without a video model
 
 
 def check_method(name: str, allowed=METHODS) -> str:
@@ -120,7 +128,7 @@ def lava_bc(models: EvalModels, loop: LoopConfig, plan_config: PlanConfig) -> Re
     def replan(env, obs, rng) -> Chunk:
         check_env_images(env, models.lava.config.image_size, "the LAVA-style policy")
         goals = list(env.goals)
-        act = lambda i, o: models.lava.act_text(o["image"], goals)
+        act = lambda i, o: models.lava.act_text(o["image"], goals, o)
         return Chunk(loop.max_steps, act, text=[[g] for g in goals])
 
     return replan
@@ -143,13 +151,12 @@ def text_planner(models: EvalModels, loop: LoopConfig, plan_config: PlanConfig) 
             for t, g in zip(bundle.tokenizer.decode(np.asarray(tokens)), env.goals, strict=True)
         ]
         policy = models.instruction_policy
-        act = lambda i, o: policy.act_text(o["image"], texts)
+        act = lambda i, o: policy.act_text(o["image"], texts, o)
         return Chunk(loop.text_steps, act, text=[[t] for t in texts])
 
     return replan
 
 
-_expert_act = jax.jit(jax.vmap(E.act, in_axes=(None, 0, 0, 0, 0, 0, 0)))
 
 
 def expert(models: EvalModels, loop: LoopConfig, plan_config: PlanConfig) -> Replanner:
@@ -165,7 +172,7 @@ def expert(models: EvalModels, loop: LoopConfig, plan_config: PlanConfig) -> Rep
 
         def act(i, o):
             keys = jax.random.split(jax.random.fold_in(k_act, i), env.num_envs)
-            action, state["expert"], _, _ = _expert_act(
+            action, state["expert"], _, _ = E.batch_act(
                 env.task_id,
                 argument,
                 state["expert"],
@@ -181,6 +188,27 @@ def expert(models: EvalModels, loop: LoopConfig, plan_config: PlanConfig) -> Rep
     return replan
 
 
+def _oracle_method(name: str, extraction: str):
+    def method(models: EvalModels, loop: LoopConfig, plan_config: PlanConfig) -> Replanner:
+        models.need("inverse" if extraction == "inverse_dynamics" else "goal_policy")
+        config = dataclasses.replace(loop, extraction=extraction)
+
+        def replan(env, obs, rng) -> Chunk:
+            seed = int(jax.random.randint(rng, (), 0, 2**31 - 1))
+            video = env.expert_video(config.frames_per_plan, config.calls_per_frame, seed)
+            return video_chunk(video, models.goal_policy, models.inverse, config)
+
+        return replan
+
+    method.__name__ = name
+    method.__doc__ = f"The {name} replanner (see the module docstring)."
+    return method
+
+
+oracle_plan = _oracle_method("oracle_plan", "every_frame")
+oracle_plan_inverse = _oracle_method("oracle_plan_inverse", "inverse_dynamics")
+
+
 def noop(models: EvalModels, loop: LoopConfig, plan_config: PlanConfig) -> Replanner:
     """The env's idle action (the tabletop's zeros) for the whole budget."""
 
@@ -194,6 +222,8 @@ def noop(models: EvalModels, loop: LoopConfig, plan_config: PlanConfig) -> Repla
 _REGISTRY = {
     "expert": expert,
     "noop": noop,
+    "oracle_plan": oracle_plan,
+    "oracle_plan_inverse": oracle_plan_inverse,
     "unipi": unipi,
     "lava_bc": lava_bc,
     "text_planner": text_planner,

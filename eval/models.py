@@ -48,13 +48,31 @@ class Part:
     def _act(self):
         config = self.config
         return jax.jit(
-            lambda params, image, condition: policy_model.act(params, config, image, condition)
+            lambda params, image, condition, state: policy_model.act(
+                params, config, image, condition, state
+            )
         )
 
-    def act_images(self, images, goal_images) -> np.ndarray:
-        """A goal or inverse policy: images, goal (or next) images [N, H, W, C] -> actions [N, A]
-        (the tabletop's 2 deltas in metres, the kitchen's 14 joint targets)."""
-        return np.asarray(self._act(self.params, _float_images(images), _float_images(goal_images)))
+    def _state(self, obs):
+        """The proprioception the policy reads, from the env's observation dict (or None)."""
+        if not policy_model.option(self.config, "state_keys"):
+            return None
+        if obs is None:
+            raise ValueError(
+                f"the {self.config.kind!r} policy reads the state "
+                f"{list(policy_model.option(self.config, 'state_keys'))}; pass the observation"
+            )
+        return policy_model.stack_state(self.config, obs)
+
+    def act_images(self, images, goal_images, obs=None) -> np.ndarray:
+        """A goal or inverse policy: images, goal (or next) images [N, H, W, C] and the env's
+        observation dict (its state arrays, where the policy reads them) -> actions [N, A] (the
+        tabletop's 2 deltas in metres, the kitchen's 14 joint targets)."""
+        return np.asarray(
+            self._act(
+                self.params, _float_images(images), _float_images(goal_images), self._state(obs)
+            )
+        )
 
     @functools.cached_property
     def _sample(self):
@@ -70,10 +88,15 @@ class Part:
         """A video model: first frames f32 [N, H, W, C], tokens [N, L] -> f32 [N, S, H, W, C]."""
         return self._sample(self.params, key, first_frames, text_tokens, num_steps, guidance)
 
-    def act_text(self, images, texts) -> np.ndarray:
-        """A language policy: images [N, H, W, C] and N texts -> actions [N, A]."""
+    def act_text(self, images, texts, obs=None) -> np.ndarray:
+        """A language policy: images [N, H, W, C], N texts and the env's observation dict (where
+        the policy reads its state) -> actions [N, A]."""
         tokens = np.asarray(self.tokenizer.encode(list(texts), self.config.text_len), np.int32)
-        return np.asarray(self._act(self.params, _float_images(images), jnp.asarray(tokens)))
+        return np.asarray(
+            self._act(
+                self.params, _float_images(images), jnp.asarray(tokens), self._state(obs)
+            )
+        )
 
 
 def _trained(model: str):

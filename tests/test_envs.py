@@ -100,6 +100,33 @@ def test_actions_are_clipped_to_range_and_reach():
     np.testing.assert_allclose(s, [C.PUSHER_X_RANGE[1], C.PUSHER_Y_RANGE[1]], atol=1e-6)
 
 
+def test_the_pusher_never_leaves_the_picture():
+    """Driven at full speed toward each corner and edge for 20 steps (through whatever blocks are
+    in the way), the pusher's centre stays inside the drawn image, and its white disc is drawn."""
+    directions = np.array(
+        [[1, 1], [1, -1], [-1, 1], [-1, -1], [1, 0], [-1, 0], [0, 1], [0, -1]], np.float32
+    )
+    env = BatchEnv("group_by_color", num_envs=len(directions), backend="cpu")
+    env.reset(seed=3)
+    for _ in range(20):
+        obs, _, _ = env.step(directions * C.ACTION_LIMIT)
+    pusher = obs["effector_translation"]  # [8, 2]
+    h, w = env.image_shape
+    rc = world_to_pixel(pusher, h, w)  # [8, 2] (row, col) as floats
+    assert np.all((rc >= -1e-3) & (rc <= np.array([h, w]) + 1e-3)), rc  # float rounding
+    # The pixel under its centre is the pusher's: brighter by far than the same board drawn with
+    # the pusher on the far side (a quarter of its disc covers a corner pixel 63%).
+    row, col = np.minimum(rc.astype(int), [h - 1, w - 1]).T
+    away = C.BOARD_CENTER + (C.BOARD_CENTER - pusher) * 0.5  # [8, 2], across the board
+    without = np.asarray(jax.vmap(lambda p, q: render(p, q, h, w))(obs["block_poses"], away))
+    n = np.arange(len(directions))
+    brightness = lambda im: im[n, row, col].astype(int).mean(-1)  # noqa: E731
+    gain = brightness(obs["image"]) - brightness(without)
+    assert np.all(gain >= 60), gain
+    # It reaches the rim: a block lying against a wall can still be pushed off it.
+    assert np.isclose(np.abs(pusher[0] - [C.X_MAX, C.Y_MAX]).max(), C.IMAGE_MARGIN, atol=2e-3)
+
+
 def test_layouts_keep_minimum_separation():
     poses, pusher = jax.vmap(sample_layout)(jax.random.split(jax.random.PRNGKey(0), 500))
     pts = np.concatenate([np.asarray(poses)[..., :2], np.asarray(pusher)[:, None]], axis=1)

@@ -91,7 +91,10 @@ def test_closed_loop_runs_every_method(models, method):
     assert res.reward.shape == (2,) and res.success.dtype == bool and np.all(res.steps == 5)
     assert np.all((res.reward >= 0) & (res.reward <= 100))
     assert res.record["executed"].shape == (6, 24, 40, 3)
-    expected_chunks = {"vlp": 2, "vlp_no_value": 2, "unipi": 2, "text_planner": 2}
+    expected_chunks = {
+        "vlp": 2, "vlp_no_value": 2, "unipi": 2, "text_planner": 2, "oracle_plan": 2,
+        "oracle_plan_inverse": 2,
+    }
     assert res.replans == expected_chunks.get(method, 1)
     if method == "noop":  # the trivial baseline leaves the board as it was
         first = T.score(env.task_id, env.argument, env.reset(0)["block_poses"])[0]
@@ -106,6 +109,23 @@ def test_extractions_aim_at_the_right_frames(models, extraction):
         env, 1, replanner("vlp", models, loop, PLAN), loop, jax.random.PRNGKey(1), record=True
     )
     assert res.replans == 1 and np.all(res.steps == 4)
+
+
+def test_expert_video_is_the_experts_future_and_leaves_the_worlds_as_they_were():
+    env = BatchEnv("group_by_color", 2)
+    first = env.reset(4)
+    video = env.expert_video(num_frames=3, stride=4, seed=1)  # uint8 [2, 4, 24, 40, 3]
+    assert video.shape == (2, 4, 24, 40, 3) and video.dtype == np.uint8
+    np.testing.assert_array_equal(video[:, 0], first["image"])
+    assert np.abs(video[:, -1].astype(int) - video[:, 0]).sum() > 0  # the expert moved
+    np.testing.assert_array_equal(env.expert_video(3, 4, seed=1), video)  # restored, repeatable
+    after, _, _ = env.step(np.zeros((2, 2), np.float32))
+    fresh = BatchEnv("group_by_color", 2)
+    fresh.reset(4)
+    again, _, _ = fresh.step(np.zeros((2, 2), np.float32))
+    np.testing.assert_array_equal(after["image"], again["image"])
+    with pytest.raises(ValueError, match="num_frames and stride"):
+        env.expert_video(0, 4)
 
 
 class _FakeEnv:

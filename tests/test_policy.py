@@ -17,6 +17,8 @@ def make_batch(config, rng, b=4):
         # Metres; the last row exceeds action_scale and is clipped in the loss target.
         "action": jnp.asarray([[0.05, -0.02], [-0.08, 0.03], [0.0, 0.06], [0.2, -0.04]]),
     }
+    for key in policy.option(config, "state_keys"):  # the tabletop's effector position, setpoint
+        batch[key] = jnp.asarray(rng.uniform(0.15, 0.6, (b, 2)), jnp.float32)  # [B, 2]
     if config.kind == "language":
         tok = Tokenizer.build(TEXTS)
         config.vocab_size = tok.vocab_size
@@ -60,7 +62,10 @@ def test_overfit_and_act(kind, adam_on_one_batch):
     )
     assert m["loss"] < 0.2 * first["loss"]
 
-    u = jax.jit(lambda p, x, c: policy.act(p, config, x, c))(params, batch["image"], cond)
+    state = policy.stack_state(config, batch)
+    u = jax.jit(lambda p, x, c, s: policy.act(p, config, x, c, s))(
+        params, batch["image"], cond, state
+    )
     assert u.shape == (4, 2) and u.dtype == jnp.float32
     assert (jnp.abs(u) <= config.action_scale).all()  # tanh-bounded, in metres
     target = jnp.clip(batch["action"], -config.action_scale, config.action_scale)
@@ -71,13 +76,20 @@ def test_bad_inputs_raise():
     config = experiments.network("tiny", "goal_policy")
     batch = make_batch(config, np.random.default_rng(0))
     x, goal = batch["image"], batch["goal_image"]
+    state = policy.stack_state(config, batch)
     key = jax.random.key(0)
     params = jax.eval_shape(lambda: policy.init(config, key))
     cases = [
-        (lambda: policy.act(params, config, (x * 255).astype(jnp.uint8), goal), "uint8"),
-        (lambda: policy.act(params, config, x, goal[:, :, :20]), "goal_image"),
-        (lambda: policy.act(params, config, x[0], goal), "shape"),
-        (lambda: policy.act(params, config, x[:2], goal), "batch sizes"),
+        (lambda: policy.act(params, config, (x * 255).astype(jnp.uint8), goal, state), "uint8"),
+        (lambda: policy.act(params, config, x, goal[:, :, :20], state), "goal_image"),
+        (lambda: policy.act(params, config, x[0], goal, state), "shape"),
+        (lambda: policy.act(params, config, x[:2], goal, state[:2]), "batch sizes"),
+        (lambda: policy.act(params, config, x, goal), r"state: expected \[B, 4\]"),
+        (lambda: policy.act(params, config, x, goal, state[:, :3]), r"state: expected \[B, 4\]"),
+        (
+            lambda: policy.stack_state(config, {"effector_translation": state[:, :2]}),
+            "missing \\['effector_target'\\]",
+        ),
         (
             lambda: policy.loss(params, config, {"image": x, "action": batch["action"]}, key),
             "lacks",
@@ -88,7 +100,10 @@ def test_bad_inputs_raise():
         ),
     ]
     lang = experiments.network("tiny", "lang_policy")
-    cases.append((lambda: policy.act(params, lang, x, goal), "int32"))
+    cases.append((lambda: policy.act(params, lang, x, goal, state), "int32"))
+    relative = experiments.network("tiny", "goal_policy")
+    relative.action_relative, relative.action_dim = True, 14
+    cases.append((lambda: policy.init(relative, key), "action_relative needs a state"))
     for fn, message in cases:
         with pytest.raises(ValueError, match=message):
             fn()
@@ -98,8 +113,9 @@ def test_bad_inputs_raise():
 @pytest.mark.parametrize("kind", ["goal", "language"])
 def test_a_four_view_bimanual_policy(kind):
     """The bimanual scene: 12-channel observations and goal images (4 views), 14-dim actions."""
-    config = experiments.network("tiny", MODEL[kind])
-    config.channels, config.action_dim = 12, 14
+    config = experiments.network("aloha_tiny", MODEL[kind])
+    assert (config.channels, config.action_dim, config.state_dim) == (12, 14, 14)
+    assert config.action_relative
     rng = np.random.default_rng(0)
     x = jnp.asarray(rng.random((2, 24, 40, 12)), jnp.float32)  # [B, H, W, 12]
     if kind == "language":
@@ -111,10 +127,50 @@ def test_a_four_view_bimanual_policy(kind):
         cond = jnp.asarray(rng.random((2, 24, 40, 12)), jnp.float32)  # [B, H, W, 12]
         batch = {"image": x, "goal_image": cond}
     batch["action"] = jnp.asarray(rng.uniform(-0.2, 0.2, (2, 14)), jnp.float32)  # [B, 14]
+    batch["joints"] = jnp.asarray(rng.uniform(-1.0, 1.0, (2, 14)), jnp.float32)  # [B, 14]
     params = policy.init(config, jax.random.key(0))
     value, metrics = jax.jit(lambda p: policy.loss(p, config, batch, jax.random.key(1)))(params)
     assert value.shape == () and np.isfinite(value) and np.isfinite(metrics["action_mae_m"])
-    u = jax.jit(lambda p, x, c: policy.act(p, config, x, c))(params, x, cond)
-    assert u.shape == (2, 14) and (jnp.abs(u) <= config.action_scale).all()
+    state = batch["joints"]
+    u = jax.jit(lambda p, x, c, s: policy.act(p, config, x, c, s))(params, x, cond, state)
+    # Joint targets are offsets from the joints, at most action_scale away.
+    assert u.shape == (2, 14) and (jnp.abs(u - state) <= config.action_scale + 1e-6).all()
+    # The head's zero holds the arm where it is.
+    zero = _zero_head(params)
+    np.testing.assert_allclose(policy.act(zero, config, x, cond, state), state, atol=1e-6)
     with pytest.raises(ValueError, match=r"image: expected shape \[B, 24, 40, 12\]"):
-        policy.act(params, config, x[..., :3], cond)
+        policy.act(params, config, x[..., :3], cond, state)
+
+
+def _zero_head(params):
+    """params with the last Dense layer (the action head) zeroed."""
+    last = max((k for k in params if k.startswith("Dense_")), key=lambda k: int(k.split("_")[1]))
+    return {**params, last: jax.tree.map(jnp.zeros_like, params[last])}
+
+
+def test_keypoint_policy_reads_where_things_are(adam_on_one_batch):
+    """A dot in the observation and another in the goal image, anywhere on the 24 x 40 frame: the
+    action is the normalised offset between them (as far as 30 px). The keypoint network fits it
+    on one batch; the first network (conv_pool: 7x7 receptive field, global average pool) cannot
+    see offsets past a few pixels, and fits it far worse in the same steps."""
+    rng = np.random.default_rng(0)
+    b, h, w = 32, 24, 40
+    pos = rng.integers(0, (h, w), size=(2, b, 2))  # [obs/goal, B, (row, col)]
+    images = np.zeros((2, b, h, w, 3), np.float32)
+    for k in range(2):
+        images[k, np.arange(b), pos[k, :, 0], pos[k, :, 1]] = 1.0
+    offset = (pos[1] - pos[0]) / np.array([h, w], np.float32)  # [B, 2], within (-1, 1)
+    losses = {}
+    for arch in ("keypoints", "conv_pool"):
+        config = experiments.network("tiny", "goal_policy")
+        config.arch, config.state_keys, config.state_dim = arch, (), 0
+        config.action_scale = 1.0
+        batch = {"image": jnp.asarray(images[0]), "goal_image": jnp.asarray(images[1]),
+                 "action": jnp.asarray(offset)}
+        params = policy.init(config, jax.random.key(0))
+        _, first, m = adam_on_one_batch(
+            lambda p, r, c=config, b=batch: policy.loss(p, c, b, r), params, 150
+        )
+        losses[arch] = (float(first["loss"]), float(m["loss"]))
+    assert losses["keypoints"][1] < 0.1 * losses["keypoints"][0], losses
+    assert losses["keypoints"][1] < 0.25 * losses["conv_pool"][1], losses

@@ -10,8 +10,8 @@
   model_name   the registry name; the loader rebuilds the model from it;
   data         the dataset (`data/<experiment>`, generated from the experiment's `data` section
                when absent), the text that conditions the model (from the registry), the clip
-               `frame_stride` and the goal policy's `max_horizon` (both the experiment's
-               frame_stride: a plan's frames are that many control steps apart).
+               `frame_stride` (a plan's frames are that many control steps apart) and the goal
+               policy's `max_horizon` (twice it).
 The clip length S is `model.frames`, so a clip spans S * frame_stride control steps.
 """
 
@@ -37,7 +37,9 @@ def data_config(experiment: ml_collections.ConfigDict, text: str | None):
     # or "goal" (long-horizon); None for models without text input or with fixed roles (VLM).
     d.text = text
     d.frame_stride = experiment.frame_stride
-    d.max_horizon = experiment.frame_stride
+    # A plan frame is `frame_stride` steps ahead when the executor keeps pace, more when it lags:
+    # the goal policy sees goals up to two frames ahead.
+    d.max_horizon = 2 * experiment.frame_stride
     return d
 
 

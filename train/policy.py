@@ -30,18 +30,30 @@ MODEL_NAMES = registry.names(trainer="train.policy")
 
 
 def _sampler(config: ml_collections.ConfigDict, tokenizer):
-    """(ds, rng, batch_size) -> batch for the policy kind: image, condition, action."""
+    """(ds, rng, batch_size) -> batch for the policy kind: image, condition, action, and the
+    state arrays the policy reads (`state_keys`)."""
     kind = config.model.kind
+    state_keys = policy.option(config.model, "state_keys")
+
+    def state(b):  # the proprioception the policy reads
+        return {k: b["state"][k] for k in state_keys}
+
     if kind == "goal":
         def sample(ds, rng, batch_size):
             b = data.sample_goal_policy(ds, rng, batch_size, config.data.max_horizon)
-            return {"image": b["image"], "goal_image": b["goal_image"], "action": b["action"]}
+            return {
+                "image": b["image"], "goal_image": b["goal_image"], "action": b["action"],
+                **state(b),
+            }
     elif kind == "inverse":
         spacing = config.data.inverse_spacing
 
         def sample(ds, rng, batch_size):
             b = data.sample_inverse(ds, rng, batch_size, spacing)
-            return {"image": b["image"], "goal_image": b["next_image"], "action": b["action"]}
+            return {
+                "image": b["image"], "goal_image": b["next_image"], "action": b["action"],
+                **state(b),
+            }
     elif kind == "language":
         if config.data.text not in ("instruction", "goal"):
             raise ValueError(
@@ -51,7 +63,7 @@ def _sampler(config: ml_collections.ConfigDict, tokenizer):
         def sample(ds, rng, batch_size):
             b = data.sample_language_policy(ds, rng, batch_size, config.data.text)
             text = tokenizer.encode(b["text"], config.model.text_len)  # int32 [B, L]
-            return {"image": b["image"], "text": text, "action": b["action"]}
+            return {"image": b["image"], "text": text, "action": b["action"], **state(b)}
     else:
         raise ValueError(f"config.model.kind must be one of {policy.KINDS}, got {kind!r}")
     return sample
@@ -67,6 +79,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
     if config.model.kind == "inverse" and config.data.get("inverse_spacing") is None:
         config.data.inverse_spacing = int(config.data.frame_stride)
     model_config = config.model
+    state_keys = policy.option(model_config, "state_keys")
     sample = _sampler(config, tokenizer)
     image_keys = ("image",) if model_config.kind == "language" else ("image", "goal_image")
     condition = "text" if model_config.kind == "language" else "goal_image"
@@ -77,22 +90,28 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
     @jax.jit
     def act(params, batch):
         batch = common.to_float(batch, image_keys)
-        return policy.act(params, model_config, batch["image"], batch[condition])  # [b, 2] m
+        state = policy.stack_state(model_config, batch)
+        return policy.act(params, model_config, batch["image"], batch[condition], state)
 
     held = common.held_out(lambda r, n: sample(val, r, n), config.eval.num_examples, config.seed)
+    inputs = ("image", condition, *state_keys)
 
     def eval_fn(params, ema_params, step):
         del params, step
-        chunks = common.chunks({k: held[k] for k in ("image", condition)}, config.eval.batch_size)
-        pred = np.concatenate([np.asarray(act(ema_params, c)) for c in chunks])  # [N, 2] m
+        chunks = common.chunks({k: held[k] for k in inputs}, config.eval.batch_size)
+        pred = np.concatenate([np.asarray(act(ema_params, c)) for c in chunks])  # [N, A]
         scale = model_config.action_scale
-        target = np.clip(held["action"] / scale, -1.0, 1.0)  # the normalised training target
+        # The error against the action the policy can express (clipped to its head's range).
+        origin = np.asarray(policy.stack_state(model_config, held))[:, : pred.shape[1]] if (
+            policy.option(model_config, "action_relative")
+        ) else 0.0
+        target = origin + np.clip((held["action"] - origin) / scale, -1.0, 1.0) * scale
         return {
-            "action_mse": float(np.mean((pred / scale - target) ** 2)),
-            "action_mae_m": float(np.mean(np.abs(pred - target * scale))),
+            "action_mse": float(np.mean(((pred - target) / scale) ** 2)),
+            "action_mae_m": float(np.mean(np.abs(pred - target))),
             # The trivial baseline: the zero action (stand still).
-            "zero_action_mse": float(np.mean(target**2)),
-            "zero_action_mae_m": float(np.mean(np.abs(target * scale))),
+            "zero_action_mse": float(np.mean((target / scale) ** 2)),
+            "zero_action_mae_m": float(np.mean(np.abs(target))),
         }
 
     return loop.train_and_evaluate(

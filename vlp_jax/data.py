@@ -1146,7 +1146,7 @@ def sample_goal_policy(
     t is uniform over steps with a successor; h is uniform in [1, min(max_horizon, steps left
     in the episode)], so the goal frame is always a real later frame of the same episode.
     Returns {"image", "goal_image": uint8 [B, ..., H, W, 3], "action": float32 [B, A],
-    "horizon": int32 [B]}.
+    "horizon": int32 [B], "state": the domain's state arrays at t}.
     """
     _check_sampler_args(ds, rng, batch)
     if max_horizon < 1:
@@ -1159,6 +1159,7 @@ def sample_goal_policy(
         "goal_image": ds.image[idx + horizon],
         "action": ds.action[idx],
         "horizon": horizon.astype(np.int32),
+        "state": _state_at(ds, idx),
     }
 
 
@@ -1170,7 +1171,8 @@ def sample_inverse(ds: FlatDataset, rng: np.random.Generator, batch: int, spacin
     t is uniform over steps with `spacing` later steps in their episode. Plan frames are the video
     model's `frame_stride` steps apart, so an inverse model applied to consecutive plan frames is
     trained with spacing = frame_stride.
-    Returns {"image", "next_image": uint8 [B, ..., H, W, 3], "action": float32 [B, A]}.
+    Returns {"image", "next_image": uint8 [B, ..., H, W, 3], "action": float32 [B, A],
+    "state": the domain's state arrays at t}.
     """
     _check_sampler_args(ds, rng, batch)
     if not isinstance(spacing, (int, np.integer)) or spacing < 1:
@@ -1181,6 +1183,7 @@ def sample_inverse(ds: FlatDataset, rng: np.random.Generator, batch: int, spacin
         "image": ds.image[idx],
         "next_image": ds.image[idx + spacing],
         "action": actions.mean(axis=1).astype(np.float32),
+        "state": _state_at(ds, idx),
     }
 
 
@@ -1189,8 +1192,19 @@ def sample_language_policy(
 ) -> dict:
     """Examples for a language-conditioned policy baseline: image, text -> action.
 
-    Returns {"image": uint8 [B, ..., H, W, 3], "text": list[str], "action": float32 [B, A]}.
+    Returns {"image": uint8 [B, ..., H, W, 3], "text": list[str], "action": float32 [B, A],
+    "state": the domain's state arrays}.
     """
     _check_sampler_args(ds, rng, batch)
     idx = _any_step(ds, rng, batch)  # [B]
-    return {"image": ds.image[idx], "text": _texts(ds, idx, text), "action": ds.action[idx]}
+    return {
+        "image": ds.image[idx],
+        "text": _texts(ds, idx, text),
+        "action": ds.action[idx],
+        "state": _state_at(ds, idx),
+    }
+
+
+def _state_at(ds: FlatDataset, idx: np.ndarray) -> dict[str, np.ndarray]:
+    """The domain's state arrays (the proprioception a policy may read) at steps `idx`."""
+    return {key: values[idx] for key, values in ds.state.items()}

@@ -13,6 +13,19 @@ Actions are regressed in units of `config.action_scale` metres with a tanh-bound
 policy can never command more than `action_scale` per axis. Images (observation and goal) are
 float32 [B, H, W, C] with C = `layers.channels(config)`: the views it reads, concatenated along
 channels.
+
+Two networks (`config.arch`):
+  * "keypoints" (the default of every experiment): Language Table's and robomimic's shape. Full-
+    resolution convs over [observation, goal, their difference, x/y coordinate channels] (the
+    language kind: the observation alone, each conv FiLMed by the pooled text), then a spatial
+    softmax: each of `keypoints` channels becomes the expected (x, y) of its activation, so the
+    head reads *where* the pusher, the goal's pusher and the blocks are, not only that something
+    moved. The proprioception of `state_keys` (the tabletop's effector position and setpoint, the
+    kitchen's 14 joints) joins the keypoints before the MLP head. With `action_relative`, the
+    action is regressed as its offset from the state's first `action_dim` values (the kitchen's
+    joint targets from the joints), so holding still is the zero of the head.
+  * "conv_pool" (bundles trained before keypoints; a config without `arch`): three 3x3 convs and
+    a global average pool: a 7x7 receptive field and no position information.
 """
 
 from __future__ import annotations
@@ -35,7 +48,21 @@ CONFIG_KEYS = (
     "vocab_size", "text_len", "width", "heads", "depth", "text_depth", "stage_channels",
     "blocks_per_stage",
 )
-OPTIONAL_KEYS = layers.OPTIONAL_KEYS  # keys a config may omit, and what omitting them means
+# Keys a config may omit, and what omitting them means (the network of the first bundles).
+OPTIONAL_KEYS = layers.OPTIONAL_KEYS | {
+    "arch": "conv_pool",
+    "keypoints": 32,  # spatial-softmax keypoints ("keypoints")
+    "state_keys": (),  # proprioception the policy reads, by dataset / observation key
+    "state_dim": 0,  # their total size
+    "action_relative": False,  # regress the action as an offset from the state
+}
+ARCHS = ("keypoints", "conv_pool")
+
+
+def option(config, key: str):
+    """config[key], or what omitting it means (OPTIONAL_KEYS)."""
+    value = config.get(key, OPTIONAL_KEYS[key])
+    return tuple(value) if key == "state_keys" else value
 
 
 def required_keys(config: ml_collections.ConfigDict) -> set[str]:
@@ -51,8 +78,10 @@ class Policy(nn.Module):
     config: ml_collections.ConfigDict
 
     @nn.compact
-    def __call__(self, images, condition, train: bool = False):
+    def __call__(self, images, condition, state=None, train: bool = False):
         c = self.config
+        if option(c, "arch") == "keypoints":
+            return self._keypoints(images, condition, state, train)
         if c.kind == "language":
             obs, _ = layers.ImageEncoder(
                 c.width,
@@ -96,21 +125,117 @@ class Policy(nn.Module):
         h = nn.gelu(nn.Dense(c.width * c.mlp_ratio)(pooled))
         return jnp.tanh(nn.Dense(c.action_dim)(h))  # [B, action_dim]
 
+    def _keypoints(self, images, condition, state, train):
+        c = self.config
+        b, h, w, _ = images.shape
+        if c.kind == "language":
+            text, text_mask = layers.TextEncoder(
+                c.vocab_size, c.width, c.text_depth, c.heads, c.text_len, c.mlp_ratio,
+                c.dropout, name="text_encoder",
+            )(condition, train)  # [B, L, D], [B, L]
+            m = text_mask[..., None].astype(text.dtype)
+            text = (text * m).sum(axis=1) / jnp.maximum(m.sum(axis=1), 1.0)  # [B, D]
+            x = images
+        else:
+            text = None
+            x = jnp.concatenate([images, condition, 0.5 + 0.5 * (condition - images)], axis=-1)
+        rows = jnp.linspace(-1.0, 1.0, h)[:, None] * jnp.ones((1, w))  # [H, W]
+        cols = jnp.ones((h, 1)) * jnp.linspace(-1.0, 1.0, w)[None, :]  # [H, W]
+        coords = jnp.broadcast_to(jnp.stack([rows, cols], -1), (b, h, w, 2))
+        x = jnp.concatenate([x * 2.0 - 1.0, coords], axis=-1)  # [B, H, W, C' + 2]
+        for i, channels in enumerate((*c.stage_channels, c.stage_channels[-1])):
+            x = nn.Conv(channels, (5, 5) if i == 0 else (3, 3))(x)  # [B, H, W, C]
+            if text is not None:
+                x = layers.film(x, nn.Dense(2 * channels)(text)[:, None, None, :])
+            x = nn.relu(x)
+        k = option(c, "keypoints")
+        logits = nn.Conv(k, (1, 1))(x).reshape(b, h * w, k)  # [B, HW, K]
+        temperature = self.param("softmax_temperature", nn.initializers.ones, (k,))
+        attention = jax.nn.softmax(logits / temperature, axis=1)  # [B, HW, K]
+        points = jnp.einsum("bpk,pc->bkc", attention, coords[0].reshape(h * w, 2))  # [B, K, 2]
+        features = [points.reshape(b, 2 * k), x.max(axis=(1, 2))]  # where, and how strongly
+        if text is not None:
+            features.append(text)
+        if option(c, "state_keys"):
+            features.append(nn.Dense(c.width)(state))
+        hidden = jnp.concatenate(features, axis=-1)
+        for _ in range(2):
+            hidden = nn.gelu(nn.Dense(c.width * c.mlp_ratio)(hidden))
+        return jnp.tanh(nn.Dense(c.action_dim)(hidden))  # [B, action_dim]
+
 
 def _condition_key(config) -> str:
     return "text" if config.kind == "language" else "goal_image"
 
 
-def _check_inputs(config, images, condition) -> int:
+def state_dim(config) -> int:
+    """Size of the proprioception vector the policy reads (0: images only)."""
+    return int(option(config, "state_dim")) if option(config, "state_keys") else 0
+
+
+def stack_state(config, arrays) -> jax.Array | None:
+    """The policy's state input f32 [B, state_dim]: the arrays of `state_keys` (from a batch, an
+    observation dict or a dataset) flattened per example and concatenated, or None without."""
+    keys = option(config, "state_keys")
+    if not keys:
+        return None
+    missing = [k for k in keys if k not in arrays]
+    if missing:
+        raise ValueError(
+            f"the {config.kind!r} policy reads state {list(keys)}; missing {missing} (got keys "
+            f"{sorted(arrays)})"
+        )
+    parts = [jnp.asarray(arrays[k], jnp.float32) for k in keys]
+    parts = [p.reshape(p.shape[0], -1) for p in parts]
+    out = jnp.concatenate(parts, axis=-1)  # [B, state_dim]
+    if out.shape[-1] != state_dim(config):
+        raise ValueError(
+            f"state {list(keys)} has {out.shape[-1]} values per example; the policy was built "
+            f"for state_dim={state_dim(config)}"
+        )
+    return out
+
+
+def _check_inputs(config, images, condition, state=None) -> int:
     if config.kind not in KINDS:
         raise ValueError(f"config.kind must be one of {KINDS}, got {config.kind!r}")
+    if option(config, "arch") not in ARCHS:
+        raise ValueError(f"config.arch must be one of {ARCHS}, got {option(config, 'arch')!r}")
+    if option(config, "action_relative") and state_dim(config) < config.action_dim:
+        raise ValueError(
+            f"action_relative needs a state of at least action_dim={config.action_dim} values "
+            f"(state_keys {list(option(config, 'state_keys'))}, state_dim {state_dim(config)})"
+        )
     c = layers.channels(config)
     layers.check_images(images, config.image_size, "image", c)
     if config.kind == "language":
         layers.check_tokens(condition, config.text_len, "text")
     else:
         layers.check_images(condition, config.image_size, "goal_image", c)
+    if state_dim(config):
+        if state is None or jnp.ndim(state) != 2 or jnp.shape(state)[1] != state_dim(config):
+            raise ValueError(
+                f"state: expected [B, {state_dim(config)}] ({list(option(config, 'state_keys'))}), "
+                f"got {None if state is None else jnp.shape(state)}"
+            )
+        return layers.check_batch(image=images, condition=condition, state=state)
     return layers.check_batch(image=images, condition=condition)
+
+
+def _apply(params, config, images, condition, state, train=False, rng=None):
+    """The normalised action in [-1, 1] (relative to the state where `action_relative`)."""
+    return Policy(config).apply(
+        {"params": params}, images, condition, state, train=train,
+        rngs={"dropout": rng} if train else {},
+    )  # [B, action_dim]
+
+
+def _origin(config, state):
+    """What the head's zero means, in action units: the state's first action_dim values where
+    `action_relative` (hold where you are), else 0 (no motion)."""
+    if option(config, "action_relative"):
+        return state[:, : config.action_dim]
+    return 0.0
 
 
 def init(config, rng) -> dict:
@@ -121,34 +246,34 @@ def init(config, rng) -> dict:
         condition = jnp.full((1, config.text_len), BOS, jnp.int32)  # [1, L]
     else:
         condition = images
-    _check_inputs(config, images, condition)
+    state = jnp.zeros((1, state_dim(config)), jnp.float32) if state_dim(config) else None
+    _check_inputs(config, images, condition, state)
     # One compiled program instead of hundreds of eagerly dispatched ops.
-    return jax.jit(lambda r: Policy(config).init(r, images, condition)["params"])(rng)
+    return jax.jit(lambda r: Policy(config).init(r, images, condition, state)["params"])(rng)
 
 
 def loss(params, config, batch, rng, train: bool = True):
-    """MSE on normalised actions (action / action_scale, clipped to [-1, 1]).
+    """MSE on normalised actions ((action - origin) / action_scale, clipped to [-1, 1]).
 
     batch: image f32 [B, H, W, C] in [0, 1]; goal_image f32 [B, H, W, C] ("goal": the next plan
     frame, "inverse": x_{t+1}) or text int32 [B, L] ("language"); action f32 [B, action_dim] in
-    metres. Returns (scalar, metrics).
+    metres (or radians); each of the config's `state_keys` [B, ...]. Returns (scalar, metrics).
     """
     cond_key = _condition_key(config)
-    layers.check_keys(batch, ("image", cond_key, "action"), f"batch for a {config.kind!r} policy")
-    _check_inputs(config, batch["image"], batch[cond_key])
+    layers.check_keys(
+        batch, ("image", cond_key, "action", *option(config, "state_keys")),
+        f"batch for a {config.kind!r} policy",
+    )
+    state = stack_state(config, batch)
+    _check_inputs(config, batch["image"], batch[cond_key], state)
     action = batch["action"]
     if jnp.shape(action) != (jnp.shape(batch["image"])[0], config.action_dim):
         raise ValueError(
             f"action: expected [B, {config.action_dim}], got shape {jnp.shape(action)}"
         )
-    pred = Policy(config).apply(
-        {"params": params},
-        batch["image"],
-        batch[cond_key],
-        train=train,
-        rngs={"dropout": rng} if train else {},
-    )  # [B, action_dim]
-    target = jnp.clip(action.astype(jnp.float32) / config.action_scale, -1.0, 1.0)
+    pred = _apply(params, config, batch["image"], batch[cond_key], state, train, rng)
+    offset = action.astype(jnp.float32) - _origin(config, state)
+    target = jnp.clip(offset / config.action_scale, -1.0, 1.0)
     mse = jnp.mean((pred - target) ** 2)
     metrics = {
         "loss": mse,
@@ -157,8 +282,10 @@ def loss(params, config, batch, rng, train: bool = True):
     return mse, metrics
 
 
-def act(params, config, image, goal_image_or_tokens) -> jax.Array:
-    """Action f32 [M, action_dim] in metres for images [M, H, W, C] f32 and goal images / tokens."""
-    _check_inputs(config, image, goal_image_or_tokens)
-    pred = Policy(config).apply({"params": params}, image, goal_image_or_tokens)
-    return pred * config.action_scale
+def act(params, config, image, goal_image_or_tokens, state=None) -> jax.Array:
+    """Action f32 [M, action_dim] (metres; the kitchen's joint targets in radians) for images
+    [M, H, W, C] f32, goal images / tokens, and the state [M, state_dim] where the policy reads
+    one (`stack_state`)."""
+    _check_inputs(config, image, goal_image_or_tokens, state)
+    pred = _apply(params, config, image, goal_image_or_tokens, state)
+    return _origin(config, state) + pred * config.action_scale

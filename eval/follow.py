@@ -68,11 +68,12 @@ def measure(models, ds: data.FlatDataset, frame_stride: int, num_pairs: int, see
     part = models.goal_policy
     if part is not None:
         for h in (1, frame_stride, 2 * frame_stride):
-            rng = np.random.default_rng((seed, h))
-            b = data.sample_goal_policy(ds, rng, num_pairs, h)
-            keep = b["horizon"] == h  # offsets cut short by an episode's end are left out
-            b = {k: v[keep] if k != "state" else {s: a[keep] for s, a in v.items()}
-                 for k, v in b.items()}
+            # The inverse sampler's pairs, h steps apart, with the action at t (the goal
+            # policy's target) rather than the mean over the h steps.
+            idx = data.sample_inverse(ds, np.random.default_rng((seed, h)), num_pairs, h)
+            t = idx["index"]
+            b = {"image": ds.image[t], "goal_image": ds.image[t + h], "action": ds.action[t],
+                 "state": {k: v[t] for k, v in ds.state.items()}}
             state = policy_model.stack_state(part.config, b["state"])
             pred = _batched(part, b["image"], b["goal_image"], b["state"])
             rows[f"goal_policy, goal {h} steps ahead"] = compare(

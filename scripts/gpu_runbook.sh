@@ -11,6 +11,12 @@
 #            expert success over 200 MJX episodes per task
 #   tables   the four tables at the paper's execution budget on the trained bundle in SCRATCH
 #            (only where /tmp persisted from train1/train2: the bundle is too big to carry)
+#   cpu1     the `cpu` networks unchanged (the shipped bundle's sizes, so it still plans on a CPU):
+#            `cpu` data on the card's host cores (C engine, flat), then the video model in one
+#            process and goal_policy, inverse, vlm / lang_policy, lang_policy_short in two others
+#            sharing the card, each trained for the steps its measured rate fits in CPU_TRAIN_S;
+#            eval.train_report with the shipped judge; the bf16 export, in pieces
+#   cpu2     the same for UniPi
 #   collect  (here, not on the device) rejoin the bundle pieces and copy the JSONs to results/gpu
 #
 # Each stage writes what it measures under OUT as soon as it is measured (JSON stamped with card,
@@ -20,7 +26,7 @@
 # command itself (README, "GPU runbook"); the tests run every stage on `tiny` with CPU jax.
 set -uo pipefail
 cd "$(dirname "$0")/.."
-STAGE=${1:?usage: gpu_runbook.sh smoke|train1|train2|bench|tables|collect}
+STAGE=${1:?usage: gpu_runbook.sh smoke|train1|train2|bench|tables|cpu1|cpu2|collect}
 export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
 PY=${PY:-python3}
 RUN=${RUN:-$PY}                  # runs the `-m` modules (tests: the import tracer)
@@ -181,6 +187,92 @@ tables() {
   for f in "$OUT"/tables/*.json; do stamp "$f" tables "eval --backend $TABLE_BACKEND $TABLE_ARGS"; done
 }
 
+# ---- the `cpu` networks, unchanged, trained on the card (stages cpu1, cpu2)
+# Each model is trained by `fill`: a short probe run measures its training rate, then the real
+# run gets the steps that fit its share of the budget (scripts/gpu_steps.py), so the cosine
+# schedule completes. Models of one group train one after another in one process; groups share
+# the card as separate processes (XLA_PYTHON_CLIENT_MEM_FRACTION).
+CPU_GEN_ARGS=${CPU_GEN_ARGS:-}                       # e.g. "--episodes 2000"
+CPU_TRAIN_S=${CPU_TRAIN_S:-300}                      # seconds of training per group
+CPU_VIDEO_BATCH=${CPU_VIDEO_BATCH:-256}
+CPU_POLICY_BATCH=${CPU_POLICY_BATCH:-512}
+CPU_VIDEO_ARGS=${CPU_VIDEO_ARGS:-"--config.lr=7e-4 --config.warmup_steps=200"}
+CPU_POLICY_ARGS=${CPU_POLICY_ARGS:-"--config.lr=1e-3"}
+CPU_PROBE_STEPS=${CPU_PROBE_STEPS:-40}
+CPU_REPORT_ARGS=${CPU_REPORT_ARGS:-"--probe results/judge.npz"}
+
+fill() {  # MODEL SECONDS BATCH ARGS...: probe, then train MODEL to fill SECONDS
+  local model=$1 seconds=$2 batch=$3 t0 steps probe=$SCRATCH/probe/$1 small; shift 3
+  t0=$(date +%s)
+  rm -rf "$probe"
+  small="--config.eval.num_examples=64"  # the probe's one evaluation, kept short
+  case $model in video|unipi) small="$small --config.eval.num_clips=4";; esac
+  $RUN -m train --model "$model" --config cpu --workdir "$probe" --data "$DATA" "$@" $small \
+    --config.num_steps="$CPU_PROBE_STEPS" --config.log_every=10 --config.eval_every=100000 \
+    --config.ckpt_every=100000 > "$OUT/probe_$model.log" 2>&1 || true
+  steps=$($PY scripts/gpu_steps.py "$probe/$model" $((seconds - ($(date +%s) - t0) - 30)) "$batch")
+  log "train $model: $steps steps of $batch (probe $(($(date +%s) - t0)) s)"
+  timeout $((seconds + 120)) $RUN -m train --model "$model" --config cpu --workdir "$WORK" \
+    --data "$DATA" "$@" --config.num_steps="$steps" --config.ckpt_every="$steps" \
+    --config.eval_every="$steps" > "$OUT/train_$model.log" 2>&1
+  log "end $model: rc $?, $(($(date +%s) - t0)) s"
+}
+
+group() {  # SECONDS FRACTION MODEL...: train the models one after another in SECONDS
+  local seconds=$1 frac=$2 each; shift 2
+  [ $# -gt 0 ] || return 0
+  each=$((seconds / $#))
+  for m in "$@"; do
+    if [ "$m" = video ] || [ "$m" = unipi ]; then
+      XLA_PYTHON_CLIENT_MEM_FRACTION=$frac fill "$m" "$each" "$CPU_VIDEO_BATCH" \
+        --config.batch_size="$CPU_VIDEO_BATCH" $CPU_VIDEO_ARGS
+    else
+      XLA_PYTHON_CLIENT_MEM_FRACTION=$frac fill "$m" "$each" "$CPU_POLICY_BATCH" \
+        --config.batch_size="$CPU_POLICY_BATCH" $CPU_POLICY_ARGS
+    fi
+  done
+}
+
+cpu_stage() {  # TAG GROUP1 -- GROUP2 -- GROUP3: data, three groups side by side, report, bundle
+  local tag=$1 g1=() g2=() g3=() which=1 t0; shift
+  for a in "$@"; do
+    if [ "$a" = -- ]; then which=$((which + 1)); continue; fi
+    case $which in 1) g1+=("$a");; 2) g2+=("$a");; *) g3+=("$a");; esac
+  done
+  SIZE=cpu; DATA=$SCRATCH/data/cpu; WORK=$SCRATCH/work/cpu_$tag; BUNDLE=$SCRATCH/bundle/cpu_$tag
+  rm -rf "$WORK" "$BUNDLE"
+  export JAX_COMPILATION_CACHE_DIR=$SCRATCH/jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0
+  if [ ! -f "$DATA/COMPLETE.json" ]; then
+    # The C engine on the card's host cores: the same physics as the CPU-trained bundle's data.
+    step gen_cpu "" "$LIMIT" $RUN -m envs.generate --config cpu --backend cpu --storage flat \
+      --out "$DATA" --overwrite $CPU_GEN_ARGS
+    cp "$DATA/generation.json" "$OUT/gen_cpu_$tag.json" 2>/dev/null &&
+      stamp "$OUT/gen_cpu_$tag.json" gen_cpu "envs.generate --config cpu --backend cpu $CPU_GEN_ARGS"
+  fi
+  t0=$(date +%s)
+  local pids=()
+  group "$CPU_TRAIN_S" 0.45 "${g1[@]}" & pids+=($!)
+  group "$CPU_TRAIN_S" 0.2 "${g2[@]}" & pids+=($!)
+  group "$CPU_TRAIN_S" 0.2 "${g3[@]}" & pids+=($!)
+  wait "${pids[@]}"  # not a bare wait: that would wait for the log's tee too
+  WALL=$(($(date +%s) - t0)); RC=0
+  cp "$WORK/train_summary.json" "$OUT/train_cpu_gpu_$tag.json" 2>/dev/null &&
+    stamp "$OUT/train_cpu_gpu_$tag.json" "train_cpu_$tag" "train --config cpu (gpu_runbook.sh cpu$tag)"
+  step report "$OUT/train_report_cpu_gpu_$tag.json" 150 $RUN -m eval.train_report \
+    --workdir "$WORK" --out "$OUT/train_report_cpu_gpu_$tag.json" $CPU_REPORT_ARGS
+  step export "" 120 $RUN -m train.export --workdir "$WORK" --out "$BUNDLE" --dtype bfloat16
+  if [ -d "$BUNDLE" ]; then
+    tar czf "$SCRATCH/bundle_cpu_$tag.tgz" -C "$BUNDLE" .
+    split -b 15000000 -d -a 1 "$SCRATCH/bundle_cpu_$tag.tgz" "$OUT/bundle_cpu_gpu_$tag.tgz.part"
+    rm -f "$SCRATCH/bundle_cpu_$tag.tgz"
+  fi
+  # At most 8 files come back: the logs of the probes are folded into one.
+  cat "$OUT"/probe_*.log > "$SCRATCH/probes.log" 2>/dev/null && rm -f "$OUT"/probe_*.log &&
+    tail -c 2000000 "$SCRATCH/probes.log" > "$OUT/probes_$tag.log"
+  cat "$OUT"/train_*.log > "$SCRATCH/train_logs.log" 2>/dev/null && rm -f "$OUT"/train_*.log &&
+    tail -c 4000000 "$SCRATCH/train_logs.log" > "$OUT/train_logs_$tag.log"
+}
+
 case $STAGE in
   smoke)
     versions; persistence
@@ -211,6 +303,12 @@ print('imports ok')"
     versions; persistence; bench ;;
   tables)
     versions; persistence; tables ;;
+  cpu1)
+    versions; persistence
+    cpu_stage 1 video -- goal_policy inverse vlm -- lang_policy lang_policy_short ;;
+  cpu2)
+    versions; persistence
+    cpu_stage 2 unipi -- -- ;;
   collect)  # FILES: folders holding what the device commands returned
     mkdir -p results/gpu bundles/small
     for d in ${FILES:?set FILES to the returned folders}; do

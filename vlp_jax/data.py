@@ -1172,7 +1172,7 @@ def sample_inverse(ds: FlatDataset, rng: np.random.Generator, batch: int, spacin
     model's `frame_stride` steps apart, so an inverse model applied to consecutive plan frames is
     trained with spacing = frame_stride.
     Returns {"image", "next_image": uint8 [B, ..., H, W, 3], "action": float32 [B, A],
-    "state": the domain's state arrays at t}.
+    "state": the domain's state arrays at t, "index": int64 [B] (the global step t)}.
     """
     _check_sampler_args(ds, rng, batch)
     if not isinstance(spacing, (int, np.integer)) or spacing < 1:
@@ -1184,6 +1184,7 @@ def sample_inverse(ds: FlatDataset, rng: np.random.Generator, batch: int, spacin
         "next_image": ds.image[idx + spacing],
         "action": actions.mean(axis=1).astype(np.float32),
         "state": _state_at(ds, idx),
+        "index": idx,
     }
 
 

@@ -15,7 +15,8 @@ with the expert's:
              action on the tabletop, holding the joints in the kitchen).
 
 Actions are compared as motions: the tabletop's setpoint deltas as they are, the kitchen's joint
-targets as offsets from the joints (what "hold still" leaves at zero). Prints a table and writes
+targets as offsets from the joints (what "hold still" leaves at zero), whatever the policy
+regresses. Prints a table and writes
 the JSON (stamped with the command, models, data and hardware).
 """
 
@@ -30,7 +31,6 @@ import numpy as np
 from eval.models import load_models
 from vlp_jax import data, errors
 from vlp_jax.files import save_json
-from vlp_jax.models import policy as policy_model
 
 MOVING = 1e-3  # |expert motion| below which a pair has no direction to agree with
 
@@ -54,10 +54,12 @@ def compare(pred: np.ndarray, expert: np.ndarray) -> dict:
     }
 
 
-def _motion(config, action, state):
-    """An action [N, A] as a motion: its offset from the state where the policy is relative."""
-    if policy_model.option(config, "action_relative"):
-        return action - np.asarray(state)[:, : action.shape[1]]
+def _motion(action, state: dict):
+    """An action [N, A] as a motion: a joint target's offset from the joints (a scene whose
+    actions are joint targets, as `eval.train_report.hold_joints_mae` tells them), else itself."""
+    joints = state.get("joints")
+    if joints is not None and joints.shape[1:] == action.shape[1:]:
+        return action - joints
     return action
 
 
@@ -74,19 +76,17 @@ def measure(models, ds: data.FlatDataset, frame_stride: int, num_pairs: int, see
             t = idx["index"]
             b = {"image": ds.image[t], "goal_image": ds.image[t + h], "action": ds.action[t],
                  "state": {k: v[t] for k, v in ds.state.items()}}
-            state = policy_model.stack_state(part.config, b["state"])
             pred = _batched(part, b["image"], b["goal_image"], b["state"])
             rows[f"goal_policy, goal {h} steps ahead"] = compare(
-                _motion(part.config, pred, state), _motion(part.config, b["action"], state)
+                _motion(pred, b["state"]), _motion(b["action"], b["state"])
             )
     part = models.inverse
     if part is not None:
         rng = np.random.default_rng((seed, 0))
         b = data.sample_inverse(ds, rng, num_pairs, part.spacing)
-        state = policy_model.stack_state(part.config, b["state"])
         pred = _batched(part, b["image"], b["next_image"], b["state"])
         rows[f"inverse, frames {part.spacing} steps apart"] = compare(
-            _motion(part.config, pred, state), _motion(part.config, b["action"], state)
+            _motion(pred, b["state"]), _motion(b["action"], b["state"])
         )
     return rows
 

@@ -517,3 +517,22 @@ def test_a_config_sets_the_budget_and_the_flags_win():
         parse_args(["--random-models", "--config", "tiny"])
     with pytest.raises(ValueError, match="need --config"):
         parse_args(["--random-models", "--config.num_envs=2"])
+
+
+def test_follow_measures_gain_and_direction_agreement():
+    from eval.follow import compare
+
+    rng = np.random.default_rng(0)
+    expert = rng.normal(0.0, 0.02, (500, 2))  # [N, 2] metres
+    same = compare(expert, expert)
+    assert same["gain"] == pytest.approx(1.0) and same["agreement"] == 1.0
+    fifth = compare(0.2 * expert, expert)  # the first goal policy's pathology
+    assert fifth["gain"] == pytest.approx(0.2) and fifth["agreement"] == 1.0
+    assert fifth["mae"] == pytest.approx(0.8 * np.abs(expert).mean())
+    opposite = compare(-expert, expert)
+    assert opposite["gain"] == pytest.approx(-1.0) and opposite["agreement"] == 0.0
+    still = compare(np.zeros_like(expert), expert)  # the zero action: no gain, baseline MAE
+    assert still["gain"] == 0.0 and still["mae"] == pytest.approx(still["baseline_mae"])
+    # Pairs where the expert does not move have no direction to agree with.
+    idle = compare(expert, np.zeros_like(expert))
+    assert idle["moving_pairs"] == 0 and np.isnan(idle["agreement"])

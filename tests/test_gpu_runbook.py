@@ -89,3 +89,26 @@ def test_runbook_smoke_runs_every_stage_on_tiny(tmp_path, allowed):
     loaded = {canonical(d) for row in rows for d in row["distributions"]}
     assert not loaded & ABSENT_ON_GPU
     assert loaded <= allowed, sorted(loaded - allowed)
+
+
+def test_cpu_stage_steps_fill_the_budget_from_the_probes_rate(tmp_path):
+    """scripts/gpu_steps.py: steps of BATCH at 85% of the probe's last measured rate that fit the
+    seconds given (so the cosine schedule ends inside the budget); the floor without a rate."""
+    probe = tmp_path / "probe"
+    probe.mkdir()
+
+    def steps(*args):
+        out = subprocess.run(
+            [sys.executable, "scripts/gpu_steps.py", str(probe), *map(str, args)], cwd=ROOT,
+            capture_output=True, text=True, check=True,
+        )
+        return int(out.stdout)
+
+    assert steps(100, 256) == 50  # no metrics yet: the floor
+    rows = [{"step": 10, "train/samples_per_s": 900.0}, {"step": 20, "train/samples_per_s": 5000.0}]
+    (probe / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert steps(100, 256) == int(5000 * 0.85 * 100 / 256)  # the warm (last) window
+    assert steps(0.1, 256, "--min", 7) == 7  # less than the floor fits
+    runbook = open(os.path.join(ROOT, "scripts", "gpu_runbook.sh")).read()
+    assert "cpu1)" in runbook and "cpu2)" in runbook
+    assert 'wait "${pids[@]}"' in runbook  # a bare `wait` would also wait for the log's tee

@@ -17,6 +17,8 @@
 #            sharing the card, each trained for the steps its measured rate fits in CPU_TRAIN_S;
 #            eval.train_report with the shipped judge; the bf16 export, in pieces
 #   cpu2     the same for UniPi
+#   cpu3     the execution, extraction and video-accuracy tables at the `cpu` search budget and
+#            the paper's episode counts (50 per task per method) on a carried bundle (CPU_BUNDLE)
 #   collect  (here, not on the device) rejoin the bundle pieces and copy the JSONs to results/gpu
 #
 # Each stage writes what it measures under OUT as soon as it is measured (JSON stamped with card,
@@ -26,7 +28,7 @@
 # command itself (README, "GPU runbook"); the tests run every stage on `tiny` with CPU jax.
 set -uo pipefail
 cd "$(dirname "$0")/.."
-STAGE=${1:?usage: gpu_runbook.sh smoke|train1|train2|bench|tables|cpu1|cpu2|collect}
+STAGE=${1:?usage: gpu_runbook.sh smoke|train1|train2|bench|tables|cpu1|cpu2|cpu3|collect}
 export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
 PY=${PY:-python3}
 RUN=${RUN:-$PY}                  # runs the `-m` modules (tests: the import tracer)
@@ -192,6 +194,7 @@ tables() {
 # run gets the steps that fit its share of the budget (scripts/gpu_steps.py), so the cosine
 # schedule completes. Models of one group train one after another in one process; groups share
 # the card as separate processes (XLA_PYTHON_CLIENT_MEM_FRACTION).
+CPU_CONFIG=${CPU_CONFIG:-cpu}                        # the tests run these stages on tiny
 CPU_GEN_ARGS=${CPU_GEN_ARGS:-}                       # e.g. "--episodes 2000"
 CPU_TRAIN_S=${CPU_TRAIN_S:-300}                      # seconds of training per group
 CPU_VIDEO_BATCH=${CPU_VIDEO_BATCH:-256}
@@ -200,6 +203,9 @@ CPU_VIDEO_ARGS=${CPU_VIDEO_ARGS:-"--config.lr=7e-4 --config.warmup_steps=200"}
 CPU_POLICY_ARGS=${CPU_POLICY_ARGS:-"--config.lr=1e-3"}
 CPU_PROBE_STEPS=${CPU_PROBE_STEPS:-40}
 CPU_REPORT_ARGS=${CPU_REPORT_ARGS:-"--probe results/judge.npz"}
+CPU_BUNDLE=${CPU_BUNDLE:-bundles/cpu}                 # cpu3: a tracked (carried) bundle
+CPU_TABLE_ARGS=${CPU_TABLE_ARGS:-"--episodes 50 --num-envs 50 --gifs 0
+  --tables execution extraction video_accuracy"}
 
 fill() {  # MODEL SECONDS BATCH ARGS...: probe, then train MODEL to fill SECONDS
   local model=$1 seconds=$2 batch=$3 t0 steps probe=$SCRATCH/probe/$1 small; shift 3
@@ -207,12 +213,12 @@ fill() {  # MODEL SECONDS BATCH ARGS...: probe, then train MODEL to fill SECONDS
   rm -rf "$probe"
   small="--config.eval.num_examples=64"  # the probe's one evaluation, kept short
   case $model in video|unipi) small="$small --config.eval.num_clips=4";; esac
-  $RUN -m train --model "$model" --config cpu --workdir "$probe" --data "$DATA" "$@" $small \
+  $RUN -m train --model "$model" --config "$CPU_CONFIG" --workdir "$probe" --data "$DATA" "$@" $small \
     --config.num_steps="$CPU_PROBE_STEPS" --config.log_every=10 --config.eval_every=100000 \
     --config.ckpt_every=100000 > "$OUT/probe_$model.log" 2>&1 || true
   steps=$($PY scripts/gpu_steps.py "$probe/$model" $((seconds - ($(date +%s) - t0) - 30)) "$batch")
   log "train $model: $steps steps of $batch (probe $(($(date +%s) - t0)) s)"
-  timeout $((seconds + 120)) $RUN -m train --model "$model" --config cpu --workdir "$WORK" \
+  timeout $((seconds + 120)) $RUN -m train --model "$model" --config "$CPU_CONFIG" --workdir "$WORK" \
     --data "$DATA" "$@" --config.num_steps="$steps" --config.ckpt_every="$steps" \
     --config.eval_every="$steps" > "$OUT/train_$model.log" 2>&1
   log "end $model: rc $?, $(($(date +%s) - t0)) s"
@@ -239,15 +245,17 @@ cpu_stage() {  # TAG GROUP1 -- GROUP2 -- GROUP3: data, three groups side by side
     if [ "$a" = -- ]; then which=$((which + 1)); continue; fi
     case $which in 1) g1+=("$a");; 2) g2+=("$a");; *) g3+=("$a");; esac
   done
-  SIZE=cpu; DATA=$SCRATCH/data/cpu; WORK=$SCRATCH/work/cpu_$tag; BUNDLE=$SCRATCH/bundle/cpu_$tag
+  SIZE=$CPU_CONFIG; DATA=$SCRATCH/data/$CPU_CONFIG; WORK=$SCRATCH/work/cpu_$tag
+  BUNDLE=$SCRATCH/bundle/cpu_$tag
   rm -rf "$WORK" "$BUNDLE"
   export JAX_COMPILATION_CACHE_DIR=$SCRATCH/jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0
   if [ ! -f "$DATA/COMPLETE.json" ]; then
     # The C engine on the card's host cores: the same physics as the CPU-trained bundle's data.
-    step gen_cpu "" "$LIMIT" $RUN -m envs.generate --config cpu --backend cpu --storage flat \
+    step gen_cpu "" "$LIMIT" $RUN -m envs.generate --config "$CPU_CONFIG" --backend cpu --storage flat \
       --out "$DATA" --overwrite $CPU_GEN_ARGS
     cp "$DATA/generation.json" "$OUT/gen_cpu_$tag.json" 2>/dev/null &&
-      stamp "$OUT/gen_cpu_$tag.json" gen_cpu "envs.generate --config cpu --backend cpu $CPU_GEN_ARGS"
+      stamp "$OUT/gen_cpu_$tag.json" gen_cpu \
+        "envs.generate --config $CPU_CONFIG --backend cpu $CPU_GEN_ARGS"
   fi
   t0=$(date +%s)
   local pids=()
@@ -257,7 +265,8 @@ cpu_stage() {  # TAG GROUP1 -- GROUP2 -- GROUP3: data, three groups side by side
   wait "${pids[@]}"  # not a bare wait: that would wait for the log's tee too
   WALL=$(($(date +%s) - t0)); RC=0
   cp "$WORK/train_summary.json" "$OUT/train_cpu_gpu_$tag.json" 2>/dev/null &&
-    stamp "$OUT/train_cpu_gpu_$tag.json" "train_cpu_$tag" "train --config cpu (gpu_runbook.sh cpu$tag)"
+    stamp "$OUT/train_cpu_gpu_$tag.json" "train_cpu_$tag" \
+      "train --config $CPU_CONFIG (gpu_runbook.sh cpu$tag)"
   step report "$OUT/train_report_cpu_gpu_$tag.json" 150 $RUN -m eval.train_report \
     --workdir "$WORK" --out "$OUT/train_report_cpu_gpu_$tag.json" $CPU_REPORT_ARGS
   step export "" 120 $RUN -m train.export --workdir "$WORK" --out "$BUNDLE" --dtype bfloat16
@@ -309,6 +318,13 @@ print('imports ok')"
   cpu2)
     versions; persistence
     cpu_stage 2 unipi -- -- ;;
+  cpu3)  # the tables at the `cpu` search budget, the paper's episode counts, on a carried bundle
+    versions; persistence
+    step tables "" "$LIMIT" $RUN -m eval --config "$CPU_CONFIG" --workdir "$CPU_BUNDLE" \
+      --out "$OUT/tables" --judge results/judge.npz $CPU_TABLE_ARGS
+    for f in "$OUT"/tables/*.json; do
+      stamp "$f" tables "eval --config $CPU_CONFIG --workdir $CPU_BUNDLE $CPU_TABLE_ARGS"
+    done ;;
   collect)  # FILES: folders holding what the device commands returned
     mkdir -p results/gpu bundles/small
     for d in ${FILES:?set FILES to the returned folders}; do

@@ -112,3 +112,28 @@ def test_cpu_stage_steps_fill_the_budget_from_the_probes_rate(tmp_path):
     runbook = open(os.path.join(ROOT, "scripts", "gpu_runbook.sh")).read()
     assert "cpu1)" in runbook and "cpu2)" in runbook
     assert 'wait "${pids[@]}"' in runbook  # a bare `wait` would also wait for the log's tee
+
+
+@pytest.mark.slow
+def test_cpu_stage_trains_three_groups_side_by_side_and_ships_at_most_eight_files(tmp_path):
+    """The `cpu1` stage end to end on `tiny` with CPU jax: data, the three groups of models as
+    parallel processes (each probed, then sized), the report, the bf16 bundle in pieces."""
+    out = tmp_path / "out"
+    env = dict(
+        os.environ, JAX_PLATFORMS="cpu", OUT=str(out), SCRATCH=str(tmp_path / "scratch"),
+        PY=sys.executable, CPU_CONFIG="tiny", CPU_TRAIN_S="30", CPU_PROBE_STEPS="2",
+        CPU_VIDEO_BATCH="2", CPU_POLICY_BATCH="4", CPU_REPORT_ARGS="--probe-steps 5 --clips 2",
+    )
+    subprocess.run(
+        ["bash", "scripts/gpu_runbook.sh", "cpu1"], cwd=ROOT, env=env, check=True, timeout=900,
+        capture_output=True,
+    )
+    files = sorted(p.name for p in out.iterdir())
+    assert len(files) <= 8, files  # what one device command may bring back
+    text = (out / "cpu1.log").read_text()
+    assert "stage cpu1 done" in text
+    for model in ("video", "goal_policy", "inverse", "vlm", "lang_policy", "lang_policy_short"):
+        assert f"train {model}: " in text and f"end {model}: rc 0," in text, text
+    report = json.loads((out / "train_report_cpu_gpu_1.json").read_text())
+    assert set(report["models"]) >= {"video", "goal_policy", "lang_policy_short"}
+    assert glob.glob(str(out / "bundle_cpu_gpu_1.tgz.part*"))

@@ -97,8 +97,9 @@ def run_demo(
         for r in runs:
             r.replans += running(r)
         for step in range(chunk.num_steps):
-            images = np.stack([o["image"][0] for o in obs])  # [N, h, w, 3]
-            actions = chunk.act(step, {"image": images})  # [N, 2]
+            # One batch of every board's observation: its image and the state the policy reads.
+            batch = {k: np.stack([o[k][0] for o in obs]) for k in obs[0]}  # image [N, h, w, 3]
+            actions = chunk.act(step, batch)  # [N, 2]
             for i, r in enumerate(runs):
                 if not running(r):
                     continue

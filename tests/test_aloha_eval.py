@@ -94,14 +94,16 @@ def test_cli_end_to_end_on_untrained_kitchen_models(tmp_path):
     ]  # fmt: skip
     result = aloha_main(argv)
     table = json.load(open(f"{out}/aloha_execution.json"))
-    assert list(table) == ["expert", "noop", "unipi", "vlp_no_value", "vlp"]
+    assert list(table) == [
+        "expert", "noop", "oracle_plan", "oracle_plan_inverse", "unipi", "vlp_no_value", "vlp",
+    ]
     for method, row in table.items():
         s = row[AT.TASK]
         assert s["episodes"] == 1 and 0 <= s["reward"] <= 100, method
         assert len(s["ci95"]["completion"]) == 2
     md = open(f"{out}/aloha_execution.md").read()
     assert "python -m eval.aloha" in md and "budget aloha_tiny" in md and "kitchen" in md
-    assert len(result["gifs"]) == 3  # unipi, vlp_no_value, vlp
+    assert len(result["gifs"]) == 5  # oracle_plan, oracle_plan_inverse, unipi, vlp_no_value, vlp
     from PIL import Image
 
     gif = Image.open(result["gifs"][0])

@@ -122,7 +122,8 @@ def test_cpu_stage_trains_three_groups_side_by_side_and_ships_at_most_eight_file
     env = dict(
         os.environ, JAX_PLATFORMS="cpu", OUT=str(out), SCRATCH=str(tmp_path / "scratch"),
         PY=sys.executable, CPU_CONFIG="tiny", CPU_TRAIN_S="30", CPU_PROBE_STEPS="2",
-        CPU_VIDEO_BATCH="2", CPU_POLICY_BATCH="4", CPU_REPORT_ARGS="--probe-steps 5 --clips 2",
+        # Multiples of the 8 CPU devices the tests fake (conftest), which the subprocesses inherit.
+        CPU_VIDEO_BATCH="8", CPU_POLICY_BATCH="8", CPU_REPORT_ARGS="--probe-steps 5 --clips 2",
     )
     subprocess.run(
         ["bash", "scripts/gpu_runbook.sh", "cpu1"], cwd=ROOT, env=env, check=True, timeout=900,
@@ -137,3 +138,24 @@ def test_cpu_stage_trains_three_groups_side_by_side_and_ships_at_most_eight_file
     report = json.loads((out / "train_report_cpu_gpu_1.json").read_text())
     assert set(report["models"]) >= {"video", "goal_policy", "lang_policy_short"}
     assert glob.glob(str(out / "bundle_cpu_gpu_1.tgz.part*"))
+
+
+@pytest.mark.slow
+def test_cpu_tables_stage_runs_the_tables_on_the_carried_bundle(tmp_path):
+    """The `cpu3` stage on the shipped bundles/cpu at a tiny budget: its table comes back stamped
+    with the card (here the CPU), command and commit."""
+    out = tmp_path / "out"
+    env = dict(
+        os.environ, JAX_PLATFORMS="cpu", OUT=str(out), SCRATCH=str(tmp_path / "scratch"),
+        PY=sys.executable,
+        CPU_TABLE_ARGS="--episodes 1 --num-envs 1 --execution max_steps=2 --methods expert noop "
+        "--tasks make_line --tables execution --gifs 0",
+    )
+    subprocess.run(
+        ["bash", "scripts/gpu_runbook.sh", "cpu3"], cwd=ROOT, env=env, check=True, timeout=600,
+        capture_output=True,
+    )
+    assert "stage cpu3 done" in (out / "cpu3.log").read_text()
+    table = json.loads((out / "tables" / "execution.json").read_text())
+    assert table["run"]["card"] and table["run"]["stage"] == "cpu3/tables", table["run"]
+    assert "--workdir bundles/cpu" in table["run"]["command"]

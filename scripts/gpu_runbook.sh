@@ -314,7 +314,7 @@ print('imports ok')"
     versions; persistence; tables ;;
   cpu1)
     versions; persistence
-    cpu_stage 1 video -- goal_policy inverse vlm -- lang_policy lang_policy_short ;;
+    cpu_stage 1 ${CPU1_GROUPS:-video -- goal_policy inverse vlm -- lang_policy lang_policy_short} ;;
   cpu2)
     versions; persistence
     cpu_stage 2 unipi -- -- ;;

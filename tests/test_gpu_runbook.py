@@ -124,6 +124,7 @@ def test_cpu_stage_trains_three_groups_side_by_side_and_ships_at_most_eight_file
         PY=sys.executable, CPU_CONFIG="tiny", CPU_TRAIN_S="30", CPU_PROBE_STEPS="2",
         # Multiples of the 8 CPU devices the tests fake (conftest), which the subprocesses inherit.
         CPU_VIDEO_BATCH="8", CPU_POLICY_BATCH="8", CPU_REPORT_ARGS="--probe-steps 5 --clips 2",
+        CPU1_GROUPS="video -- goal_policy vlm -- lang_policy_short",  # one of each trainer
     )
     subprocess.run(
         ["bash", "scripts/gpu_runbook.sh", "cpu1"], cwd=ROOT, env=env, check=True, timeout=900,
@@ -133,7 +134,7 @@ def test_cpu_stage_trains_three_groups_side_by_side_and_ships_at_most_eight_file
     assert len(files) <= 8, files  # what one device command may bring back
     text = (out / "cpu1.log").read_text()
     assert "stage cpu1 done" in text
-    for model in ("video", "goal_policy", "inverse", "vlm", "lang_policy", "lang_policy_short"):
+    for model in ("video", "goal_policy", "vlm", "lang_policy_short"):
         assert f"train {model}: " in text and f"end {model}: rc 0," in text, text
     report = json.loads((out / "train_report_cpu_gpu_1.json").read_text())
     assert set(report["models"]) >= {"video", "goal_policy", "lang_policy_short"}

@@ -138,7 +138,8 @@ def test_main_trains_a_baseline_policy_and_writes_the_summary(dataset, workdir):
     assert model.config.kind == "language" and model.step == STEPS
     images = np.zeros((2, 24, 40, 3), np.float32)
     tokens = model.tokenizer.encode(tasks.all_instruction_texts()[:2], model.config.text_len)
-    action = policy.act(model.params, model.config, images, tokens)
+    state = np.zeros((2, policy.state_dim(model.config)), np.float32)  # pusher, setpoint
+    action = policy.act(model.params, model.config, images, tokens, state)
     assert action.shape == (2, 2) and np.all(np.abs(action) <= model.config.action_scale)
     with pytest.raises(ValueError, match="unipi"):
         video.train_and_evaluate(tiny("vlm", dataset), os.path.join(workdir, "x"))
@@ -159,8 +160,11 @@ def test_inverse_dynamics_is_trained_and_applied_on_the_plan_frame_spacing(datas
     loop = LoopConfig(frames_per_plan=2, calls_per_frame=stride, extraction="inverse_dynamics")
     chunk = video_chunk(video, None, models.inverse, loop)
     assert chunk.num_steps == 2 * stride
-    assert chunk.act(0, None).shape == (2, 2)
-    np.testing.assert_array_equal(chunk.act(0, None), chunk.act(stride - 1, None))
+    # The world's observation: the effector state the policy reads with the plan frames.
+    obs = {"image": video[:, 0], "effector_translation": np.full((2, 2), 0.3, np.float32),
+           "effector_target": np.full((2, 2), 0.3, np.float32)}
+    assert chunk.act(0, obs).shape == (2, 2)
+    np.testing.assert_array_equal(chunk.act(0, obs), chunk.act(stride - 1, obs))
     with pytest.raises(ValueError, match="4 control steps apart"):
         video_chunk(video, None, models.inverse, dataclasses.replace(loop, calls_per_frame=1))
 

@@ -36,7 +36,7 @@ from envs import tasks
 from train import common, configs, loop
 from vlp_jax import registry, sharding
 from vlp_jax.flops import best_seconds, compiled_flops, matmul_peak, record_row
-from vlp_jax.models import video, vlm
+from vlp_jax.models import policy, video, vlm
 from vlp_jax.models.layers import to_float_images
 
 MODELS = registry.MODEL_NAMES
@@ -82,10 +82,17 @@ def synthetic_batch(
             "steps_to_go": rng.integers(0, 200, b).astype(np.float32),  # [B]
         }
     action = rng.uniform(-m.action_scale, m.action_scale, (b, m.action_dim)).astype(np.float32)
+    # The proprioception the policy reads, as one flat block per key ([B, state_dim] in all).
+    keys = policy.option(m, "state_keys")
+    sizes = np.array_split(np.arange(policy.state_dim(m)), len(keys)) if keys else []
+    state = {
+        k: rng.uniform(-0.5, 0.5, (b, len(i))).astype(np.float32)
+        for k, i in zip(keys, sizes, strict=True)
+    }
     if m.kind == "language":
         text = _tokens(tokenizer, rng, texts[config.data.text], b, m.text_len)  # int32 [B, L]
-        return {"image": image(b), "text": text, "action": action}
-    return {"image": image(b), "goal_image": image(b), "action": action}  # [B, 2] metres
+        return {"image": image(b), "text": text, "action": action, **state}
+    return {"image": image(b), "goal_image": image(b), "action": action, **state}  # [B, 2] m
 
 
 def _bind(config: ml_collections.ConfigDict):

@@ -244,7 +244,13 @@ def test_a_saved_config_loads_with_or_without_its_channels(tmp_path):
 
     from vlp_jax.models import layers
 
-    assert all(registry.get(m).optional_keys == {"channels": 3} for m in registry.MODEL_NAMES)
+    for m in registry.MODEL_NAMES:
+        optional = registry.get(m).optional_keys
+        assert optional["channels"] == 3, m
+        if registry.get(m).family == "policy":  # the first policies: images only, conv_pool
+            assert optional["arch"] == "conv_pool" and optional["state_keys"] == (), m
+        else:
+            assert optional == {"channels": 3}, m
 
     def zeros(config):
         shapes = jax.eval_shape(lambda: vlm_model.init(config, jax.random.key(0)))

@@ -316,8 +316,9 @@ def test_every_family_trains_on_four_view_frames(tmp_path):
                                      ("lang_policy", policy_train, 12)):
         c = tiny(model, path)
         c.model.channels = channels
-        if "action_dim" in c.model:
-            c.model.action_dim, c.model.action_scale = 14, 3.2
+        if "action_dim" in c.model:  # the kitchen's policies: 14 joint targets from the joints
+            c.model.action_dim, c.model.action_scale = 14, 1.0
+            c.model.state_keys, c.model.state_dim, c.model.action_relative = ("joints",), 14, True
         final = trainer.train_and_evaluate(c, str(tmp_path / "w" / model))
         assert final["step"] == STEPS and all(np.isfinite(v) for v in final.values()), model
     wrong = tiny("goal_policy", path)

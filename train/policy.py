@@ -102,9 +102,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
         pred = np.concatenate([np.asarray(act(ema_params, c)) for c in chunks])  # [N, A]
         scale = model_config.action_scale
         # The error against the action the policy can express (clipped to its head's range).
-        origin = np.asarray(policy.stack_state(model_config, held))[:, : pred.shape[1]] if (
-            policy.option(model_config, "action_relative")
-        ) else 0.0
+        origin = np.asarray(policy.origin(model_config, policy.stack_state(model_config, held)))
         target = origin + np.clip((held["action"] - origin) / scale, -1.0, 1.0) * scale
         return {
             "action_mse": float(np.mean(((pred - target) / scale) ** 2)),

@@ -230,7 +230,7 @@ def _apply(params, config, images, condition, state, train=False, rng=None):
     )  # [B, action_dim]
 
 
-def _origin(config, state):
+def origin(config, state):
     """What the head's zero means, in action units: the state's first action_dim values where
     `action_relative` (hold where you are), else 0 (no motion)."""
     if option(config, "action_relative"):
@@ -272,7 +272,7 @@ def loss(params, config, batch, rng, train: bool = True):
             f"action: expected [B, {config.action_dim}], got shape {jnp.shape(action)}"
         )
     pred = _apply(params, config, batch["image"], batch[cond_key], state, train, rng)
-    offset = action.astype(jnp.float32) - _origin(config, state)
+    offset = action.astype(jnp.float32) - origin(config, state)
     target = jnp.clip(offset / config.action_scale, -1.0, 1.0)
     mse = jnp.mean((pred - target) ** 2)
     metrics = {
@@ -288,4 +288,4 @@ def act(params, config, image, goal_image_or_tokens, state=None) -> jax.Array:
     one (`stack_state`)."""
     _check_inputs(config, image, goal_image_or_tokens, state)
     pred = _apply(params, config, image, goal_image_or_tokens, state)
-    return _origin(config, state) + pred * config.action_scale
+    return origin(config, state) + pred * config.action_scale

@@ -162,8 +162,10 @@ def load_model(workdir, name: str) -> TrainedModel:
     float32), config, tokenizer.
 
     Raises FileNotFoundError for a missing workdir, `CheckpointNotFoundError` when the model was
-    never trained there (naming the make target that trains it), and `ConfigMismatchError` when
-    the saved config or params do not match what the code expects (naming the keys).
+    never trained there (naming the make target that trains it), `CorruptCheckpointError` naming
+    the model when its files cannot be read or an array differs from the digest recorded at
+    save, and `ConfigMismatchError` when the saved config or params do not match what the code
+    expects (naming the keys).
     """
     spec = registry.get(name)
     workdir = os.path.abspath(os.fspath(workdir))
@@ -177,7 +179,10 @@ def load_model(workdir, name: str) -> TrainedModel:
         raise checkpoint.CheckpointNotFoundError(
             f"no trained {name} model at {model_dir}: run `make {spec.make_target}`"
         )
-    restored = checkpoint.restore_params(ckpt_dir, items=(INFERENCE_PARAMS,))
+    try:
+        restored = checkpoint.restore_params(ckpt_dir, items=(INFERENCE_PARAMS,))
+    except checkpoint.CorruptCheckpointError as e:
+        raise checkpoint.CorruptCheckpointError(f"the {name} model is damaged: {e}") from e
     saved, where = restored.config, ckpt_dir
     if saved.get("model_name") != name:
         raise checkpoint.ConfigMismatchError(

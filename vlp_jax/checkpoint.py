@@ -7,6 +7,13 @@ as a plain dict) and `extras` (anything else a loader needs, e.g. a tokenizer's 
 Because pytrees are separate items, inference restores `params`/`ema_params` alone without
 knowing the optimiser.
 
+Every array is digested when saved: the extras record a sha256 per array (`DIGESTS_KEY`: item
+-> array path -> hex digest of its dtype, shape and bytes), and a restore recomputes the digests
+of what it read and raises `CorruptCheckpointError` naming the item and array that differ, so
+bytes damaged after the save (Orbax stores arrays without a checksum) are an error, not a model
+that computes garbage. A checkpoint written before digests existed has none and reads as
+before. Callers never see the key: `Restored.extras` holds only what they saved.
+
 Saves are asynchronous; call `manager.wait_until_finished()` before reading what was written.
 
 Arrays are written replica by replica: a replicated array goes to disk from one of its copies,
@@ -19,6 +26,7 @@ GPU.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import logging
 import numbers
@@ -35,6 +43,7 @@ PyTree = Any
 CONFIG_ITEM = "config"
 EXTRAS_ITEM = "extras"
 _JSON_ITEMS = (CONFIG_ITEM, EXTRAS_ITEM)
+DIGESTS_KEY = "array_digests"  # of the extras: item name -> array path -> sha256 hex
 INFERENCE_ITEMS = ("params", "ema_params")
 CHECKPOINT_SUBDIR = "checkpoints"
 SET_ASIDE_SUFFIX = "-set-aside"
@@ -71,6 +80,40 @@ def _as_json(value: Mapping, what: str) -> dict:
         return json.loads(json.dumps(dict(value)))
     except TypeError as e:
         raise TypeError(f"checkpoint {what} must be JSON-serialisable: {e}") from e
+
+
+def array_digest(array) -> str:
+    """sha256 hex of an array's dtype, shape and bytes (fetched to the host)."""
+    host = np.ascontiguousarray(np.asarray(jax.device_get(array)))
+    h = hashlib.sha256(f"{host.dtype.name} {host.shape} ".encode())
+    h.update(host.tobytes())
+    return h.hexdigest()
+
+
+def tree_digests(tree: PyTree) -> dict[str, str] | None:
+    """Array path (`jax.tree_util.keystr`) -> `array_digest` of every leaf of `tree`; None when
+    an array is not whole on this process (a multi-host shard), which goes undigested."""
+    leaves = jax.tree_util.tree_leaves_with_path(tree)
+    if not all(getattr(leaf, "is_fully_addressable", True) for _, leaf in leaves):
+        return None
+    return {jax.tree_util.keystr(path): array_digest(leaf) for path, leaf in leaves}
+
+
+def _verify_digests(where: str, name: str, tree: PyTree, recorded: Mapping | None) -> None:
+    """Raises CorruptCheckpointError when an array of item `name` differs from its digest."""
+    if not recorded:
+        return
+    actual = tree_digests(tree)
+    if actual is None:
+        return
+    bad = [k for k in sorted(recorded.keys() | actual.keys())
+           if recorded.get(k) != actual.get(k)]
+    if bad:
+        raise CorruptCheckpointError(
+            f"checkpoint at {where} is corrupt: {len(bad)} array(s) of {os.path.join(where, name)} "
+            f"differ from the sha256 recorded when it was saved (first: {name}{bad[0]}); the "
+            f"files were damaged after the save"
+        )
 
 
 def _save_type_handlers() -> ocp.type_handlers.TypeHandlerRegistry:
@@ -141,9 +184,14 @@ def save(
                 f"state item {name!r} must be a container pytree (a dict, tuple, ...), "
                 f"got {type(tree).__name__}"
             )
+    extras = _as_json(extras or {}, "extras")
+    if DIGESTS_KEY in extras:
+        raise ValueError(f"extras key {DIGESTS_KEY!r} is reserved for the arrays' digests")
+    digests = {name: tree_digests(tree) for name, tree in state.items()}
+    extras[DIGESTS_KEY] = {name: d for name, d in digests.items() if d is not None}
     args = {name: ocp.args.PyTreeSave(tree) for name, tree in state.items()}
     args[CONFIG_ITEM] = ocp.args.JsonSave(_as_json(config, "config"))
-    args[EXTRAS_ITEM] = ocp.args.JsonSave(_as_json(extras or {}, "extras"))
+    args[EXTRAS_ITEM] = ocp.args.JsonSave(extras)
     manager.save(int(step), args=ocp.args.Composite(**args), force=True)
 
 
@@ -259,8 +307,13 @@ def _restore(
             f"checkpoint at {os.path.join(path, str(step))} is incomplete or corrupt: "
             f"items {missing} are missing"
         )
+    extras = dict(restored[EXTRAS_ITEM])
+    digests = extras.pop(DIGESTS_KEY, None) or {}
+    where = os.path.join(path, str(step))
     state = {name: restored[name] for name in targets}
-    return Restored(int(step), state, restored[CONFIG_ITEM], restored[EXTRAS_ITEM])
+    for name, tree in state.items():
+        _verify_digests(where, name, tree, digests.get(name))
+    return Restored(int(step), state, restored[CONFIG_ITEM], extras)
 
 
 def restore(

@@ -51,14 +51,12 @@ any, before H. Text stays as Python strings; tokenisation belongs to the trainer
 from __future__ import annotations
 
 import collections.abc
-import contextlib
 import dataclasses
 import functools
 import json
 import os
 import re
 import shutil
-import tempfile
 import zlib
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 
@@ -459,41 +457,16 @@ def _write_marker(
     files.save_json(os.path.join(directory, MARKER), marker)
 
 
-@contextlib.contextmanager
 def _atomic_directory(path: str | os.PathLike, overwrite: bool, wait: bool = False):
-    """Yields (absolute path, temporary sibling directory); on success the sibling replaces
-    `path`, so a crash never leaves a dataset that reads as whole.
-
-    Holds the writer lock `.<basename>.lock` beside `path` throughout (`vlp_jax.files.lock`:
-    LockedError, or with `wait` a wait for the other writer). `path` must pass
-    `check_writable(path, overwrite)` before the work and again before the rename. Leftovers of
-    killed writers are removed; the new directory gets 0777 less the umask.
-    """
-    path = os.path.abspath(os.fspath(path))
-    parent, base = os.path.split(path)
-    os.makedirs(parent, exist_ok=True)
-    with files.lock(os.path.join(parent, f".{base}.lock"), what=f"dataset {path}", wait=wait):
-        check_writable(path, overwrite)
-        # Holding the lock, any leftover of an earlier write is a dead writer's.
-        for leftover in os.listdir(parent):
-            if leftover.startswith((f".{base}.incomplete-", f".{base}.old-")):
-                shutil.rmtree(os.path.join(parent, leftover), ignore_errors=True)
-        tmp = tempfile.mkdtemp(prefix=f".{base}.incomplete-", dir=parent)
-        os.chmod(tmp, 0o777 & ~files.current_umask())  # mkdtemp's 0700 would hide it from others
-        try:
-            yield path, tmp
-            # Again: a process that does not take the lock may have created `path` meanwhile.
-            check_writable(path, overwrite)
-            if os.path.exists(path):
-                old = tempfile.mkdtemp(prefix=f".{base}.old-", dir=parent)
-                os.rename(path, os.path.join(old, "dataset"))
-                os.rename(tmp, path)
-                shutil.rmtree(old)
-            else:
-                os.rename(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                shutil.rmtree(tmp)
+    """`files.atomic_directory` for a dataset: (absolute path, temporary sibling) under the
+    writer lock `.<basename>.lock`; `path` must pass `check_writable(path, overwrite)` before the
+    work and again before the swap."""
+    return files.atomic_directory(
+        path,
+        what=f"dataset {os.path.abspath(os.fspath(path))}",
+        check=lambda p: check_writable(p, overwrite),
+        wait=wait,
+    )
 
 
 def write_dataset(

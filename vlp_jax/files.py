@@ -7,6 +7,9 @@ Every file another process or a later run reads back goes through here:
   the lock file only to name it in the refusal message.
 - `open_atomic(path)` / `save_json(path, obj)` write a temporary sibling and rename it over `path`
   once complete, so a reader sees the old file or the new one, never half of one.
+- `atomic_directory(path)` builds a directory in a temporary sibling and swaps it in whole, under
+  a writer lock, so a reader sees the old directory or the new one and a killed writer leaves
+  only a leftover that the next writer removes.
 - `load_jsonl(path)` reads a JSON-lines file, skipping lines that do not parse, and cuts a torn
   last line (a run killed mid-append) so that the next append starts a line of its own.
 
@@ -19,9 +22,10 @@ import contextlib
 import fcntl
 import json
 import os
+import shutil
 import sys
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 
 class LockedError(RuntimeError):
@@ -80,6 +84,50 @@ def open_atomic(path: str | os.PathLike, mode: str = "w") -> Iterator:
         with contextlib.suppress(FileNotFoundError):
             os.remove(tmp)
         raise
+
+
+@contextlib.contextmanager
+def atomic_directory(
+    path: str | os.PathLike,
+    *,
+    what: str,
+    check: Callable[[str], None] = lambda path: None,
+    wait: bool = False,
+) -> Iterator[tuple[str, str]]:
+    """Yields (absolute path, temporary sibling directory); when the block ends without an
+    exception the sibling replaces `path` (whatever was there is removed only after the new one
+    is in place), otherwise the sibling is removed and `path` is untouched.
+
+    Holds the writer lock `.<basename>.lock` beside `path` throughout (`lock`, naming `what`:
+    LockedError, or with `wait` a wait for the other writer). `check(path)` raises when `path`
+    may not be replaced; it runs before the work and again before the swap. Leftovers of killed
+    writers are removed; the new directory gets 0777 less the umask.
+    """
+    path = os.path.abspath(os.fspath(path))
+    parent, base = os.path.split(path)
+    os.makedirs(parent, exist_ok=True)
+    with lock(os.path.join(parent, f".{base}.lock"), what=what, wait=wait):
+        check(path)
+        # Holding the lock, any leftover of an earlier write is a dead writer's.
+        for leftover in os.listdir(parent):
+            if leftover.startswith((f".{base}.incomplete-", f".{base}.old-")):
+                shutil.rmtree(os.path.join(parent, leftover), ignore_errors=True)
+        tmp = tempfile.mkdtemp(prefix=f".{base}.incomplete-", dir=parent)
+        os.chmod(tmp, 0o777 & ~current_umask())  # mkdtemp's 0700 would hide it from others
+        try:
+            yield path, tmp
+            # Again: a process that does not take the lock may have created `path` meanwhile.
+            check(path)
+            if os.path.exists(path):
+                old = tempfile.mkdtemp(prefix=f".{base}.old-", dir=parent)
+                os.rename(path, os.path.join(old, base))
+                os.rename(tmp, path)
+                shutil.rmtree(old)
+            else:
+                os.rename(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                shutil.rmtree(tmp)
 
 
 def save_json(path: str | os.PathLike, obj, indent: int = 1, **dump_kwargs) -> None:

@@ -1,0 +1,93 @@
+"""Issue 25: damage is detected, reruns are safe, and no command hangs or writes a bad file with
+exit 0. Each test is one case of the issue, on tiny files in a temporary directory."""
+
+import glob
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vlp_jax import checkpoint
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def cli(*argv, cwd=ROOT, env=None, timeout=120):
+    """(returncode, stdout, stderr) of `python -m ...argv` on this checkout."""
+    proc = subprocess.run(
+        [sys.executable, "-m", *argv], capture_output=True, text=True, cwd=cwd, timeout=timeout,
+        env={**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": ROOT, **(env or {})},
+    )
+    return proc.returncode, proc.stdout, proc.stderr
+
+
+def save_toy(ckpt_dir, step=3, scale=1.0, extras=None):
+    """A finished checkpoint of one `ema_params` item at `step` in `ckpt_dir`."""
+    manager = checkpoint.make_manager(ckpt_dir)
+    params = {"w": scale * jnp.arange(4096, dtype=jnp.float32), "b": {"x": jnp.ones(3)}}
+    checkpoint.save(manager, step, {"ema_params": params}, config={"model_name": "toy"},
+                    extras=extras or {"tokenizer": {}})
+    manager.wait_until_finished()
+    manager.close()
+    return params
+
+
+def flip_bytes(item_dir, count=16):
+    """Inverts `count` bytes of the largest array file under `item_dir` (a disk or copy fault)."""
+    paths = [p for p in glob.glob(os.path.join(item_dir, "**", "d", "*"), recursive=True)
+             if os.path.isfile(p)]
+    path = max(paths, key=os.path.getsize)
+    data = bytearray(open(path, "rb").read())
+    for i in range(len(data) // 2, len(data) // 2 + count):
+        data[i] ^= 0xFF
+    open(path, "wb").write(data)
+    return path
+
+
+# 1. A damaged bundle is refused; the planner refuses non-finite output.
+
+def test_flipped_bytes_in_a_checkpoint_are_a_corrupt_checkpoint(tmp_path):
+    ckpt = str(tmp_path / "checkpoints")
+    params = save_toy(ckpt)
+    restored = checkpoint.restore_params(ckpt, items=("ema_params",))
+    np.testing.assert_array_equal(restored.state["ema_params"]["w"], params["w"])
+    assert restored.extras == {"tokenizer": {}}  # the digests are the library's, not the caller's
+    flip_bytes(os.path.join(ckpt, "3", "ema_params"))
+    with pytest.raises(checkpoint.CorruptCheckpointError,
+                       match=r"3/ema_params differ from the sha256 .*ema_params\['w'\]"):
+        checkpoint.restore_params(ckpt, items=("ema_params",))
+
+
+def test_a_checkpoint_without_digests_still_loads(tmp_path):
+    ckpt = str(tmp_path / "checkpoints")
+    save_toy(ckpt)
+    extras_file = os.path.join(ckpt, "3", "extras", "metadata")
+    extras = json.load(open(extras_file))
+    assert set(extras[checkpoint.DIGESTS_KEY]) == {"ema_params"}
+    del extras[checkpoint.DIGESTS_KEY]
+    json.dump(extras, open(extras_file, "w"))
+    restored = checkpoint.restore_params(ckpt, items=("ema_params",))
+    assert restored.step == 3 and restored.extras == {"tokenizer": {}}
+
+
+def test_the_shipped_bundles_carry_digests_that_match():
+    for bundle in ("bundles/cpu", "bundles/aloha_cpu"):
+        for extras_file in glob.glob(os.path.join(ROOT, bundle, "*", "checkpoints", "*",
+                                                  "extras", "metadata")):
+            assert checkpoint.DIGESTS_KEY in json.load(open(extras_file)), extras_file
+    checkpoint.restore_params(os.path.join(ROOT, "bundles/cpu/video/checkpoints"),
+                              items=("ema_params",))  # verifies them
+
+
+def test_a_damaged_shipped_bundle_names_the_model(tmp_path):
+    from vlp_jax import bundle
+
+    copy = shutil.copytree(os.path.join(ROOT, "bundles", "cpu", "video"), tmp_path / "video")
+    flip_bytes(glob.glob(str(copy / "checkpoints" / "*" / "ema_params"))[0])
+    with pytest.raises(checkpoint.CorruptCheckpointError, match="the video model is damaged"):
+        bundle.load_model(str(tmp_path), "video")

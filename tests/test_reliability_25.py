@@ -91,3 +91,43 @@ def test_a_damaged_shipped_bundle_names_the_model(tmp_path):
     flip_bytes(glob.glob(str(copy / "checkpoints" / "*" / "ema_params"))[0])
     with pytest.raises(checkpoint.CorruptCheckpointError, match="the video model is damaged"):
         bundle.load_model(str(tmp_path), "video")
+
+
+# 2. train.export: rerunnable, atomic, one workdir per bundle, one-line errors.
+
+def test_export_reruns_replace_the_bundle_whole(tmp_path):
+    from train import export
+
+    first, second, out = tmp_path / "first", tmp_path / "second", tmp_path / "bundle"
+    for name in ("video", "vlm"):
+        save_toy(checkpoint.checkpoint_dir(first / name))
+    save_toy(checkpoint.checkpoint_dir(second / "video"), step=5, scale=2.0)
+    assert export.export(str(first), str(out)) == ["video", "vlm"]
+    assert export.export(str(first), str(out)) == ["video", "vlm"]  # a rerun: no StepAlreadyExists
+    assert export.export(str(second), str(out), dtype="float32") == ["video"]
+    assert sorted(os.listdir(out)) == ["video"]  # nothing of the first workdir is left
+    restored = checkpoint.restore_params(checkpoint.checkpoint_dir(out / "video"),
+                                         items=("ema_params",))
+    assert restored.step == 5 and float(restored.state["ema_params"]["w"][1]) == 2.0
+    assert not [p for p in os.listdir(tmp_path) if ".incomplete-" in p or ".old-" in p]
+
+
+def test_export_refuses_what_is_not_a_bundle_and_keeps_it(tmp_path):
+    from train import export
+
+    save_toy(checkpoint.checkpoint_dir(tmp_path / "work" / "video"))
+    (tmp_path / "notes").mkdir()
+    (tmp_path / "notes" / "todo.txt").write_text("mine")
+    with pytest.raises(FileExistsError, match="not a bundle"):
+        export.export(str(tmp_path / "work"), str(tmp_path / "notes"))
+    assert (tmp_path / "notes" / "todo.txt").read_text() == "mine"
+    with pytest.raises(ValueError, match="must not contain each other"):
+        export.export(str(tmp_path / "work"), str(tmp_path / "work" / "bundle"))
+
+
+def test_export_of_a_missing_workdir_is_one_line(tmp_path):
+    code, _, err = cli("train.export", "--workdir", str(tmp_path / "absent"),
+                       "--out", str(tmp_path / "b"))
+    assert code == 1 and err.strip().splitlines() == [
+        f"python -m train.export: error: no training workdir at {tmp_path / 'absent'}: train "
+        f"the models first"]

@@ -5,7 +5,13 @@
 The result has the workdir's layout (`<out>/<model>/checkpoints/<step>/`), holding per model the
 `ema_params` item, the config and the tokenizer, so `vlp_jax.load(out)` reads it like a workdir.
 Optimiser state and raw params are dropped (they are 3x the EMA params); bfloat16 halves the rest.
-Loading casts floating params back to float32.
+Loading casts floating params back to float32. Each array's digest is recorded beside it
+(`vlp_jax.checkpoint`), so a bundle damaged later is refused when loaded.
+
+The whole bundle is written to a temporary sibling of `out` and swapped in once complete
+(`vlp_jax.files.atomic_directory`): a bundle holds the models of one workdir, never a mix of two,
+a killed export leaves `out` as it was, and rerunning replaces `out` cleanly. An existing `out`
+is replaced only when it is empty or a bundle (every entry a model directory).
 """
 
 from __future__ import annotations
@@ -16,48 +22,83 @@ import os
 import jax
 import jax.numpy as jnp
 
-from vlp_jax import checkpoint
+from vlp_jax import checkpoint, errors, files
 from vlp_jax.bundle import INFERENCE_PARAMS
 from vlp_jax.registry import MODEL_NAMES
 
 
 def export(workdir: str, out: str, dtype: str = "bfloat16") -> list[str]:
-    """Writes every trained model of `workdir` into `out`; returns the exported model names."""
+    """Writes every trained model of `workdir` as the bundle `out` (replacing a bundle there);
+    returns the exported model names.
+
+    Raises FileNotFoundError when `workdir` does not exist or holds no trained model,
+    FileExistsError when `out` holds something other than a bundle, ValueError when one of the
+    two lies inside the other, and `LockedError` while another export writes `out`."""
     cast = jnp.dtype(dtype)
-    exported = []
-    for name in MODEL_NAMES:
-        ckpt_dir = checkpoint.checkpoint_dir(os.path.join(workdir, name))
-        if not os.path.isdir(ckpt_dir) or checkpoint.latest_step(ckpt_dir) is None:
-            continue
-        restored = checkpoint.restore_params(ckpt_dir, items=(INFERENCE_PARAMS,))
-        params = jax.tree.map(
-            lambda x: x.astype(cast) if jnp.issubdtype(x.dtype, jnp.floating) else x,
-            restored.state[INFERENCE_PARAMS],
-        )
-        manager = checkpoint.make_manager(
-            checkpoint.checkpoint_dir(os.path.join(out, name)), max_to_keep=1
-        )
-        checkpoint.save(
-            manager,
-            restored.step,
-            {INFERENCE_PARAMS: params},
-            config=restored.config,
-            extras=restored.extras,
-        )
-        manager.wait_until_finished()
-        _drop_commit_markers(os.path.join(out, name))
-        exported.append(name)
-    if not exported:
+    workdir, out = os.path.abspath(workdir), os.path.abspath(out)
+    if not os.path.isdir(workdir):
+        raise FileNotFoundError(f"no training workdir at {workdir}: train the models first")
+    if _inside(out, workdir) or _inside(workdir, out):
+        raise ValueError(f"the bundle {out} and the workdir {workdir} must not contain each other")
+    trained = [
+        name for name in MODEL_NAMES
+        if checkpoint.latest_step(checkpoint.checkpoint_dir(os.path.join(workdir, name)))
+        is not None
+    ]
+    if not trained:
         raise FileNotFoundError(f"no trained model under {workdir}")
-    return exported
+    with files.atomic_directory(out, what=f"bundle {out}", check=_check_replaceable) as (_, tmp):
+        for name in trained:
+            restored = checkpoint.restore_params(
+                checkpoint.checkpoint_dir(os.path.join(workdir, name)), items=(INFERENCE_PARAMS,)
+            )
+            params = jax.tree.map(
+                lambda x: x.astype(cast) if jnp.issubdtype(x.dtype, jnp.floating) else x,
+                restored.state[INFERENCE_PARAMS],
+            )
+            manager = checkpoint.make_manager(
+                checkpoint.checkpoint_dir(os.path.join(tmp, name)), max_to_keep=1
+            )
+            checkpoint.save(
+                manager,
+                restored.step,
+                {INFERENCE_PARAMS: params},
+                config=restored.config,
+                extras=restored.extras,
+            )
+            manager.wait_until_finished()
+            manager.close()
+            _drop_commit_markers(os.path.join(tmp, name))
+    return trained
+
+
+def _inside(path: str, folder: str) -> bool:
+    return os.path.commonpath([path, folder]) == folder
+
+
+def _check_replaceable(out: str) -> None:
+    """Raises FileExistsError unless `out` is absent, empty or a bundle (model directories)."""
+    if not os.path.lexists(out):
+        return
+    if not os.path.isdir(out) or os.path.islink(out):
+        raise FileExistsError(f"refusing to replace {out}: it is not a bundle directory")
+    others = sorted(
+        entry for entry in os.listdir(out)
+        if entry not in MODEL_NAMES or not os.path.isdir(os.path.join(out, entry))
+    )
+    if others:
+        raise FileExistsError(
+            f"refusing to replace {out}: it is not a bundle (it holds {others[:5]}); choose "
+            f"another --out or remove it"
+        )
 
 
 def _drop_commit_markers(directory: str) -> None:
     """Removes Orbax's commit_success.txt files: each records the writer's absolute path, which a
     bundle shipped in a repository must not carry, and a local checkpoint is committed by an
     atomic rename that loading checks instead."""
-    for root, _, files in os.walk(directory):
-        if "commit_success.txt" in files:
+    for root, _, names in os.walk(directory):
+        if "commit_success.txt" in names:
             os.remove(os.path.join(root, "commit_success.txt"))
 
 
@@ -74,4 +115,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    errors.run_main(main, prog="python -m train.export")

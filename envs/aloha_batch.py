@@ -28,6 +28,7 @@ from envs import aloha_tasks as T
 from envs.aloha_expert import PickPlace, plan_substeps, sample_reachable_layout
 from envs.aloha_generate import RECORD_EVERY, _renderer
 from envs.base import check_batch_args
+from vlp_jax.checks import check_seed
 
 
 @functools.cache
@@ -65,7 +66,7 @@ class KitchenBatchEnv:
         """Fresh layouts (world i: `sample_reachable_layout` from key i of PRNGKey(seed) split N
         ways, as the dataset and the expert's measurement draw them), arms at home, at rest;
         world i's goal is GOAL_TEMPLATES[(seed + i) % 2]."""
-        keys = jax.random.split(jax.random.PRNGKey(seed), self.num_envs)
+        keys = jax.random.split(jax.random.PRNGKey(check_seed(seed)), self.num_envs)
         poses = np.stack(
             [sample_reachable_layout(k, self.engine.model)[0] for k in keys]
         )  # [N, 6, 7]

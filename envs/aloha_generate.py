@@ -26,6 +26,8 @@ from envs import aloha_tasks as T
 from vlp_jax import data
 
 RECORD_EVERY = 5
+# Expert episodes in a row that may fail (or overrun data.max_steps) before generation gives up.
+MAX_FAILED_EPISODES = 20
 
 DOMAIN = data.Domain(
     name="aloha_kitchen",
@@ -112,12 +114,13 @@ def episode_from_run(run: dict, goal: str, seed: int, image_shape, supersample: 
 
 def episodes(config, num_episodes: int, seed: int, stats: dict) -> Iterator[dict]:
     """`num_episodes` finished expert episodes of the kitchen, from layouts drawn from seeds
-    seed * 1_000_003 + k (k = 0, 1, ...), on MuJoCo's C engine; `stats` counts the attempts."""
+    seed * 1_000_003 + k (k = 0, 1, ...), on MuJoCo's C engine; `stats` counts the attempts.
+    Raises ValueError after `MAX_FAILED_EPISODES` failed episodes in a row."""
     from envs import aloha as A
     from envs.aloha_expert import run_episode, sample_reachable_layout
 
     engine = A.CEngine(num_threads=1)
-    written = 0
+    written, failed = 0, 0
     for k in itertools.count():
         if written == num_episodes:
             return
@@ -127,7 +130,15 @@ def episodes(config, num_episodes: int, seed: int, stats: dict) -> Iterator[dict
         run = run_episode(poses, engine)
         stats["attempted"] += 1
         if float(run["reward"][-1]) < 100.0 or len(run["action"]) > config.max_steps:
+            failed += 1
+            if failed == MAX_FAILED_EPISODES:
+                raise ValueError(
+                    f"gave up: {failed} expert episodes in a row failed or took more than "
+                    f"data.max_steps={config.max_steps} ticks ({written} of {num_episodes} "
+                    f"written); give the expert more steps (--config.max_steps)"
+                )
             continue
+        failed = 0
         stats["solved"] += 1
         goal = T.GOAL_TEMPLATES[episode_seed % len(T.GOAL_TEMPLATES)]
         yield episode_from_run(

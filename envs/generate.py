@@ -14,7 +14,10 @@ writes the RLDS dataset that RLDS tooling reads.
 
 Only episodes the expert solved within the step budget are written (the value function regresses
 steps-to-go, which a failed episode does not define); the generation success rate is printed and
-saved in the dataset's `generation.json`.
+saved in the dataset's `generation.json`. Generation gives up with an error when
+`MAX_FRUITLESS_BATCHES` batches of rollouts in a row (the kitchen: `aloha_generate.
+MAX_FAILED_EPISODES` episodes) yield no episode to write, e.g. a step budget too short for the
+expert, instead of trying forever.
 """
 
 from __future__ import annotations
@@ -32,6 +35,10 @@ import configs as experiments
 from envs import tasks as T
 from envs.rollout import instruction_texts, rollout_expert, success_summary
 from vlp_jax import errors, files
+from vlp_jax.checks import MAX_SEED
+
+# Consecutive batches of rollouts without one episode to write before generation gives up.
+MAX_FRUITLESS_BATCHES = 10
 
 
 def episodes_from_rollout(traj: dict, seeds: np.ndarray) -> Iterator[dict]:
@@ -93,7 +100,7 @@ class _Split:
 
     def __iter__(self):
         c = self.config
-        written, batch_index = 0, 0
+        written, batch_index, fruitless = 0, 0, 0
         while written < self.num_episodes:
             seed = self.seed * 1_000_003 + batch_index
             traj = rollout_expert(
@@ -112,6 +119,7 @@ class _Split:
                 agg = self.stats["by_task"].setdefault(name, {"attempted": 0, "solved": 0})
                 agg["attempted"] += s["episodes"]
                 agg["solved"] += round(s["success"] * s["episodes"])
+            before = written
             for episode in episodes_from_rollout(traj, seeds):
                 if written == self.num_episodes:
                     break
@@ -120,6 +128,14 @@ class _Split:
                 self.progress.update(1)
                 yield episode
             batch_index += 1
+            fruitless = fruitless + 1 if written == before else 0
+            if fruitless == MAX_FRUITLESS_BATCHES:
+                raise ValueError(
+                    f"gave up: {fruitless} batches in a row ({fruitless * c.batch_size} expert "
+                    f"rollouts of data.max_steps={c.max_steps} steps) solved no episode, "
+                    f"{written} of {self.num_episodes} written; give the expert more steps "
+                    f"(--config.max_steps) or check --config.task"
+                )
 
 
 class _AlohaSplit:
@@ -173,6 +189,7 @@ def generate(
 
     if storage not in data.STORAGES:
         raise ValueError(f"storage must be one of {data.STORAGES}, got {storage!r}")
+    check_data_config(config)
     write = data.write_dataset if storage == "rlds" else data.write_flat
     split_class, domain, image_shape = _domain(config)
     data.check_writable(out, overwrite)  # before the rollouts, not after them
@@ -195,6 +212,24 @@ def generate(
     }
     files.save_json(os.path.join(out, "generation.json"), stats, indent=2, default=str)
     return stats
+
+
+def check_data_config(config: ml_collections.ConfigDict) -> None:
+    """Raises ValueError naming the first `data` key whose number no generation can use."""
+    for key in ("batch_size", "max_steps", "train_episodes", "validation_episodes", "supersample"):
+        value = config[key]
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"data.{key} must be an int >= 1, got {value!r}")
+    # A split's seed is 2 * seed (+ 1) and its batches' (or episodes') seeds split_seed *
+    # 1_000_003 + k: those must stay 32-bit seeds, or two seeds would draw the same boards.
+    limit = (MAX_SEED - 1_000_003) // 2_000_006
+    if isinstance(config.seed, bool) or not isinstance(config.seed, int):
+        raise ValueError(f"data.seed must be an int, got {config.seed!r}")
+    if not 0 <= config.seed <= limit:
+        raise ValueError(
+            f"data.seed must be in [0, {limit}] (its batches' PRNG seeds, (2 * seed + 1) * "
+            f"1_000_003 + k, must fit 32 bits), got {config.seed}"
+        )
 
 
 def _device() -> str:

@@ -34,6 +34,7 @@ from envs import tasks as T
 from envs.base import Env, State, check_batch_args
 from envs.physics import physics_step
 from envs.render import render
+from vlp_jax.checks import check_seed
 
 ASSET = os.path.join(os.path.dirname(__file__), "assets", "tabletop.xml")
 BACKENDS = ("cpu", "mjx")
@@ -323,7 +324,9 @@ class BatchEnv:
         self._step = jax.jit(jax.vmap(self._env.step))
 
     def reset(self, seed: int) -> dict:
-        state = self._reset(jax.random.split(jax.random.PRNGKey(seed), self.num_envs))
+        state = self._reset(
+            jax.random.split(jax.random.PRNGKey(check_seed(seed)), self.num_envs)
+        )
         self.argument = np.asarray(state.info["argument"])
         self.goals = [
             T.Goal(self.task, int(a), int(p), self.held_out_goals).text
@@ -353,7 +356,7 @@ class BatchEnv:
         if num_frames < 1 or stride < 1:
             raise ValueError(f"num_frames and stride must be >= 1, got {num_frames}, {stride}")
         saved = self._state
-        k_init, k_act = jax.random.split(jax.random.PRNGKey(seed))
+        k_init, k_act = jax.random.split(jax.random.PRNGKey(check_seed(seed)))
         expert = jax.vmap(E.init_state)(jax.random.split(k_init, self.num_envs))
         argument = jnp.asarray(self.argument)
         frames = [np.asarray(saved.obs["image"])]

@@ -159,6 +159,12 @@ def score(task_id, argument, block_poses: jax.Array) -> tuple[jax.Array, jax.Arr
     clamped by the indexing, so callers pass ids from `task_index` and `sample_goal_ids`."""
     _check_ids("task_id", task_id, len(TASKS))
     _check_ids("argument", argument, len(AREAS))
+    block_poses = jnp.asarray(block_poses)
+    if block_poses.ndim < 2 or block_poses.shape[-2:] != (C.NUM_BLOCKS, 3):
+        raise ValueError(
+            f"score expects block poses [..., {C.NUM_BLOCKS}, 3] (x, y, yaw), got "
+            f"{block_poses.shape}"
+        )
     fn = lambda t, a, p: _score_one(t, a, p[:, :2])
     batch = block_poses.shape[:-2]
     if batch:

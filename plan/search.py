@@ -72,6 +72,13 @@ def frames_to_uint8(frames: jax.Array) -> jax.Array:
 def problem_keys(rng, num_problems: int) -> jax.Array:
     """One key per problem: `rng` is a key (split N ways) or already N keys. Typed keys [N]."""
     if not jnp.issubdtype(jnp.asarray(rng).dtype, jax.dtypes.prng_key):
+        raw = np.asarray(rng)
+        if raw.dtype != np.uint32 or raw.ndim not in (1, 2) or raw.shape[-1] != 2:
+            raise ValueError(
+                f"rng must be a key (jax.random.key(seed)), {num_problems} keys, or raw uint32 "
+                f"key data [2] / [{num_problems}, 2]; got {type(rng).__name__} {raw.dtype} of "
+                f"shape {raw.shape}"
+            )
         rng = jax.random.wrap_key_data(jnp.asarray(rng, jnp.uint32))
     if rng.ndim == 0:
         return jax.random.split(rng, num_problems)
@@ -119,10 +126,10 @@ def prepare_inputs(bundle: Bundle, images, goals: Sequence[str], config: PlanCon
     bundle.validate(need_value=config.use_value)
     images = np.asarray(images)
     h, w, c = *bundle.image_shape, bundle.channels
-    if images.ndim != 4 or images.shape[1:] != (h, w, c):
+    if images.ndim != 4 or images.shape[1:] != (h, w, c) or images.shape[0] < 1:
         raise ValueError(
-            f"images must be [N, {h}, {w}, {c}] (the bundle's image_shape and channels), "
-            f"got {images.shape}"
+            f"images must be [N, {h}, {w}, {c}] with N >= 1 problems (the bundle's image_shape "
+            f"and channels), got {images.shape}"
         )
     if images.dtype == np.uint8:
         images = images.astype(np.float32) / 255.0
@@ -299,6 +306,9 @@ def _program(propose_fn, video_fn, value_fn, clip_len: int, config: PlanConfig, 
             )
             if config.keep_tree_clips:
                 tree["clips"] = frames_to_uint8(clips.reshape((n, B, A, D, S) + frame))
+            # Per problem: did every clip and value of this step stay finite? [N]
+            tree["finite_video"] = jnp.isfinite(clips).reshape(n, -1).all(axis=1)
+            tree["finite_value"] = jnp.isfinite(cand_values).reshape(n, -1).all(axis=1)
             return carry, tree
 
         carry, tree = jax.lax.scan(step, carry, jnp.arange(H))
@@ -309,7 +319,13 @@ def _program(propose_fn, video_fn, value_fn, clip_len: int, config: PlanConfig, 
             best = jnp.zeros((n,), jnp.int32)
         pick = lambda x: jnp.take_along_axis(x, best.reshape((n, 1) + (1,) * (x.ndim - 2)), 1)[:, 0]
         video = jnp.concatenate([frames_to_uint8(images)[:, None], pick(carry["frames"])], axis=1)
+        finite = dict(video=tree.pop("finite_video").all(axis=1))  # [N]
+        if config.use_value:
+            finite["value"] = tree.pop("finite_value").all(axis=1) & jnp.isfinite(initial)
+        else:
+            tree.pop("finite_value")  # NaN by design: planning without values
         return dict(
+            finite=finite,
             video=video,  # [N, 1 + H*S, h, w, C]
             tokens=pick(carry["tokens"]),  # [N, H, La]
             values=pick(carry["values"]),  # [N, H]
@@ -408,7 +424,8 @@ def plan(
     `rng` is one key (split over the problems) or N keys, one per problem (then problem n's plan
     equals the plan of that problem alone with key rng[n]). The flat candidate axis is sharded over
     `devices` (default: every visible device), over which the bundle's params are replicated
-    first, wherever they sit (see `place_params`). Returns the best-valued beam's Plan."""
+    first, wherever they sit (see `place_params`). Returns the best-valued beam's Plan; raises
+    FloatingPointError naming the model when a clip or value of the search went non-finite."""
     images, goal_tokens = prepare_inputs(bundle, images, goals, config)
     keys = problem_keys(rng, images.shape[0])
     devices = tuple(jax.devices() if devices is None else devices)
@@ -417,4 +434,23 @@ def plan(
     )
     params = place_params(bundle.params, devices)
     raw = program(params, jnp.asarray(images), jnp.asarray(goal_tokens), keys)
+    refuse_nonfinite(raw.pop("finite"))
     return assemble_plan(raw, bundle.tokenizer, config.keep_tree_clips)
+
+
+# What each finiteness flag of the program watches, in the words of the error.
+_WATCHED = {"video": "video model's clips", "value": "VLM value's values"}
+
+
+def refuse_nonfinite(finite: dict) -> None:
+    """Raises FloatingPointError naming the model whose output went NaN or inf, given the
+    program's per-problem flags (name -> bool [N]); a plan made of such output is garbage."""
+    for name in _WATCHED:  # the video model first: the value of a NaN clip is NaN too
+        if name not in finite:
+            continue
+        bad = np.flatnonzero(~np.asarray(finite[name]))
+        if bad.size:
+            raise FloatingPointError(
+                f"the {_WATCHED[name]} went non-finite (NaN or inf) for problem(s) "
+                f"{bad[:5].tolist()}; its params may be damaged: reload or retrain that model"
+            )

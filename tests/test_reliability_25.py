@@ -131,3 +131,94 @@ def test_export_of_a_missing_workdir_is_one_line(tmp_path):
     assert code == 1 and err.strip().splitlines() == [
         f"python -m train.export: error: no training workdir at {tmp_path / 'absent'}: train "
         f"the models first"]
+
+
+def _line_plan(bundle, images=None, rng=None, goals=None):
+    import jax
+
+    from plan import stand_in
+    from plan.search import PlanConfig, plan
+
+    images = np.full((1, 24, 40, 3), 128, np.uint8) if images is None else images
+    goals = [stand_in.goal_text(7)] * len(images) if goals is None else goals
+    config = PlanConfig(beams=1, text_branch=1, video_branch=1, horizon=1, replace_every=1,
+                        ddim_steps=1, guidance=1.0)
+    return plan(bundle, images, goals, config, jax.random.key(0) if rng is None else rng)
+
+
+@pytest.mark.parametrize("part, name", [("video_fn", "video model"), ("value_fn", "VLM value")])
+def test_the_planner_refuses_nonfinite_model_output(part, name):
+    import dataclasses
+
+    from plan import stand_in
+
+    line = stand_in.line_bundle()
+    poisoned = lambda *args: getattr(line, part)(*args) * jnp.nan
+    assert np.all(np.isfinite(_line_plan(line).values))
+    with pytest.raises(FloatingPointError, match=f"the {name}'s .* went non-finite"):
+        _line_plan(dataclasses.replace(line, **{part: poisoned}))
+
+
+def test_plan_of_no_problems_or_an_int_rng_says_what_it_needs():
+    from plan import stand_in
+
+    line = stand_in.line_bundle()
+    with pytest.raises(ValueError, match=r"N >= 1 problems .*got \(0, 24, 40, 3\)"):
+        _line_plan(line, images=np.zeros((0, 24, 40, 3), np.uint8), goals=[])
+    with pytest.raises(ValueError, match=r"rng must be a key \(jax.random.key\(seed\)\).*got int"):
+        _line_plan(line, rng=0)
+
+
+# 4. No endless generation; 6. seeds out of range and misshapen poses are refused.
+
+def test_generation_gives_up_when_no_rollout_gives_an_episode(monkeypatch):
+    import configs
+    from envs import generate
+
+    calls = []
+
+    def unsolved(task, batch_size, max_steps, seed, **kwargs):
+        calls.append(seed)
+        return {"first_success": np.full(batch_size, -1), "task_id": np.zeros(batch_size, int)}
+
+    monkeypatch.setattr(generate, "rollout_expert", unsolved)
+    config = configs.load("tiny").data
+    split = generate._Split(config, 3, 0, progress=type("Bar", (), {"update": print})())
+    with pytest.raises(ValueError, match=r"gave up: 10 batches in a row .*data.max_steps=600"):
+        list(split)
+    assert len(calls) == generate.MAX_FRUITLESS_BATCHES
+
+
+@pytest.mark.parametrize("override, message", [
+    ("--config.batch_size=0", "data.batch_size must be an int >= 1, got 0"),
+    ("--config.max_steps=-2", "data.max_steps must be an int >= 1, got -2"),
+    ("--config.seed=5000", r"data.seed must be in \[0, 2146\]"),
+])
+def test_generation_refuses_numbers_it_cannot_use(tmp_path, override, message):
+    from envs import generate
+
+    with pytest.raises(ValueError, match=message):
+        generate.main(["--config", "tiny", override, "--out", str(tmp_path / "d")])
+    assert not os.path.exists(tmp_path / "d")
+
+
+def test_seeds_out_of_range_are_refused_not_wrapped():
+    from envs.tabletop import BatchEnv
+    from vlp_jax import checks
+
+    assert checks.check_seed(2**32 - 1) == 2**32 - 1
+    for bad in (2**40, -1, 1.5, True):
+        with pytest.raises(ValueError, match="must be"):
+            checks.check_seed(bad)
+    env = BatchEnv("make_line", 1)
+    with pytest.raises(ValueError, match=r"seed must be in \[0, 4294967295\].*got 1099511627776"):
+        env.reset(seed=2**40)
+
+
+def test_score_with_misshapen_poses_says_what_it_expects():
+    from envs import tasks
+
+    with pytest.raises(ValueError, match=r"block poses \[..., 8, 3\] .*got \(8, 2\)"):
+        tasks.score(0, 0, jnp.zeros((8, 2)))
+    reward, success = tasks.score(0, 0, jnp.zeros((2, 8, 3)))
+    assert reward.shape == success.shape == (2,)

@@ -12,6 +12,7 @@ import os
 import configs as experiments
 from envs import tasks as T
 from envs.generate import generate
+from vlp_jax import checks, errors
 from vlp_jax.data import open_dataset
 from vlp_jax.viz import write_gif
 
@@ -21,8 +22,10 @@ def main(argv=None):
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--data", default="data/tiny")
-    parser.add_argument("--out", default="results/demo")
-    parser.add_argument("--stride", type=int, default=2, help="keep every k-th frame in the GIF")
+    parser.add_argument("--out", default="workdirs/results/demo")
+    parser.add_argument(
+        "--stride", type=checks.positive_int, default=2, help="keep every k-th frame in the GIF"
+    )
     args = parser.parse_args(argv)
     if not os.path.exists(args.data):
         generate(experiments.load("tiny").data, args.data)
@@ -46,4 +49,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    errors.run_main(main)

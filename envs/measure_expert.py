@@ -21,7 +21,7 @@ import jax
 import configs as experiments
 from envs import tasks as T
 from envs.rollout import rollout_expert, success_summary
-from vlp_jax import errors
+from vlp_jax import checks, errors
 from vlp_jax.files import save_json
 
 
@@ -29,12 +29,14 @@ def main(argv=None):
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--episodes", type=int, default=200)
+    parser.add_argument("--episodes", type=checks.positive_int, default=200)
     experiments.add_argument(parser, default="cpu", help_extra=" of its `data` section")
-    parser.add_argument("--max-steps", type=int, help="step budget (default: the config's)")
+    parser.add_argument(
+        "--max-steps", type=checks.positive_int, help="step budget (default: the config's)"
+    )
     parser.add_argument("--backend", choices=("cpu", "mjx"), help="default: the config's")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", default="results/expert.json")
+    parser.add_argument("--seed", type=checks.seed, default=0)
+    parser.add_argument("--out", default="workdirs/results/expert.json")
     rest, overrides = experiments.split_overrides(argv)
     args = parser.parse_args(rest)
     data = experiments.section(args.config, "data", overrides)

@@ -60,7 +60,7 @@ from eval.methods import (
 from eval.models import EvalModels, load_models, random_models
 from plan import config as plan_config
 from plan.config import PlanConfig, describe, differences, setting
-from vlp_jax import errors, files, viz
+from vlp_jax import checks, errors, files, viz
 
 TABLES = ("video_accuracy", "execution", "budget", "horizon", "extraction")
 # Each table writes OUT/<stem>.json, .md and .png; the stem is the table's name unless given here.
@@ -118,13 +118,17 @@ def parse_args(argv=None) -> argparse.Namespace:
         help_extra=" of its `tables` section; sets the defaults of the budget, "
         "episode and sweep flags (no config: the paper's settings, 50 episodes)",
     )
-    p.add_argument("--episodes", type=int, help="episodes per (method, task) cell, every table")
+    p.add_argument(
+        "--episodes", type=checks.positive_int, help="episodes per (method, task) cell, every table"
+    )
     p.add_argument("--methods", nargs="+", default=list(METHODS))
     p.add_argument("--tasks", nargs="+", default=list(T.TASKS))
     p.add_argument("--tables", nargs="+", default=list(TABLES))
     p.add_argument("--backend", choices=("cpu", "mjx"), default="cpu")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--num-envs", type=int, help="worlds stepped together (default 10)")
+    p.add_argument("--seed", type=checks.seed, default=0)
+    p.add_argument(
+        "--num-envs", type=checks.positive_int, help="worlds stepped together (default 10)"
+    )
     settings = p.add_argument_group("planner settings (default: the paper's)")
     settings.add_argument(
         "--video-plans",
@@ -170,8 +174,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     )
     judge = p.add_argument_group("judge")
     judge.add_argument("--judge", help="judge .npz (default OUT/judge.npz; trained if absent)")
-    judge.add_argument("--judge-steps", type=int, default=3000)
-    p.add_argument("--gifs", type=int, default=1, help="GIFs per (video method, task); 0: none")
+    judge.add_argument("--judge-steps", type=checks.positive_int, default=3000)
+    p.add_argument(
+        "--gifs", type=checks.nonnegative_int, default=1,
+        help="GIFs per (video method, task); 0: none",
+    )
     argv = list(sys.argv[1:] if argv is None else argv)
     rest, overrides = experiments.split_overrides(argv)
     args = p.parse_args(rest)

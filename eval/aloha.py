@@ -50,7 +50,7 @@ from eval.methods import ORACLE_METHODS, VIDEO_METHODS, check_method, replanner
 from eval.models import EvalModels, load_models, random_models
 from plan import config as plan_config
 from plan.config import PlanConfig, describe, setting
-from vlp_jax import errors, files, viz
+from vlp_jax import checks, errors, files, viz
 
 METHODS = (
     "expert", "noop", "oracle_plan", "oracle_plan_inverse", "unipi", "vlp_no_value", "vlp",
@@ -71,13 +71,16 @@ def parse_args(argv=None) -> argparse.Namespace:
         p, "training workdir of a kitchen experiment", "models of the experiment's sizes"
     )
     experiments.add_argument(p, default="aloha_cpu", help_extra=" (its data and plan sections)")
-    p.add_argument("--episodes", type=int, default=10, help="episodes per method")
+    p.add_argument("--episodes", type=checks.positive_int, default=10, help="episodes per method")
     p.add_argument("--methods", nargs="+", default=list(METHODS))
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=checks.seed, default=0)
     p.add_argument(
-        "--num-envs", type=int, help="worlds stepped together (default min(episodes, 5))"
+        "--num-envs", type=checks.positive_int,
+        help="worlds stepped together (default min(episodes, 5))"
     )
-    p.add_argument("--max-steps", type=int, help="dataset steps per episode at most")
+    p.add_argument(
+        "--max-steps", type=checks.positive_int, help="dataset steps per episode at most"
+    )
     p.add_argument(
         "--execution",
         nargs="+",
@@ -86,7 +89,9 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="overrides of the execution setting and loop, e.g. ddim_steps=4 frames_per_plan=2",
     )
     p.add_argument("--budget-name", help="name of this budget in the table (default: config name)")
-    p.add_argument("--gifs", type=int, default=1, help="GIFs per video method; 0: none")
+    p.add_argument(
+        "--gifs", type=checks.nonnegative_int, default=1, help="GIFs per video method; 0: none"
+    )
     argv = list(sys.argv[1:] if argv is None else argv)
     rest, overrides = experiments.split_overrides(argv)
     args = p.parse_args(rest)

@@ -36,7 +36,7 @@ from eval.methods import replanner
 from eval.models import load_models
 from plan.config import PlanConfig, describe, parse_overrides, setting
 from train.common import device_description
-from vlp_jax import errors, files
+from vlp_jax import checks, errors, files
 
 
 def time_replan(models, plan, boards: int, task: str = "make_line", seed: int = 0) -> dict:
@@ -57,11 +57,18 @@ def time_replan(models, plan, boards: int, task: str = "make_line", seed: int = 
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(prog="python -m eval.cost", description=__doc__.split("\n")[0])
     p.add_argument("--workdir", default="bundles/cpu")
-    p.add_argument("--out", default="results/replan_cost.json")
-    p.add_argument("--boards", type=int, default=10, help="boards planned together (--num-envs)")
+    p.add_argument("--out", default="workdirs/results/replan_cost.json")
+    p.add_argument(
+        "--boards", type=checks.positive_int, default=10,
+        help="boards planned together (--num-envs)",
+    )
     experiments.add_argument(p, default="", help_extra=" of its `tables` section")
-    p.add_argument("--max-steps", type=int, help="the smaller execution budget (default 400)")
-    p.add_argument("--episodes", type=int, default=10, help="episodes per task to cost")
+    p.add_argument(
+        "--max-steps", type=checks.positive_int, help="the smaller execution budget (default 400)"
+    )
+    p.add_argument(
+        "--episodes", type=checks.positive_int, default=10, help="episodes per task to cost"
+    )
     p.add_argument("--cpu-execution", nargs="+", metavar="KEY=VALUE")
     p.add_argument("--cpu-video-plans", nargs="+", metavar="KEY=VALUE")
     p.add_argument("--skip-paper", action="store_true", help="do not time the paper's settings")

@@ -32,7 +32,7 @@ from plan import viz as plan_viz
 from plan.config import PlanConfig, add_plan_flags, plan_from_flags
 from plan.search import Plan, plan
 from train.common import device_description
-from vlp_jax import errors, files, viz
+from vlp_jax import checks, errors, files, viz
 
 
 @dataclasses.dataclass
@@ -145,22 +145,26 @@ def main(argv=None) -> int:
         prog="python -m eval.demo", description=__doc__.splitlines()[0]
     )
     parser.add_argument("--bundle", default="bundles/cpu", help="trained bundle or workdir")
-    parser.add_argument("--out", default="results/demo")
+    parser.add_argument("--out", default="workdirs/results/demo")
     parser.add_argument("--tasks", default=",".join(T.TASKS), help="comma-separated task names")
-    parser.add_argument("--seed", type=int, default=0, help="board seed (task i uses seed + i)")
-    parser.add_argument("--plan-seed", type=int, default=0, help="planner rng seed")
+    parser.add_argument(
+        "--seed", type=checks.seed, default=0, help="board seed (task i uses seed + i)"
+    )
+    parser.add_argument("--plan-seed", type=checks.seed, default=0, help="planner rng seed")
     # The first plan's search: the experiment's `plan` section, the flags win.
     experiments.add_argument(parser, default="cpu", help_extra=" of its `plan` section")
     add_plan_flags(parser, fields=DEMO_FLAGS)
-    parser.add_argument("--replan-horizon", type=int, default=2, help="horizon of replans")
-    parser.add_argument("--frames-per-plan", type=int, default=8)
+    parser.add_argument(
+        "--replan-horizon", type=checks.positive_int, default=2, help="horizon of replans"
+    )
+    parser.add_argument("--frames-per-plan", type=checks.positive_int, default=8)
     parser.add_argument(
         "--calls-per-frame",
-        type=int,
+        type=checks.positive_int,
         default=None,
         help="control steps per plan frame (default: the clips' frame stride)",
     )
-    parser.add_argument("--max-steps", type=int, default=200)
+    parser.add_argument("--max-steps", type=checks.positive_int, default=200)
     rest, overrides = experiments.split_overrides(argv)
     args = parser.parse_args(rest)
     search = experiments.section(args.config, "plan", overrides).to_dict()

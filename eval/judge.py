@@ -50,7 +50,7 @@ from envs import tabletop_constants as C
 from envs import tasks as T
 from envs.render import pixel_centres, render
 from envs.tabletop import sample_layout
-from vlp_jax import errors, files
+from vlp_jax import checks, errors, files
 
 _CENTRE = np.array(C.BOARD_CENTER, np.float32)
 _HALF = np.array([(C.X_MAX - C.X_MIN) / 2, (C.Y_MAX - C.Y_MIN) / 2], np.float32)
@@ -505,11 +505,14 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(
         prog="python -m eval.judge", description="Train, validate and save the plan judge."
     )
-    parser.add_argument("--out", default="results/judge.npz", help="report: same stem, .json")
-    parser.add_argument("--steps", type=int, default=3000)
-    parser.add_argument("--batch", type=int, default=64)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--validation-frames", type=int, default=2048)
+    parser.add_argument(
+        "--out", default="workdirs/judge/judge.npz",
+        help="report: same stem, .json (default %(default)s, not the shipped results/judge.npz)",
+    )
+    parser.add_argument("--steps", type=checks.positive_int, default=3000)
+    parser.add_argument("--batch", type=checks.positive_int, default=64)
+    parser.add_argument("--seed", type=checks.seed, default=0)
+    parser.add_argument("--validation-frames", type=checks.positive_int, default=2048)
     parser.add_argument(
         "--image-shape", default="24x40", help="HxW of the bundle's frames (default 24x40)"
     )

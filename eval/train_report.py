@@ -26,7 +26,7 @@ import numpy as np
 from eval import judge
 from train import common
 from vlp_jax import bundle as bundle_module
-from vlp_jax import data, errors, registry
+from vlp_jax import checks, data, errors, registry
 from vlp_jax.files import save_json
 from vlp_jax.models import video as video_model
 from vlp_jax.models.layers import to_float_images
@@ -134,11 +134,13 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="python -m eval.train_report",
                                      description=__doc__.splitlines()[0])
     parser.add_argument("--workdir", default="workdirs/cpu")
-    parser.add_argument("--out", default="results/train_cpu.json")
+    parser.add_argument("--out", default="workdirs/results/train_report.json")
     parser.add_argument("--probe", default=None, help="saved state probe (.npz); else trained")
-    parser.add_argument("--probe-steps", type=int, default=2000)
-    parser.add_argument("--clips", type=int, default=64, help="clips probed per video model")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--probe-steps", type=checks.positive_int, default=2000)
+    parser.add_argument(
+        "--clips", type=checks.positive_int, default=64, help="clips probed per video model"
+    )
+    parser.add_argument("--seed", type=checks.seed, default=0)
     args = parser.parse_args(argv)
     summary_path = os.path.join(args.workdir, "train_summary.json")
     if not os.path.isfile(summary_path):

@@ -21,7 +21,7 @@ import configs as experiments
 from plan import viz
 from plan.config import SETTINGS, PlanConfig, add_plan_flags, plan_from_flags, setting
 from plan.search import plan
-from vlp_jax import errors
+from vlp_jax import checks, errors
 from vlp_jax.text import Tokenizer
 
 
@@ -122,7 +122,7 @@ def main(argv=None) -> None:
     start = parser.add_mutually_exclusive_group(required=True)
     start.add_argument("--image", help="PNG of the first frame")
     start.add_argument(
-        "--reset-seed", type=int, help="take the first frame from an environment reset"
+        "--reset-seed", type=checks.seed, help="take the first frame from an environment reset"
     )
     parser.add_argument("--goal", required=True, help="the long-horizon language goal")
     parser.add_argument("--out", required=True, help="output directory")
@@ -137,7 +137,7 @@ def main(argv=None) -> None:
     )
     add_plan_flags(parser)
     parser.add_argument("--no-value", action="store_true", help="VLP without the value function")
-    parser.add_argument("--seed", type=int, default=0, help="planner rng seed")
+    parser.add_argument("--seed", type=checks.seed, default=0, help="planner rng seed")
     rest, overrides = experiments.split_overrides(argv)
     args = parser.parse_args(rest)
 

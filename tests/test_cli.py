@@ -56,7 +56,7 @@ def test_generate_into_an_unwritable_place_is_one_line(tmp_path):
 def test_train_checks_num_steps_before_the_dataset(tmp_path):
     proc = cli("train", "--model", "vlm", "--config", "tiny", "--workdir", str(tmp_path / "w"),
                "--data", str(tmp_path / "absent"), "--config.num_steps=0")
-    assert_one_line_error(proc, "train", "num_steps must be >= 1, got 0")
+    assert_one_line_error(proc, "train", "config.num_steps must be a positive int, got 0")
     assert not os.path.exists(tmp_path / "absent")  # no dataset was generated first
 
 

@@ -222,3 +222,51 @@ def test_score_with_misshapen_poses_says_what_it_expects():
         tasks.score(0, 0, jnp.zeros((8, 2)))
     reward, success = tasks.score(0, 0, jnp.zeros((2, 8, 3)))
     assert reward.shape == success.shape == (2,)
+
+
+# 3. Numbers are checked at the door; no default writes over a shipped artifact.
+
+def test_judge_refuses_negative_steps_and_defaults_away_from_the_shipped_judge(tmp_path):
+    shipped = open(os.path.join(ROOT, "results", "judge.npz"), "rb").read()
+    code, _, err = cli("eval.judge", "--steps", "-5", "--out", str(tmp_path / "j.npz"))
+    assert code == 2 and "argument --steps: must be >= 1, got -5" in err
+    assert not os.path.exists(tmp_path / "j.npz")
+    code, out, _ = cli("eval.judge", "--help")
+    assert code == 0 and "default workdirs/judge/judge.npz" in " ".join(out.split())
+    assert open(os.path.join(ROOT, "results", "judge.npz"), "rb").read() == shipped
+
+
+@pytest.mark.parametrize("override, message", [
+    ("--config.lr=-0.001", "config.lr must be a finite number > 0, got -0.001"),
+    ("--config.seed=-1", r"config.seed must be in \[0, 4294967295\]"),
+    ("--config.warmup_steps=-3", "config.warmup_steps must be an int >= 0, got -3"),
+])
+def test_training_refuses_bad_loop_numbers_before_the_dataset(tmp_path, override, message):
+    import train.__main__ as train_main
+
+    with pytest.raises(ValueError, match=message):
+        train_main.main(["--model", "vlm", "--config", "tiny", "--workdir", str(tmp_path / "w"),
+                         "--data", str(tmp_path / "absent"), override])
+    assert not os.path.exists(tmp_path / "absent") and not os.path.exists(tmp_path / "w")
+
+
+def test_a_config_value_of_the_wrong_kind_names_the_file_and_key(tmp_path):
+    from train import configs as train_configs
+
+    text = open(os.path.join(ROOT, "configs", "tiny.py")).read()
+    bad = tmp_path / "bad.py"
+    bad.write_text(text + "\n\n_get = get_config\n\n\ndef get_config():\n    c = _get()\n"
+                   "    with c.models.video.model.ignore_type():\n"
+                   "        c.models.video.model.frames = 'four'\n    return c\n")
+    with pytest.raises(ValueError, match=rf"{bad}: models.video.model.frames is 'four', "
+                                         r"expected a number like \d+"):
+        train_configs.get_config("video", str(bad))
+    train_configs.get_config("video", "cpu")  # the shipped files pass
+
+
+def test_demo_of_a_file_instead_of_a_dataset_is_one_line(tmp_path):
+    (tmp_path / "file").write_text("x")
+    code, _, err = cli("envs.demo", "--data", str(tmp_path / "file"), "--out", str(tmp_path / "o"))
+    assert code == 1 and err.strip().splitlines() == [
+        f"python -m envs.demo: error: dataset at {tmp_path / 'file'} is incomplete (half-written?) "
+        f"or not a dataset: no COMPLETE.json"]

@@ -25,7 +25,7 @@ import os
 import sys
 
 import configs as experiments
-from train import common, configs
+from train import common, configs, loop
 from vlp_jax import errors, files, registry
 
 # `--model GROUP` trains these, in registry order; a group's make target is `train-GROUP`.
@@ -52,8 +52,7 @@ def run(models, config_name: str, workdir: str, data_path: str | None = None, ov
         config = configs.get_config(model, config_name, overrides)
         if data_path is not None:
             config.data.path = data_path
-        if config.num_steps < 1:
-            raise ValueError(f"num_steps must be >= 1, got {config.num_steps}")
+        loop.check_config(config)  # before the dataset is generated or loaded
         final = entry_point(model).train_and_evaluate(config, os.path.join(workdir, model))
         entry = {
             "held_out": {k.removeprefix("eval/"): v for k, v in final.items()

@@ -53,4 +53,52 @@ def get_config(model: str, name: str, overrides=()) -> ml_collections.ConfigDict
     c = ml_collections.ConfigDict(experiment.models[model].to_dict())
     c.model_name = model
     c.data = data_config(experiment, spec.text)
-    return experiments.override(c, overrides, section=f"{model} config of {experiment.name!r}")
+    c = experiments.override(c, overrides, section=f"{model} config of {experiment.name!r}")
+    check_kinds(c, model, name)
+    return c
+
+
+# The experiment whose values show each key's kind: it holds every model and runs in the tests.
+REFERENCE = "tiny"
+
+
+def _kind(value) -> str | None:
+    """What sort of value a config key holds (None: any; an int may stand for a float)."""
+    if value is None:
+        return None
+    if isinstance(value, bool):
+        return "bool"
+    if isinstance(value, (int, float)):
+        return "number"
+    if isinstance(value, str):
+        return "str"
+    if isinstance(value, (tuple, list)):
+        return "sequence"
+    return type(value).__name__
+
+
+def _leaves(tree, prefix: str = "") -> dict:
+    out = {}
+    for key, value in tree.items():
+        if isinstance(value, (dict, ml_collections.ConfigDict)):
+            out |= _leaves(value, f"{prefix}{key}.")
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def check_kinds(config: ml_collections.ConfigDict, model: str, name: str) -> None:
+    """Raises ValueError naming the experiment file and the key of `model`'s config whose value
+    is of another kind (number, string, bool, sequence) than the same key's in the `REFERENCE`
+    experiment, so `frames = "four"` is refused where it is read, not deep inside training."""
+    if name == REFERENCE or model not in experiments.load(REFERENCE).models:
+        return
+    want = _leaves(get_config(model, REFERENCE).to_dict())
+    for key, value in _leaves(config.to_dict()).items():
+        expected = want.get(key)
+        if None not in (_kind(value), _kind(expected)) and _kind(value) != _kind(expected):
+            label = key if key.startswith("data.") else f"models.{model}.{key}"
+            raise ValueError(
+                f"{experiments.path_of(name)}: {label} is {value!r}, expected a "
+                f"{_kind(expected)} like {expected!r} (the {REFERENCE!r} experiment's)"
+            )

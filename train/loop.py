@@ -43,6 +43,7 @@ from __future__ import annotations
 import contextlib
 import glob
 import json
+import math
 import os
 import sys
 import time
@@ -58,7 +59,7 @@ from flax import struct
 from tensorboardX import SummaryWriter
 from tqdm import tqdm
 
-from vlp_jax import checkpoint, errors, files, sharding
+from vlp_jax import checkpoint, checks, errors, files, sharding
 
 PyTree = Any
 Batch = Mapping[str, Any]
@@ -149,21 +150,38 @@ def make_train_step(
     return train_step
 
 
-def _check_config(config: ml_collections.ConfigDict) -> None:
+def check_config(config: ml_collections.ConfigDict) -> None:
+    """Raises ValueError naming the first loop key (see the module doc) that is missing or whose
+    value no training should run with: a count below 1, a learning rate or clip norm that is
+    not a finite number > 0 (a negative rate climbs the loss), a negative warmup or weight decay,
+    an EMA decay outside [0, 1), a seed outside 32 bits. Called before anything else runs."""
     missing = [k for k in REQUIRED_KEYS if k not in config]
     if missing:
         raise ValueError(f"training config lacks required keys {missing}")
     for key in ("num_steps", "batch_size", "log_every", "eval_every", "ckpt_every",
                 "keep_checkpoints"):
-        if not isinstance(config[key], int) or config[key] < 1:
+        if not _is_int(config[key]) or config[key] < 1:
             raise ValueError(f"config.{key} must be a positive int, got {config[key]!r}")
+    if not _is_int(config.warmup_steps) or config.warmup_steps < 0:
+        raise ValueError(f"config.warmup_steps must be an int >= 0, got {config.warmup_steps!r}")
+    for key, low in (("lr", "> 0"), ("grad_clip", "> 0"), ("weight_decay", ">= 0")):
+        value = config[key]
+        ok = (isinstance(value, (int, float)) and not isinstance(value, bool)
+              and math.isfinite(value) and (value > 0 if low == "> 0" else value >= 0))
+        if not ok:
+            raise ValueError(f"config.{key} must be a finite number {low}, got {value!r}")
     if not 0.0 <= config.ema_decay < 1.0:
         raise ValueError(f"config.ema_decay must be in [0, 1), got {config.ema_decay}")
+    checks.check_seed(config.seed, "config.seed")
     if config.batch_size % jax.process_count():
         raise ValueError(
             f"batch_size {config.batch_size} is not divisible by the "
             f"{jax.process_count()} processes"
         )
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
 
 
 def _state_items(state: TrainState) -> dict[str, PyTree]:
@@ -305,7 +323,7 @@ def train_and_evaluate(
     `wall_s`; the same dict is written to `workdir/final_metrics.json`. Rerunning a finished run
     (in one process) returns that file's dict as it is, and writes and logs nothing.
     """
-    _check_config(config)
+    check_config(config)
     workdir = os.path.abspath(workdir)
     os.makedirs(workdir, exist_ok=True)
     held = (

@@ -270,3 +270,46 @@ def test_demo_of_a_file_instead_of_a_dataset_is_one_line(tmp_path):
     assert code == 1 and err.strip().splitlines() == [
         f"python -m envs.demo: error: dataset at {tmp_path / 'file'} is incomplete (half-written?) "
         f"or not a dataset: no COMPLETE.json"]
+
+
+# 5. A finished run whose every checkpoint is unreadable is set aside, not retrained over.
+
+def _toy_run(workdir):
+    import jax
+    import ml_collections
+
+    from train import loop
+
+    config = ml_collections.ConfigDict(dict(
+        num_steps=4, batch_size=8, lr=1e-2, warmup_steps=1, weight_decay=0.0, grad_clip=1.0,
+        ema_decay=0.9, log_every=2, eval_every=4, ckpt_every=2, keep_checkpoints=2, seed=0))
+    return loop.train_and_evaluate(
+        config, str(workdir),
+        init_fn=lambda rng: {"w": jax.random.normal(rng, (4,))},
+        loss_fn=lambda p, b, rng: (jnp.mean((b["x"] @ p["w"] - 1.0) ** 2), {}),
+        batch_fn=lambda rng, n: {"x": rng.normal(size=(n, 4)).astype(np.float32)},
+    )
+
+
+def test_a_run_whose_every_checkpoint_is_damaged_is_kept_not_retrained(tmp_path, capfd):
+    from train import loop
+
+    workdir = tmp_path / "run"
+    _toy_run(workdir)
+    for step in os.listdir(workdir / "checkpoints"):
+        flip_bytes(workdir / "checkpoints" / step / "params")
+    metrics = (workdir / "metrics.jsonl").read_bytes()
+    events = sorted(os.listdir(workdir / "tensorboard"))
+    for _ in range(2):  # and again, once they are set aside
+        with pytest.raises(checkpoint.CorruptCheckpointError,
+                           match="no checkpoint of the run .* reads back.*--retrain"):
+            _toy_run(workdir)
+        assert (workdir / "metrics.jsonl").read_bytes() == metrics
+        assert sorted(os.listdir(workdir / "tensorboard")) == events
+        assert sorted(os.listdir(workdir / "checkpoints-set-aside")) == ["2", "4"]
+    with loop.retrain_damaged():
+        final = _toy_run(workdir)
+    assert final["step"] == 4 and checkpoint.latest_step(str(workdir / "checkpoints")) == 4
+    kept = workdir / loop.DAMAGED_RUN
+    assert (kept / "metrics.jsonl").read_bytes() == metrics
+    assert sorted(os.listdir(kept / "checkpoints-set-aside")) == ["2", "4"]

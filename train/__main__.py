@@ -19,6 +19,7 @@ time (each model's own folder admits one run at a time, and the summary is merge
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import json
 import os
@@ -39,21 +40,26 @@ def entry_point(model: str):
     return importlib.import_module(registry.get(model).trainer)
 
 
-def run(models, config_name: str, workdir: str, data_path: str | None = None, overrides=()) -> dict:
+def run(
+    models, config_name: str, workdir: str, data_path: str | None = None, overrides=(),
+    retrain: bool = False,
+) -> dict:
     """Trains `models` in order in workdir/<model>/; merges each into workdir's summary and
     returns the summary (every model trained there, by this run or another).
 
     `config_name` is an experiment of `configs/` or a config file; `data_path` overrides its
     dataset path and each "KEY=VALUE" of `overrides` a key of every trained model's config
-    (`num_steps=10`). An entry's `wall_s` is its training loop's (a finished model keeps the one
-    it finished with)."""
+    (`num_steps=10`). `retrain` trains a model whose every checkpoint is unreadable again from
+    step 0 (`train.loop.retrain_damaged`); without it that model is an error. An entry's
+    `wall_s` is its training loop's (a finished model keeps the one it finished with)."""
     summary = {}
     for model in models:
         config = configs.get_config(model, config_name, overrides)
         if data_path is not None:
             config.data.path = data_path
         loop.check_config(config)  # before the dataset is generated or loaded
-        final = entry_point(model).train_and_evaluate(config, os.path.join(workdir, model))
+        with loop.retrain_damaged() if retrain else contextlib.nullcontext():
+            final = entry_point(model).train_and_evaluate(config, os.path.join(workdir, model))
         entry = {
             "held_out": {k.removeprefix("eval/"): v for k, v in final.items()
                          if k.startswith("eval/")},
@@ -114,10 +120,15 @@ def main(argv=None) -> None:
     experiments.add_argument(parser)
     parser.add_argument("--workdir", required=True, help="e.g. workdirs/<config>")
     parser.add_argument("--data", default=None, help="dataset directory (default data/<config>)")
+    parser.add_argument(
+        "--retrain", action="store_true",
+        help="train a model whose every checkpoint is unreadable again from step 0 (its old "
+        "files are kept in <workdir>/<model>/damaged-run/); without it that is an error",
+    )
     argv, overrides = experiments.split_overrides(argv)
     args = parser.parse_args(argv)
     models = GROUPS.get(args.model, (args.model,))
-    summary = run(models, args.config, args.workdir, args.data, overrides)
+    summary = run(models, args.config, args.workdir, args.data, overrides, args.retrain)
     for model in models:
         entry = summary[model]
         metrics = ", ".join(f"{k}={v:.4g}" for k, v in entry["held_out"].items())

@@ -41,6 +41,7 @@ killed at any point and restarted produces the same params as one that never sto
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import glob
 import json
 import math
@@ -290,6 +291,47 @@ def _restore_latest_good(
     return None
 
 
+# Set by `retrain_damaged()`: a run whose every checkpoint was set aside trains again from 0.
+_RETRAIN_DAMAGED = contextvars.ContextVar("retrain_damaged", default=False)
+DAMAGED_RUN = "damaged-run"  # where a retrained-over run's files go, inside its workdir
+
+
+@contextlib.contextmanager
+def retrain_damaged():
+    """Within the block, `train_and_evaluate` retrains a workdir whose every checkpoint is
+    unreadable (`python -m train --retrain`) instead of refusing; the damaged run's files are
+    moved to `<workdir>/damaged-run/` first, not deleted."""
+    token = _RETRAIN_DAMAGED.set(True)
+    try:
+        yield
+    finally:
+        _RETRAIN_DAMAGED.reset(token)
+
+
+def _refuse_or_set_aside_a_damaged_run(workdir: str, ckpt_dir: str) -> None:
+    """With no readable checkpoint left but some set aside (this run or an earlier one found
+    them unreadable), training from step 0 would replace that run's metrics and events: refuse
+    with CorruptCheckpointError, or under `retrain_damaged()` move them into DAMAGED_RUN."""
+    aside = ckpt_dir + checkpoint.SET_ASIDE_SUFFIX
+    if not (os.path.isdir(aside) and os.listdir(aside)):
+        return
+    if not _RETRAIN_DAMAGED.get():
+        raise checkpoint.CorruptCheckpointError(
+            f"no checkpoint of the run in {workdir} reads back; they are kept in {aside} with the "
+            f"run's metrics and events; pass --retrain to train it again from step 0 (the old "
+            f"files go to {os.path.join(workdir, DAMAGED_RUN)})"
+        )
+    target, suffix = os.path.join(workdir, DAMAGED_RUN), 1
+    while os.path.exists(target):
+        target, suffix = os.path.join(workdir, f"{DAMAGED_RUN}.{suffix}"), suffix + 1
+    os.makedirs(target)
+    for name in (os.path.basename(aside), "metrics.jsonl", FINAL_METRICS, "tensorboard"):
+        if os.path.exists(os.path.join(workdir, name)):
+            os.rename(os.path.join(workdir, name), os.path.join(target, name))
+    print(f"retraining {workdir} from step 0; the damaged run's files are in {target}",
+          file=sys.stderr)
+
+
 def _read_final(workdir: str, num_steps: int) -> dict | None:
     """The final metrics a finished run wrote, or None when absent, unreadable or not final."""
     try:
@@ -317,11 +359,13 @@ def train_and_evaluate(
     `ConfigMismatchError` when `workdir` holds a checkpoint of a run with different
     non-bookkeeping config, and `FloatingPointError` on a non-finite loss (nothing is saved from
     that point on). An unreadable newest checkpoint is set aside and the previous one resumed
-    (see `_restore_latest_good`). Returns the final train metrics (`train/...`, means over the
-    last log window), eval metrics (`eval/...`), `step`, `samples_per_s` (training only:
-    compile, eval and checkpoint time excluded; absent when no step ran), `compile_s` and
-    `wall_s`; the same dict is written to `workdir/final_metrics.json`. Rerunning a finished run
-    (in one process) returns that file's dict as it is, and writes and logs nothing.
+    (see `_restore_latest_good`); when none is left, `CorruptCheckpointError` keeps the run's
+    files as they are, unless called within `retrain_damaged()`. Returns the final train
+    metrics (`train/...`, means over the last log window), eval metrics (`eval/...`), `step`,
+    `samples_per_s` (training only: compile, eval and checkpoint time excluded; absent when no
+    step ran), `compile_s` and `wall_s`; the same dict is written to
+    `workdir/final_metrics.json`. Rerunning a finished run (in one process) returns that file's
+    dict as it is, and writes and logs nothing.
     """
     check_config(config)
     workdir = os.path.abspath(workdir)
@@ -369,6 +413,7 @@ def _train_and_evaluate(config, workdir, *, init_fn, loss_fn, batch_fn, eval_fn,
     )
     resumed = _restore_latest_good(ckpt_dir, target, config_dict)
     if resumed is None:
+        _refuse_or_set_aside_a_damaged_run(workdir, ckpt_dir)
         start_step = 0
         state = jax.jit(create, out_shardings=state_shardings)(init_rng, train_rng)
     else:

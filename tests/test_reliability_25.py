@@ -313,3 +313,67 @@ def test_a_run_whose_every_checkpoint_is_damaged_is_kept_not_retrained(tmp_path,
     kept = workdir / loop.DAMAGED_RUN
     assert (kept / "metrics.jsonl").read_bytes() == metrics
     assert sorted(os.listdir(kept / "checkpoints-set-aside")) == ["2", "4"]
+
+
+# 1 and 6. Flat datasets record a digest per array; a damaged archive is one ValueError.
+
+@pytest.fixture
+def flat_dataset(tmp_path):
+    from test_data import H, W, make_episode
+
+    from vlp_jax import data
+
+    rng = np.random.default_rng(0)
+    path = str(tmp_path / "flat")
+    data.write_flat(path, {"train": [make_episode(rng, 6, i) for i in range(2)],
+                           "validation": [make_episode(rng, 3, 9)]}, image_shape=(H, W))
+    return path
+
+
+def test_a_flat_dataset_with_flipped_bytes_is_one_value_error(flat_dataset):
+    from vlp_jax import data
+
+    file = os.path.join(flat_dataset, "flat-train.npz")
+    original = data.load_flat(flat_dataset, progress=False)
+    raw = bytearray(open(file, "rb").read())
+    at = raw.find(original.image.tobytes()[:64]) + 100  # inside the image array
+    raw[at:at + 16] = bytes(255 - b for b in raw[at:at + 16])
+    open(file, "wb").write(raw)
+    with pytest.raises(ValueError, match="flat-train.npz is corrupt or unreadable: Bad CRC-32"):
+        data.load_flat(flat_dataset, progress=False)
+    data.load_flat(flat_dataset, "validation", progress=False)  # the other split is whole
+
+
+def test_a_flat_split_rewritten_with_other_numbers_fails_its_digests(flat_dataset):
+    from vlp_jax import data
+
+    file = os.path.join(flat_dataset, "flat-train.npz")
+    with np.load(file) as z:
+        arrays = dict(z)
+    arrays["reward"] = arrays["reward"] + 1.0  # a whole, readable archive of other numbers
+    with open(file, "wb") as f:
+        np.savez(f, **arrays)
+    with pytest.raises(ValueError, match=r"flat-train.npz is corrupt: its arrays \['reward'\] "
+                                         r"differ from the sha256"):
+        data.load_flat(flat_dataset, progress=False)
+
+
+def test_a_flat_dataset_without_digests_still_loads(flat_dataset):
+    from vlp_jax import data
+
+    marker_file = os.path.join(flat_dataset, data.MARKER)
+    marker = json.load(open(marker_file))
+    assert set(marker.pop("digests")) == {"train", "validation"}
+    json.dump(marker, open(marker_file, "w"))
+    assert data.load_flat(flat_dataset, progress=False).num_episodes == 2
+
+
+def test_a_flat_archive_damaged_at_its_end_is_one_value_error(flat_dataset):
+    from vlp_jax import data
+
+    file = os.path.join(flat_dataset, "flat-train.npz")
+    raw = bytearray(open(file, "rb").read())
+    raw[-40:] = b"\0" * 40  # the zip's directory: numpy raises BadZipFile
+    open(file, "wb").write(raw)
+    with pytest.raises(ValueError, match="flat-train.npz is corrupt or unreadable"):
+        data.load_flat(flat_dataset, progress=False)

@@ -26,7 +26,6 @@ GPU.
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import logging
 import numbers
@@ -37,6 +36,8 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+
+from vlp_jax import files
 
 PyTree = Any
 
@@ -82,21 +83,16 @@ def _as_json(value: Mapping, what: str) -> dict:
         raise TypeError(f"checkpoint {what} must be JSON-serialisable: {e}") from e
 
 
-def array_digest(array) -> str:
-    """sha256 hex of an array's dtype, shape and bytes (fetched to the host)."""
-    host = np.ascontiguousarray(np.asarray(jax.device_get(array)))
-    h = hashlib.sha256(f"{host.dtype.name} {host.shape} ".encode())
-    h.update(host.tobytes())
-    return h.hexdigest()
-
-
 def tree_digests(tree: PyTree) -> dict[str, str] | None:
-    """Array path (`jax.tree_util.keystr`) -> `array_digest` of every leaf of `tree`; None when
-    an array is not whole on this process (a multi-host shard), which goes undigested."""
+    """Array path (`jax.tree_util.keystr`) -> `files.array_digest` of every leaf of `tree`; None
+    when an array is not whole on this process (a multi-host shard), which goes undigested."""
     leaves = jax.tree_util.tree_leaves_with_path(tree)
     if not all(getattr(leaf, "is_fully_addressable", True) for _, leaf in leaves):
         return None
-    return {jax.tree_util.keystr(path): array_digest(leaf) for path, leaf in leaves}
+    return {
+        jax.tree_util.keystr(path): files.array_digest(np.asarray(jax.device_get(leaf)))
+        for path, leaf in leaves
+    }
 
 
 def _verify_digests(where: str, name: str, tree: PyTree, recorded: Mapping | None) -> None:

@@ -23,7 +23,9 @@ A second layout, "flat", holds what `load_flat` returns and nothing else:
 
     <path>/COMPLETE.json             the same marker, with "storage": "flat"
     <path>/flat-<split>.npz          the `FlatDataset` arrays of each split (uncompressed), the
-                                     domain's state arrays under "state.<key>"
+                                     domain's state arrays under "state.<key>"; the marker's
+                                     "digests" hold each array's sha256 (`files.array_digest`),
+                                     which `load_flat` checks where they are recorded
 
 `write_flat` writes it and `load_flat` reads either layout. It needs neither tensorflow-datasets
 nor array_record, so a bare accelerator machine generates its training set, stores it and trains
@@ -57,6 +59,7 @@ import json
 import os
 import re
 import shutil
+import zipfile
 import zlib
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 
@@ -443,7 +446,8 @@ def _check_split_names(splits: Mapping) -> None:
 
 
 def _write_marker(
-    directory: str, name: str, storage: str, image_shape, domain: Domain, counts: Mapping
+    directory: str, name: str, storage: str, image_shape, domain: Domain, counts: Mapping,
+    digests: Mapping | None = None,
 ) -> None:
     marker = {
         "format": _FORMAT,
@@ -454,6 +458,8 @@ def _write_marker(
         "domain": domain.to_json(),
         "splits": counts,
     }
+    if digests is not None:
+        marker["digests"] = digests  # split -> array name -> files.array_digest
     files.save_json(os.path.join(directory, MARKER), marker)
 
 
@@ -550,17 +556,19 @@ def write_flat(
     _check_split_names(splits)
     image_shape = domain.check_image_shape(image_shape)
     with _atomic_directory(path, overwrite, wait) as (path, tmp):
-        counts = {}
+        counts, digests = {}, {}
         for split, episodes in splits.items():
             flat = flat_from_episodes(
                 episodes, image_shape, domain=domain, desc=f"{split} episodes"
             )
             if flat.num_episodes == 0:
                 raise ValueError(f"split {split!r} holds no episodes; a dataset needs at least one")
+            arrays = _flat_arrays(flat)
             with files.open_atomic(os.path.join(tmp, f"flat-{split}.npz"), "wb") as f:
-                np.savez(f, **_flat_arrays(flat))
+                np.savez(f, **arrays)
             counts[split] = {"episodes": flat.num_episodes, "steps": flat.num_steps}
-        _write_marker(tmp, name, "flat", image_shape, domain, counts)
+            digests[split] = {key: files.array_digest(a) for key, a in arrays.items()}
+        _write_marker(tmp, name, "flat", image_shape, domain, counts, digests)
     return path
 
 
@@ -875,16 +883,30 @@ def load_flat(
             f"dataset at {path} has no split {split!r}; it has {sorted(marker['splits'])}"
         )
     file = os.path.join(path, f"flat-{split}.npz")
+    digests = (marker.get("digests") or {}).get(split)
     try:
         with np.load(file, allow_pickle=False) as z:
-            fields = {"state": {k: z[_FLAT_STATE + k] for k in domain.state}, "domain": domain}
-            for f in dataclasses.fields(FlatDataset):
-                if f.name not in fields:
-                    value = z[f.name]
-                    text = value.dtype.kind == "U"
-                    fields[f.name] = tuple(str(v) for v in value) if text else value
+            arrays = {key: z[key] for key in z.files}
+    except (OSError, KeyError, ValueError, TypeError, EOFError, zlib.error,
+            zipfile.BadZipFile) as e:
+        raise ValueError(f"dataset file {file} is corrupt or unreadable: {e}") from e
+    if digests is not None:  # datasets written before digests have none
+        bad = sorted(k for k in digests.keys() | arrays.keys()
+                     if k not in arrays or digests.get(k) != files.array_digest(arrays[k]))
+        if bad:
+            raise ValueError(
+                f"dataset file {file} is corrupt: its arrays {bad[:5]} differ from the sha256 "
+                f"{MARKER} recorded when it was written; regenerate the dataset"
+            )
+    try:
+        fields = {"state": {k: arrays[_FLAT_STATE + k] for k in domain.state}, "domain": domain}
+        for f in dataclasses.fields(FlatDataset):
+            if f.name not in fields:
+                value = arrays[f.name]
+                text = value.dtype.kind == "U"
+                fields[f.name] = tuple(str(v) for v in value) if text else value
         flat = FlatDataset(**fields)
-    except (OSError, KeyError, ValueError, TypeError, zlib.error) as e:
+    except (KeyError, ValueError, TypeError) as e:
         raise ValueError(f"dataset file {file} is corrupt or unreadable: {e}") from e
     expected = marker["splits"][split]
     if (flat.num_episodes, flat.num_steps) != expected or flat.image_shape != marker["image_shape"]:
@@ -1119,7 +1141,7 @@ def sample_goal_policy(
     t is uniform over steps with a successor; h is uniform in [1, min(max_horizon, steps left
     in the episode)], so the goal frame is always a real later frame of the same episode.
     Returns {"image", "goal_image": uint8 [B, ..., H, W, 3], "action": float32 [B, A],
-    "horizon": int32 [B], "state": the domain's state arrays at t}.
+    "horizon": int32 [B], "state": the domain's state arrays at t, "goal_state": at t + h}.
     """
     _check_sampler_args(ds, rng, batch)
     if max_horizon < 1:
@@ -1133,6 +1155,7 @@ def sample_goal_policy(
         "action": ds.action[idx],
         "horizon": horizon.astype(np.int32),
         "state": _state_at(ds, idx),
+        "goal_state": _state_at(ds, idx + horizon),
     }
 
 
@@ -1145,7 +1168,8 @@ def sample_inverse(ds: FlatDataset, rng: np.random.Generator, batch: int, spacin
     model's `frame_stride` steps apart, so an inverse model applied to consecutive plan frames is
     trained with spacing = frame_stride.
     Returns {"image", "next_image": uint8 [B, ..., H, W, 3], "action": float32 [B, A],
-    "state": the domain's state arrays at t, "index": int64 [B] (the global step t)}.
+    "state": the domain's state arrays at t, "goal_state": at t + spacing, "index": int64 [B]
+    (the global step t)}.
     """
     _check_sampler_args(ds, rng, batch)
     if not isinstance(spacing, (int, np.integer)) or spacing < 1:
@@ -1157,6 +1181,7 @@ def sample_inverse(ds: FlatDataset, rng: np.random.Generator, batch: int, spacin
         "next_image": ds.image[idx + spacing],
         "action": actions.mean(axis=1).astype(np.float32),
         "state": _state_at(ds, idx),
+        "goal_state": _state_at(ds, idx + spacing),
         "index": idx,
     }
 

@@ -10,6 +10,8 @@ Every file another process or a later run reads back goes through here:
 - `atomic_directory(path)` builds a directory in a temporary sibling and swaps it in whole, under
   a writer lock, so a reader sees the old directory or the new one and a killed writer leaves
   only a leftover that the next writer removes.
+- `array_digest(array)` is the sha256 that the checkpoints and flat datasets record per array, so
+  a file damaged after it was written is an error when read, not silently different numbers.
 - `load_jsonl(path)` reads a JSON-lines file, skipping lines that do not parse, and cuts a torn
   last line (a run killed mid-append) so that the next append starts a line of its own.
 
@@ -20,12 +22,15 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import hashlib
 import json
 import os
 import shutil
 import sys
 import tempfile
 from collections.abc import Callable, Iterator
+
+import numpy as np
 
 
 class LockedError(RuntimeError):
@@ -128,6 +133,14 @@ def atomic_directory(
         finally:
             if os.path.exists(tmp):
                 shutil.rmtree(tmp)
+
+
+def array_digest(array) -> str:
+    """sha256 hex of a numpy array's dtype, shape and bytes."""
+    array = np.ascontiguousarray(array)
+    h = hashlib.sha256(f"{array.dtype.name} {array.shape} ".encode())
+    h.update(array.tobytes())
+    return h.hexdigest()
 
 
 def save_json(path: str | os.PathLike, obj, indent: int = 1, **dump_kwargs) -> None:

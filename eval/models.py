@@ -43,6 +43,19 @@ class Part:
     tokenizer: Tokenizer | None = None  # the tokenizer its text inputs are encoded with
     # Inverse dynamics: control steps between the two frames it was trained on.
     spacing: int = 1
+    name: str | None = None  # the registry model it is, for errors
+
+    def _finite(self, out, what: str):
+        """`out`, unless it holds a NaN or inf: then FloatingPointError naming the model (an
+        action or clip made of them would be executed or judged as if it meant something)."""
+        if not bool(jnp.all(jnp.isfinite(out))):
+            label = self.name or (f"{self.config.kind} policy" if "kind" in self.config
+                                  else "video")
+            raise FloatingPointError(
+                f"the {label} model's {what} went non-finite (NaN or inf); its params may be "
+                f"damaged: reload or retrain it"
+            )
+        return out
 
     @functools.cached_property
     def _act(self):
@@ -68,11 +81,11 @@ class Part:
         """A goal or inverse policy: images, goal (or next) images [N, H, W, C] and the env's
         observation dict (its state arrays, where the policy reads them) -> actions [N, A] (the
         tabletop's 2 deltas in metres, the kitchen's 14 joint targets)."""
-        return np.asarray(
+        return self._finite(np.asarray(
             self._act(
                 self.params, _float_images(images), _float_images(goal_images), self._state(obs)
             )
-        )
+        ), "actions")
 
     @functools.cached_property
     def _sample(self):
@@ -86,17 +99,19 @@ class Part:
 
     def sample_video(self, key, first_frames, text_tokens, num_steps: int, guidance: float):
         """A video model: first frames f32 [N, H, W, C], tokens [N, L] -> f32 [N, S, H, W, C]."""
-        return self._sample(self.params, key, first_frames, text_tokens, num_steps, guidance)
+        return self._finite(
+            self._sample(self.params, key, first_frames, text_tokens, num_steps, guidance), "clips"
+        )
 
     def act_text(self, images, texts, obs=None) -> np.ndarray:
         """A language policy: images [N, H, W, C], N texts and the env's observation dict (where
         the policy reads its state) -> actions [N, A]."""
         tokens = np.asarray(self.tokenizer.encode(list(texts), self.config.text_len), np.int32)
-        return np.asarray(
+        return self._finite(np.asarray(
             self._act(
                 self.params, _float_images(images), jnp.asarray(tokens), self._state(obs)
             )
-        )
+        ), "actions")
 
 
 def _trained(model: str):
@@ -195,19 +210,19 @@ def random_models(seed: int = 0, size: str = "tiny") -> EvalModels:
     def policy(name, key):
         c = networks[name].model
         c.vocab_size = tokenizer.vocab_size
-        return Part(policy_model.init(c, key), c, tokenizer)
+        return Part(policy_model.init(c, key), c, tokenizer, name=name)
 
     vc = networks.video.model
     vc.text.vocab_size = tokenizer.vocab_size
-    video = Part(video_model.init(vc, k_video), vc, tokenizer)
+    video = Part(video_model.init(vc, k_video), vc, tokenizer, name="video")
     mc = networks.vlm.model
     mc.vocab_size = tokenizer.vocab_size
-    vlm = Part(vlm_model.init(mc, k_vlm), mc)
+    vlm = Part(vlm_model.init(mc, k_vlm), mc, name="vlm")
     goal, language = policy("goal_policy", k_goal), policy("lang_policy", k_text)
     return EvalModels(
         bundle=vlm_bundle(vlm, video, tokenizer),
         goal_policy=goal,
-        inverse=dataclasses.replace(goal, spacing=experiment.frame_stride),
+        inverse=dataclasses.replace(goal, spacing=experiment.frame_stride, name="inverse"),
         lava=language,
         instruction_policy=language,
         unipi=video,
@@ -237,7 +252,9 @@ def load_models(workdir: str) -> EvalModels:
     # Inverse dynamics records the frame spacing it was trained on; the other parts, and an
     # inverse model saved before it recorded one, were trained on consecutive steps.
     parts = {
-        field: Part(t.params, t.config, t.tokenizer, int(t.data.get("inverse_spacing", 1)))
+        field: Part(
+            t.params, t.config, t.tokenizer, int(t.data.get("inverse_spacing", 1)), name=name
+        )
         for field, name in models.items()
         if (t := trained.get(name)) is not None
     }

@@ -377,3 +377,22 @@ def test_a_flat_archive_damaged_at_its_end_is_one_value_error(flat_dataset):
     open(file, "wb").write(raw)
     with pytest.raises(ValueError, match="flat-train.npz is corrupt or unreadable"):
         data.load_flat(flat_dataset, progress=False)
+
+
+def test_a_policy_whose_actions_go_nonfinite_is_refused_by_name():
+    import jax
+
+    import configs
+    from eval.models import Part
+    from vlp_jax.models import policy
+
+    config = configs.network("tiny", "goal_policy")
+    params = policy.init(config, jax.random.PRNGKey(0))
+    images = np.zeros((2, 24, 40, 3), np.uint8)
+    obs = {"effector_translation": np.zeros((2, 2), np.float32),
+           "effector_target": np.zeros((2, 2), np.float32)}
+    good = Part(params, config, name="goal_policy")
+    assert np.all(np.isfinite(good.act_images(images, images, obs)))
+    damaged = Part(jax.tree.map(lambda x: x * jnp.nan, params), config, name="goal_policy")
+    with pytest.raises(FloatingPointError, match="the goal_policy model's actions went non-finite"):
+        damaged.act_images(images, images, obs)

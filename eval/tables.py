@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
@@ -71,17 +72,40 @@ def episode_key(kind: str, method: str, task: str, seed: int, episode: int, sett
     return json.dumps([kind, method, task, int(seed), int(episode), settings], sort_keys=True)
 
 
+# What the summaries read from an episode record, by the kind of its key.
+RESULT_FIELDS = {"execution": ("reward", "success"), "video": ("success",)}
+
+
+def _kind(record: Mapping) -> str:
+    try:
+        return str(json.loads(record["key"])[0])
+    except (ValueError, TypeError, IndexError, KeyError):
+        return "?"
+
+
+def _has_results(record: Mapping) -> bool:
+    return all(field in record for field in RESULT_FIELDS.get(_kind(record), ()))
+
+
 class ResultStore:
     """Per-episode results in a JSONL file; `add` appends and flushes one line per episode.
 
     Unreadable lines are skipped and a torn last line is repaired on opening (see
-    `vlp_jax.files.load_jsonl`). One writer at a time: `python -m eval` holds a lock on OUT."""
+    `vlp_jax.files.load_jsonl`); so is a record without the results its kind's summary reads
+    (`RESULT_FIELDS`), with one line on stderr: its episode counts as not run and runs again.
+    One writer at a time: `python -m eval` holds a lock on OUT."""
 
     def __init__(self, path: str):
         self.path = path
         # A run killed mid-write leaves a torn last line; load_jsonl cuts it, so the next
         # record starts a line of its own instead of being glued to it (and lost).
-        self._records = {r["key"]: r for r in files.load_jsonl(path) if "key" in r}
+        records = [r for r in files.load_jsonl(path) if "key" in r]
+        self._records = {r["key"]: r for r in records if _has_results(r)}
+        incomplete = sum(not _has_results(r) for r in records)
+        if incomplete:
+            print(f"{path}: {incomplete} stored episode(s) lack their results "
+                  f"({', '.join(sorted({_kind(r) for r in records if not _has_results(r)}))}); "
+                  f"they run again", file=sys.stderr)
         os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
 
     def __len__(self) -> int:

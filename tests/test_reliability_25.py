@@ -396,3 +396,21 @@ def test_a_policy_whose_actions_go_nonfinite_is_refused_by_name():
     damaged = Part(jax.tree.map(lambda x: x * jnp.nan, params), config, name="goal_policy")
     with pytest.raises(FloatingPointError, match="the goal_policy model's actions went non-finite"):
         damaged.act_images(images, images, obs)
+
+
+def test_a_stored_episode_without_its_reward_runs_again(tmp_path, capsys):
+    from eval import tables
+
+    path = str(tmp_path / "episodes.jsonl")
+    store = tables.ResultStore(path)
+    key = lambda e: tables.episode_key("execution", "vlp", "make_line", 0, e, {})
+    store.add(key(0), {"reward": 50.0, "success": False})
+    with open(path, "a") as f:
+        f.write(json.dumps({"key": key(1), "success": True}) + "\n")  # no reward
+    store = tables.ResultStore(path)
+    assert "1 stored episode(s) lack their results (execution); they run again" in (
+        capsys.readouterr().err)
+    assert store.has(key(0)) and not store.has(key(1))
+    store.add(key(1), {"reward": 100.0, "success": True})
+    summary = tables.summarize_execution(store.get(key(e)) for e in range(2))
+    assert summary["reward"] == 75.0 and tables.ResultStore(path).has(key(1))

@@ -414,3 +414,50 @@ def test_a_stored_episode_without_its_reward_runs_again(tmp_path, capsys):
     store.add(key(1), {"reward": 100.0, "success": True})
     summary = tables.summarize_execution(store.get(key(e)) for e in range(2))
     assert summary["reward"] == 75.0 and tables.ResultStore(path).has(key(1))
+
+
+# 6. A full disk while writing a dataset is one line naming the dataset.
+
+def test_a_full_disk_writing_a_flat_dataset_names_the_dataset(tmp_path, monkeypatch):
+    import errno
+
+    from test_data import H, W, make_episode
+
+    from vlp_jax import data
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(np, "savez", full)
+    episodes = [make_episode(np.random.default_rng(0), 3, 0)]
+    with pytest.raises(OSError, match=rf"writing the dataset {tmp_path / 'd'} failed "
+                                      r"\(\[Errno 28\] No space left on device\)"):
+        data.write_flat(tmp_path / "d", {"train": episodes}, image_shape=(H, W))
+    assert sorted(os.listdir(tmp_path)) == [".d.lock"]  # no half dataset left behind
+
+
+WRITE_UNDER_A_SIZE_LIMIT = """
+import resource, signal, sys
+import numpy as np
+sys.path.insert(0, sys.argv[2])
+from test_data import H, W, make_episode
+from vlp_jax import data, errors
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails, as on a full disk
+resource.setrlimit(resource.RLIMIT_FSIZE, (20_000, 20_000))
+episodes = [make_episode(np.random.default_rng(0), 8, 0)]
+errors.run_main(lambda argv: data.write_dataset(
+    sys.argv[1], {"train": episodes}, image_shape=(H, W)), prog="write")
+"""
+
+
+def test_a_full_disk_writing_an_rlds_dataset_is_one_line(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-c", WRITE_UNDER_A_SIZE_LIMIT, str(tmp_path / "d"),
+         os.path.join(ROOT, "tests")],
+        capture_output=True, text=True, cwd=ROOT, timeout=120,
+        env={**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": ROOT},
+    )
+    assert proc.returncode == 1, proc.stderr[-2000:]
+    assert "Traceback" not in proc.stderr
+    assert f"write: error: writing the dataset {tmp_path / 'd'} failed" in proc.stderr
+    assert not os.path.exists(tmp_path / "d")

@@ -53,6 +53,7 @@ any, before H. Text stays as Python strings; tokenisation belongs to the trainer
 from __future__ import annotations
 
 import collections.abc
+import contextlib
 import dataclasses
 import functools
 import json
@@ -463,16 +464,30 @@ def _write_marker(
     files.save_json(os.path.join(directory, MARKER), marker)
 
 
+@contextlib.contextmanager
 def _atomic_directory(path: str | os.PathLike, overwrite: bool, wait: bool = False):
     """`files.atomic_directory` for a dataset: (absolute path, temporary sibling) under the
     writer lock `.<basename>.lock`; `path` must pass `check_writable(path, overwrite)` before the
-    work and again before the swap."""
-    return files.atomic_directory(
-        path,
-        what=f"dataset {os.path.abspath(os.fspath(path))}",
-        check=lambda p: check_writable(p, overwrite),
-        wait=wait,
-    )
+    work and again before the swap. A write that fails (a full disk, a file-size limit) is an
+    OSError naming the dataset, also where the array_record writer reports it as a
+    RuntimeError."""
+    path = os.path.abspath(os.fspath(path))
+    try:
+        with files.atomic_directory(
+            path, what=f"dataset {path}", check=lambda p: check_writable(p, overwrite), wait=wait
+        ) as paths:
+            yield paths
+    except (FileExistsError, files.LockedError):
+        raise
+    except OSError as e:
+        raise OSError(f"writing the dataset {path} failed ({e}); nothing was written there, "
+                      f"free some space and run again") from e
+    except RuntimeError as e:
+        reason = (str(e).strip().splitlines() or [""])[0]
+        if "write" not in reason.lower():
+            raise
+        raise OSError(f"writing the dataset {path} failed ({reason[:300]}); nothing was "
+                      f"written there, free some space and run again") from e
 
 
 def write_dataset(

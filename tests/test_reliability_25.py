@@ -461,3 +461,35 @@ def test_a_full_disk_writing_an_rlds_dataset_is_one_line(tmp_path):
     assert "Traceback" not in proc.stderr
     assert f"write: error: writing the dataset {tmp_path / 'd'} failed" in proc.stderr
     assert not os.path.exists(tmp_path / "d")
+
+
+TRAIN_UNDER_A_SIZE_LIMIT = """
+import resource, signal, sys
+import jax, jax.numpy as jnp, numpy as np, ml_collections
+from train import loop
+from vlp_jax import errors
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails, as on a full disk
+resource.setrlimit(resource.RLIMIT_FSIZE, (2000, 2000))
+config = ml_collections.ConfigDict(dict(
+    num_steps=4, batch_size=8, lr=1e-2, warmup_steps=1, weight_decay=0.0, grad_clip=1.0,
+    ema_decay=0.9, log_every=2, eval_every=4, ckpt_every=2, keep_checkpoints=2, seed=0))
+errors.run_main(lambda argv: loop.train_and_evaluate(
+    config, sys.argv[1],
+    init_fn=lambda rng: {"w": jax.random.normal(rng, (4096,))},  # 16 KB: past the limit
+    loss_fn=lambda p, b, rng: (jnp.mean((b["x"] @ p["w"][:4] - 1.0) ** 2), {}),
+    batch_fn=lambda rng, n: {"x": rng.normal(size=(n, 4)).astype(np.float32)}), prog="toy")
+"""
+
+
+def test_a_full_disk_during_a_checkpoint_save_is_one_line(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-c", TRAIN_UNDER_A_SIZE_LIMIT, str(tmp_path / "w")],
+        capture_output=True, text=True, cwd=ROOT, timeout=120,
+        env={**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": ROOT},
+    )
+    lines = [line for line in proc.stderr.replace("\r", "\n").splitlines()
+             if line.strip() and not line.startswith("train:")]
+    assert proc.returncode == 1 and len(lines) == 1, proc.stderr[-3000:]
+    assert lines[0].startswith(
+        f"toy: error: saving a checkpoint in {tmp_path / 'w' / 'checkpoints'} failed "
+        f"(is the disk full?)")

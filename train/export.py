@@ -66,7 +66,7 @@ def export(workdir: str, out: str, dtype: str = "bfloat16") -> list[str]:
                 config=restored.config,
                 extras=restored.extras,
             )
-            manager.wait_until_finished()
+            checkpoint.wait(manager)
             manager.close()
             _drop_commit_markers(os.path.join(tmp, name))
     return trained

@@ -246,7 +246,7 @@ def _raise_if_nonfinite(window: list[dict], last_step: int, manager) -> None:
     bad = np.flatnonzero(~np.isfinite(losses))
     if bad.size:
         step = last_step - len(window) + 1 + int(bad[0])
-        manager.wait_until_finished()  # the last good checkpoint is complete before we report it
+        checkpoint.wait(manager)  # the last good checkpoint is complete before we report it
         raise FloatingPointError(
             f"loss is {losses[bad[0]]} at step {step}; training stopped without saving, so the "
             f"latest checkpoint in {manager.directory} (step {manager.latest_step()}) is intact"
@@ -494,9 +494,11 @@ def _train_and_evaluate(config, workdir, *, init_fn, loss_fn, batch_fn, eval_fn,
             save(state, num_steps)
     finally:
         bar.close()
-        manager.wait_until_finished()
-        manager.close()
-        log.close()
+        try:
+            checkpoint.wait(manager)
+        finally:
+            manager.close()
+            log.close()
 
     final = {"step": num_steps, **train_metrics, **eval_metrics, "compile_s": compile_s}
     if train_s:

@@ -14,7 +14,10 @@ bytes damaged after the save (Orbax stores arrays without a checksum) are an err
 that computes garbage. A checkpoint written before digests existed has none and reads as
 before. Callers never see the key: `Restored.extras` holds only what they saved.
 
-Saves are asynchronous; call `manager.wait_until_finished()` before reading what was written.
+Saves are asynchronous; call `wait(manager)` before reading what was written. A save that fails
+(a full disk) is one `SaveError` naming the directory, raised by `wait` or the next `save`; the
+pages of tracebacks Orbax's background threads log for it are dropped, since the error they
+report is the one raised.
 
 Arrays are written replica by replica: a replicated array goes to disk from one of its copies,
 not split into one slice per device. Orbax's replica-parallel default (on CPU) slices every
@@ -57,6 +60,10 @@ class CheckpointNotFoundError(FileNotFoundError):
 
 class CorruptCheckpointError(RuntimeError):
     """A checkpoint exists but cannot be read back."""
+
+
+class SaveError(OSError):
+    """A checkpoint could not be written (a full disk, a file-size limit, a vanished folder)."""
 
 
 class ConfigMismatchError(ValueError):
@@ -131,6 +138,39 @@ def _save_type_handlers() -> ocp.type_handlers.TypeHandlerRegistry:
     )
 
 
+class _BackgroundSaveErrorFilter(logging.Filter):
+    """Drops the error logs (each with its traceback) of Orbax's background save threads: the
+    failure they report is raised again by `wait` or the next `save`, as one SaveError."""
+
+    _MESSAGES = ("raised an exception", "in background save thread", "Save Finalize thread")
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not (
+            record.levelno >= logging.ERROR
+            and "orbax" in record.pathname
+            and any(m in record.getMessage() for m in self._MESSAGES)
+        )
+
+
+_BACKGROUND_SAVE_ERRORS = _BackgroundSaveErrorFilter()
+
+
+def _save_error(manager: ocp.CheckpointManager, error: Exception) -> SaveError:
+    reason = (str(error).strip().splitlines() or [""])[0][:_REASON_CHARS]
+    return SaveError(
+        f"saving a checkpoint in {manager.directory} failed (is the disk full?): "
+        f"{type(error).__name__}: {reason}"
+    )
+
+
+def wait(manager: ocp.CheckpointManager) -> None:
+    """Blocks until the manager's saves are on disk; a failed one raises SaveError."""
+    try:
+        manager.wait_until_finished()
+    except Exception as e:  # Orbax/tensorstore raise many types for a failed write.
+        raise _save_error(manager, e) from e
+
+
 def make_manager(
     directory: str | os.PathLike, *, max_to_keep: int | None = None
 ) -> ocp.CheckpointManager:
@@ -138,6 +178,7 @@ def make_manager(
 
     Leftovers of saves that were interrupted (a killed process) are removed on creation.
     """
+    logging.getLogger("absl").addFilter(_BACKGROUND_SAVE_ERRORS)  # once: a filter set is a set
     options = ocp.CheckpointManagerOptions(
         max_to_keep=max_to_keep, create=True, cleanup_tmp_directories=True
     )
@@ -188,7 +229,10 @@ def save(
     args = {name: ocp.args.PyTreeSave(tree) for name, tree in state.items()}
     args[CONFIG_ITEM] = ocp.args.JsonSave(_as_json(config, "config"))
     args[EXTRAS_ITEM] = ocp.args.JsonSave(extras)
-    manager.save(int(step), args=ocp.args.Composite(**args), force=True)
+    try:
+        manager.save(int(step), args=ocp.args.Composite(**args), force=True)
+    except Exception as e:  # the previous save's failure surfaces here
+        raise _save_error(manager, e) from e
 
 
 def _reader(directory: str | os.PathLike, items: Iterable[str]) -> ocp.CheckpointManager:

@@ -20,11 +20,13 @@ from configs import common, cpu
 def get_config():
     sizes = cpu.get_config().models
     # The kitchen's goals run to 18 words: 24 tokens leave room for BOS/EOS. The policies read
-    # the 14 joint positions (ACT's observation) and regress each joint target as its offset
-    # from them (so the head's zero holds the arm), up to 1 rad (or the whole gripper range) per
-    # dataset step.
+    # the 14 targets in force (the setpoint, as Language Table's effector target) and the 14
+    # joint positions (ACT's observation), and regress each joint target as its offset from the
+    # targets in force (so the head's zero keeps the setpoint: the env's idle action), up to
+    # 1 rad (or the whole gripper range) per dataset step.
     policy = dict(channels=12, action_dim=14, action_scale=1.0, text_len=24,
-                  state_keys=("joints",), state_dim=14, action_relative=True)
+                  state_keys=("joint_targets", "joints"), state_dim=28, action_relative=True,
+                  aux_keys=("joints",))  # the goal frame's joints, read off its views
     video_eval = dict(num_examples=256, batch_size=64, num_clips=32)
     held_out = dict(num_examples=512, batch_size=128)
 

@@ -11,11 +11,11 @@ def get_config():
     sizes = tiny.get_config().models
     # The kitchen's goals run to 18 words: 24 tokens leave room for BOS/EOS.
     four_views, two_views = dict(channels=12), dict(channels=6, goal_len=24)
-    # The policies read the 14 joint positions (ACT's observation) and regress each joint
-    # target as its offset from them (so the head's zero holds the arm), up to 1 rad (or the
-    # whole gripper range) per dataset step.
+    # The policies read the 14 targets in force (the setpoint) and the 14 joint positions, and
+    # regress each joint target as its offset from the targets in force (configs/aloha_cpu.py).
     policy = dict(channels=12, action_dim=14, action_scale=1.0, text_len=24,
-                  state_keys=("joints",), state_dim=14, action_relative=True)
+                  state_keys=("joint_targets", "joints"), state_dim=28, action_relative=True,
+                  aux_keys=("joints",))  # the goal frame's joints, read off its views
 
     def entry(model, network):
         return sizes[model].to_dict() | dict(model=sizes[model].model.to_dict() | network)

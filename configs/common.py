@@ -60,6 +60,10 @@ NETWORK = {
         state_keys=("effector_translation", "effector_target"),
         state_dim=4,
         action_relative=False,
+        # Training only: a second head reads where the pusher and the blocks are (now and in
+        # the goal frame) off the keypoints, so they learn to find them (see policy.py).
+        aux_keys=("effector_translation", "block_poses"),
+        aux_weight=1.0,
     ),
 }
 

@@ -139,6 +139,9 @@ class KitchenBatchEnv:
         return {
             "image": image,
             "joints": np.asarray(A.joints_from_qpos(self._qpos), np.float32),  # [N, 14]
+            # The targets in force (the last action's, home after a reset): the arms' setpoint,
+            # as the dataset derives it (`data.FlatDataset`).
+            "joint_targets": self._target.copy(),  # [N, 14]
             "object_poses": np.asarray(A.object_poses(self._qpos), np.float32),  # [N, 6, 7]
             "qpos": self._qpos.copy(),  # [N, 58], for the scripted expert
         }

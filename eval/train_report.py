@@ -40,7 +40,8 @@ _COMPARISONS = {
         ("value_mae_steps", "constant_value_mae_steps", False),
     ],
     "policy": [("action_mae_m", "zero_action_mae_m", False),
-               ("action_mae_m", "hold_joints_mae", False)],
+               ("action_mae_m", "hold_joints_mae", False),
+               ("action_mae_m", "hold_targets_mae", False)],
 }
 
 
@@ -67,15 +68,25 @@ def comparisons(model: str, held_out: dict) -> list[dict]:
     return rows
 
 
-def hold_joints_mae(path: str) -> float | None:
-    """Mean |action - joints| over the validation split of a scene whose actions are joint
-    targets (the kitchen): the error of commanding the joints where they are, the trivial baseline
-    of an absolute-target policy. None for a scene without joint state (the tabletop)."""
+def hold_baselines(path: str) -> dict[str, float]:
+    """The trivial baselines of a scene whose actions are joint targets (the kitchen), over its
+    validation split: "hold_joints_mae", mean |action - joints| (command the joints where they
+    are), and "hold_targets_mae", mean |action - joint_targets| (keep the targets in force: the
+    env's idle action, a stronger baseline since the expert's targets move smoothly). Empty for a
+    scene without joint state (the tabletop)."""
     ds = data.load_flat(path, data.EVAL_SPLIT, progress=False)
     joints = ds.state.get("joints")
     if joints is None or joints.shape[1:] != ds.action.shape[1:]:
-        return None
-    return float(np.abs(ds.action - joints).mean())
+        return {}
+    return {
+        "hold_joints_mae": float(np.abs(ds.action - joints).mean()),
+        "hold_targets_mae": float(np.abs(ds.action - ds.state["joint_targets"]).mean()),
+    }
+
+
+def hold_joints_mae(path: str) -> float | None:
+    """hold_baselines(path)["hold_joints_mae"], None for a scene without joint state."""
+    return hold_baselines(path).get("hold_joints_mae")
 
 
 def probe_last_frames(workdir: str, name: str, probe, num_clips: int, seed: int) -> dict:
@@ -160,14 +171,14 @@ def main(argv=None) -> None:
     else:
         print(f"no state probe: it reads tabletop blocks, the data is of {sorted(domains)}")
     experiment = next((e["config"] for e in summary.values() if "config" in e), "cpu")
-    # Once per dataset the policies trained on (None where the scene has no joint state).
-    hold = {path: hold_joints_mae(path) for path in
+    # Once per dataset the policies trained on (none where the scene has no joint state).
+    hold = {path: hold_baselines(path) for path in
             {e["data"] for n, e in summary.items() if _family(n) == "policy" and "data" in e}}
     models = {}
     for name, entry in summary.items():
         held_out = dict(entry["held_out"])
-        if _family(name) == "policy" and hold.get(entry.get("data")) is not None:
-            held_out["hold_joints_mae"] = hold[entry["data"]]
+        if _family(name) == "policy":
+            held_out.update(hold.get(entry.get("data"), {}))
         row = {"held_out": held_out, "steps": entry["steps"], "wall_s": entry["wall_s"],
                "comparisons": comparisons(name, held_out)}
         if _family(name) == "video" and probe is not None:

@@ -786,3 +786,6 @@ def test_an_expert_run_becomes_a_dataset_episode_that_round_trips(tmp_path):
         assert ds.domain == G.DOMAIN and ds.image.shape == (3, 4, 8, 12, 3)
         np.testing.assert_array_equal(ds.image, ep["image"])
         np.testing.assert_array_equal(ds.state["object_poses"], ep["object_poses"])
+        # The targets in force, derived: the joints at the first step, then the last action.
+        np.testing.assert_array_equal(ds.state["joint_targets"][0], ep["joints"][0])
+        np.testing.assert_array_equal(ds.state["joint_targets"][1:], ep["action"][:-1])

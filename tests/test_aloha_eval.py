@@ -37,8 +37,13 @@ def test_kitchen_env_shapes_goals_and_errors(env):
     np.testing.assert_allclose(obs["joints"], np.tile(C.HOME_ACTION, (2, 1)), atol=1e-5)
     idle = env.idle_actions()
     np.testing.assert_allclose(idle, np.tile(C.HOME_ACTION, (2, 1)))
+    np.testing.assert_allclose(obs["joint_targets"], idle)  # the setpoint the policies read
     obs2, r, s = env.step(idle)
     assert r.shape == (2,) and s.shape == (2,)
+    moved = idle.copy()
+    moved[:, 0] += 0.05  # the left waist, well inside its range
+    np.testing.assert_allclose(env.step(moved)[0]["joint_targets"], moved, atol=1e-6)
+    env.reset(3)
     # Holding the targets keeps the arms where they are (within PD sag), not at the joints' zero.
     np.testing.assert_allclose(obs2["joints"], obs["joints"], atol=2e-2)
     # The same seed gives the same layouts; another seed, others.

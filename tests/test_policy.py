@@ -174,3 +174,37 @@ def test_keypoint_policy_reads_where_things_are(adam_on_one_batch):
         losses[arch] = (float(first["loss"]), float(m["loss"]))
     assert losses["keypoints"][1] < 0.1 * losses["keypoints"][0], losses
     assert losses["keypoints"][1] < 0.25 * losses["conv_pool"][1], losses
+
+
+def test_auxiliary_head_learns_where_things_are_and_leaves_act_alone(adam_on_one_batch):
+    """With aux_keys and the trainer's aux_mean / aux_std, a second head regresses the state of
+    the observation and the goal frame (standardised) beside the action; act is unchanged in
+    signature and output shape, a wrong-width target is refused, and without aux_mean the network
+    has no such head."""
+    config = experiments.network("tiny", "goal_policy")
+    assert policy.option(config, "aux_keys")  # every experiment's policies carry one
+    plain = policy.init(config, jax.random.key(0))
+    assert not any(k.startswith("aux_") for k in plain)  # not measured yet: no head
+    rng = np.random.default_rng(0)
+    batch = make_batch(config, rng)
+    widths = {"effector_translation": 2, "block_poses": 24}
+    states = {f: {k: rng.normal(size=(4, w)).astype(np.float32) for k, w in widths.items()}
+              for f in policy.aux_frames(config)}
+    target = policy.aux_targets(config, states)  # [4, 2 * 26]
+    assert target.shape == (4, 52)
+    config.aux_mean = [float(v) for v in target.mean(0)]
+    config.aux_std = [float(v) + 1e-3 for v in target.std(0)]
+    batch["aux_target"] = jnp.asarray(target)
+    params = policy.init(config, jax.random.key(0))
+    assert {"aux_hidden", "aux_out"} <= set(params)
+    params, first, m = adam_on_one_batch(
+        lambda p, r: policy.loss(p, config, batch, r), params, 80
+    )
+    assert m["aux_mse"] < 0.2 * first["aux_mse"], (first, m)
+    assert float(m["loss"]) == pytest.approx(float(m["action_mse"] + m["aux_mse"]), rel=1e-5)
+    u = policy.act(params, config, batch["image"], batch["goal_image"],
+                   policy.stack_state(config, batch))
+    assert u.shape == (4, 2)
+    with pytest.raises(ValueError, match="aux_target: expected"):
+        policy.loss(params, config, {**batch, "aux_target": batch["aux_target"][:, :3]},
+                    jax.random.key(0))

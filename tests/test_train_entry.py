@@ -136,6 +136,12 @@ def test_main_trains_a_baseline_policy_and_writes_the_summary(dataset, workdir):
     assert list(policies) == ["lang_policy_short"]
     model = policies["lang_policy_short"]
     assert model.config.kind == "language" and model.step == STEPS
+    # The trainer measured the auxiliary target (where the pusher and blocks are) and trained
+    # the head that reads it; the held-out report names each part beside its trivial baseline.
+    assert policy.aux_dim(model.config) == 2 + 8 * 3
+    assert {"aux_hidden", "aux_out"} <= set(model.params)
+    assert_finite(entry["held_out"], ["aux_mae_state_block_poses",
+                                      "aux_baseline_mae_state_block_poses"])
     images = np.zeros((2, 24, 40, 3), np.float32)
     tokens = model.tokenizer.encode(tasks.all_instruction_texts()[:2], model.config.text_len)
     state = np.zeros((2, policy.state_dim(model.config)), np.float32)  # pusher, setpoint

@@ -35,8 +35,13 @@ def _sampler(config: ml_collections.ConfigDict, tokenizer):
     kind = config.model.kind
     state_keys = policy.option(config.model, "state_keys")
 
-    def state(b):  # the proprioception the policy reads
-        return {k: b["state"][k] for k in state_keys}
+    aux = bool(policy.option(config.model, "aux_keys"))
+
+    def state(b):  # the proprioception the policy reads, and the auxiliary head's target
+        out = {k: b["state"][k] for k in state_keys}
+        if aux:
+            out["aux_target"] = policy.aux_targets(config.model, b)
+        return out
 
     if kind == "goal":
         def sample(ds, rng, batch_size):
@@ -80,6 +85,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
         config.data.inverse_spacing = int(config.data.frame_stride)
     model_config = config.model
     state_keys = policy.option(model_config, "state_keys")
+    if policy.option(model_config, "aux_keys") and not policy.option(model_config, "aux_mean"):
+        _measure_aux(config, train)
     sample = _sampler(config, tokenizer)
     image_keys = ("image",) if model_config.kind == "language" else ("image", "goal_image")
     condition = "text" if model_config.kind == "language" else "goal_image"
@@ -112,12 +119,60 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
             "zero_action_mae_m": float(np.mean(np.abs(target))),
         }
 
+    if policy.option(model_config, "aux_keys"):
+        def aux_eval(params, ema_params, step):
+            out = eval_fn(params, ema_params, step)
+            mean = np.asarray(policy.option(model_config, "aux_mean"))
+            std = np.asarray(policy.option(model_config, "aux_std"))
+            errs = []
+            for c in common.chunks({k: held[k] for k in (*inputs, "action", "aux_target")},
+                                   config.eval.batch_size):
+                _, aux_pred = aux_apply(ema_params, c)
+                errs.append(np.abs(np.asarray(aux_pred) * std + mean - c["aux_target"]))
+            err = np.concatenate(errs)  # [N, aux_dim], unstandardised
+            base = np.abs(held["aux_target"] - mean)  # the trivial baseline: the training mean
+            start = 0
+            for frame in policy.aux_frames(model_config):
+                for key in policy.option(model_config, "aux_keys"):
+                    width = int(np.prod(np.shape(val.state[key])[1:]))
+                    cols = slice(start, start + width)
+                    out[f"aux_mae_{frame}_{key}"] = float(err[:, cols].mean())
+                    out[f"aux_baseline_mae_{frame}_{key}"] = float(base[:, cols].mean())
+                    start += width
+            return out
+
+        @jax.jit
+        def aux_apply(params, batch):
+            batch = common.to_float(batch, image_keys)
+            state = policy.stack_state(model_config, batch)
+            return policy.Policy(model_config).apply(
+                {"params": params}, batch["image"], batch[condition], state, aux=True
+            )
+
+        evaluate = aux_eval
+    else:
+        evaluate = eval_fn
+
     return loop.train_and_evaluate(
         config,
         workdir,
         init_fn=lambda rng: policy.init(model_config, rng),
         loss_fn=loss_fn,
         batch_fn=lambda rng, batch_size: sample(train, rng, batch_size),
-        eval_fn=eval_fn,
+        eval_fn=evaluate,
         extras=common.extras(tokenizer),
     )
+
+
+def _measure_aux(config: ml_collections.ConfigDict, train, count: int = 4096) -> None:
+    """Sets config.model.aux_mean / aux_std: per value of the auxiliary target over `count`
+    training examples (a floor of 1e-3 keeps constant values finite)."""
+    sample = _sampler(config, tokenizer=None)
+    if config.model.kind == "language":  # the target needs no text: sample the states only
+        b = data.sample_goal_policy(train, np.random.default_rng((config.seed, 7)), count, 1)
+        target = policy.aux_targets(config.model, b)
+    else:
+        target = sample(train, np.random.default_rng((config.seed, 7)), count)["aux_target"]
+    with config.unlocked():
+        config.model.aux_mean = [float(v) for v in target.mean(axis=0)]
+        config.model.aux_std = [float(max(v, 1e-3)) for v in target.std(axis=0)]

@@ -860,6 +860,22 @@ class FlatDataset:
     goals: tuple[str, ...]  # unique goal strings, in order of first appearance
     domain: Domain
 
+    def __post_init__(self):
+        # A scene whose actions are joint targets (the kitchen; its "joints" state has the
+        # action's shape) gets the targets in force before each step as a derived state array,
+        # "joint_targets": the episode's previous action, and the joints at its first step (the
+        # arms start at rest on their targets). The tabletop's analogue, the pusher's setpoint,
+        # is recorded; `KitchenBatchEnv` observes the same values.
+        joints = self.state.get("joints")
+        if (joints is not None and "joint_targets" not in self.state
+                and joints.shape[1:] == self.action.shape[1:]):
+            steps = np.arange(len(joints))
+            first = np.asarray(self.step_index) == 0
+            previous = np.where(first, 0, steps - 1)
+            self.state["joint_targets"] = np.where(
+                first[:, None], joints, self.action[previous]
+            ).astype(np.float32)
+
     @property
     def num_steps(self) -> int:
         return int(self.image.shape[0])

@@ -34,6 +34,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import ml_collections
+import numpy as np
 
 from vlp_jax.models import layers
 from vlp_jax.text import BOS
@@ -55,6 +56,16 @@ OPTIONAL_KEYS = layers.OPTIONAL_KEYS | {
     "state_keys": (),  # proprioception the policy reads, by dataset / observation key
     "state_dim": 0,  # their total size
     "action_relative": False,  # regress the action as an offset from the state
+    # Auxiliary targets ("keypoints"): state arrays, by dataset key, that a second head reads off
+    # the keypoints during training only -- of the observation and, for the goal and inverse
+    # kinds, of the goal frame too (where the pusher and the blocks are now and in the plan).
+    # Standardised by `aux_mean` / `aux_std` (per value; `train.policy` measures them on the
+    # training split before it builds the network), weighted by `aux_weight` beside the action
+    # loss. Without `aux_mean` the network has no auxiliary head and the loss is the action's.
+    "aux_keys": (),
+    "aux_weight": 1.0,
+    "aux_mean": (),
+    "aux_std": (),
 }
 ARCHS = ("keypoints", "conv_pool")
 
@@ -62,7 +73,7 @@ ARCHS = ("keypoints", "conv_pool")
 def option(config, key: str):
     """config[key], or what omitting it means (OPTIONAL_KEYS)."""
     value = config.get(key, OPTIONAL_KEYS[key])
-    return tuple(value) if key == "state_keys" else value
+    return tuple(value) if key in ("state_keys", "aux_keys", "aux_mean", "aux_std") else value
 
 
 def required_keys(config: ml_collections.ConfigDict) -> set[str]:
@@ -78,10 +89,10 @@ class Policy(nn.Module):
     config: ml_collections.ConfigDict
 
     @nn.compact
-    def __call__(self, images, condition, state=None, train: bool = False):
+    def __call__(self, images, condition, state=None, train: bool = False, aux: bool = False):
         c = self.config
         if option(c, "arch") == "keypoints":
-            return self._keypoints(images, condition, state, train)
+            return self._keypoints(images, condition, state, train, aux)
         if c.kind == "language":
             obs, _ = layers.ImageEncoder(
                 c.width,
@@ -125,7 +136,7 @@ class Policy(nn.Module):
         h = nn.gelu(nn.Dense(c.width * c.mlp_ratio)(pooled))
         return jnp.tanh(nn.Dense(c.action_dim)(h))  # [B, action_dim]
 
-    def _keypoints(self, images, condition, state, train):
+    def _keypoints(self, images, condition, state, train, aux=False):
         c = self.config
         b, h, w, _ = images.shape
         if c.kind == "language":
@@ -161,7 +172,38 @@ class Policy(nn.Module):
         hidden = jnp.concatenate(features, axis=-1)
         for _ in range(2):
             hidden = nn.gelu(nn.Dense(c.width * c.mlp_ratio)(hidden))
-        return jnp.tanh(nn.Dense(c.action_dim)(hidden))  # [B, action_dim]
+        action = jnp.tanh(nn.Dense(c.action_dim)(hidden))  # [B, action_dim]
+        if not aux_dim(c):
+            return (action, None) if aux else action
+        # Built in every mode so init creates its params; only the loss reads it.
+        where = jnp.concatenate(features[:2], axis=-1)
+        a = nn.gelu(nn.Dense(c.width * c.mlp_ratio, name="aux_hidden")(where))
+        aux_pred = nn.Dense(aux_dim(c), name="aux_out")(a)  # [B, aux_dim]
+        return (action, aux_pred) if aux else action
+
+
+def aux_dim(config) -> int:
+    """Size of the auxiliary head's output: len(aux_mean) (0 without aux_keys or before the
+    trainer measured aux_mean)."""
+    return len(option(config, "aux_mean")) if option(config, "aux_keys") else 0
+
+
+def aux_frames(config) -> tuple[str, ...]:
+    """Which frames the auxiliary head describes, in output order: the observation's state
+    ("state") and, for the goal and inverse kinds, the goal frame's ("goal_state")."""
+    return ("state",) if config.kind == "language" else ("state", "goal_state")
+
+
+def aux_targets(config, states: dict) -> np.ndarray:
+    """The auxiliary head's target f32 [B, aux_dim'] (numpy, unstandardised; a batch's
+    "aux_target"): for each frame of `aux_frames` (a dict of state arrays in `states`), the
+    `aux_keys` arrays flattened per example."""
+    parts = []
+    for frame in aux_frames(config):
+        for key in option(config, "aux_keys"):
+            value = np.asarray(states[frame][key], np.float32)
+            parts.append(value.reshape(value.shape[0], -1))
+    return np.concatenate(parts, axis=-1)
 
 
 def _condition_key(config) -> str:
@@ -206,6 +248,14 @@ def _check_inputs(config, images, condition, state=None) -> int:
             f"action_relative needs a state of at least action_dim={config.action_dim} values "
             f"(state_keys {list(option(config, 'state_keys'))}, state_dim {state_dim(config)})"
         )
+    if aux_dim(config):
+        if option(config, "arch") != "keypoints":
+            raise ValueError("aux_keys needs arch='keypoints'")
+        if len(option(config, "aux_mean")) != len(option(config, "aux_std")):
+            raise ValueError(
+                f"aux_mean and aux_std must have one length; got {len(option(config, 'aux_mean'))}"
+                f" and {len(option(config, 'aux_std'))}"
+            )
     c = layers.channels(config)
     layers.check_images(images, config.image_size, "image", c)
     if config.kind == "language":
@@ -271,15 +321,38 @@ def loss(params, config, batch, rng, train: bool = True):
         raise ValueError(
             f"action: expected [B, {config.action_dim}], got shape {jnp.shape(action)}"
         )
-    pred = _apply(params, config, batch["image"], batch[cond_key], state, train, rng)
+    if aux_dim(config):
+        pred, aux_pred = Policy(config).apply(
+            {"params": params}, batch["image"], batch[cond_key], state, train=train, aux=True,
+            rngs={"dropout": rng} if train else {},
+        )
+    else:
+        pred = _apply(params, config, batch["image"], batch[cond_key], state, train, rng)
+        aux_pred = None
     offset = action.astype(jnp.float32) - origin(config, state)
     target = jnp.clip(offset / config.action_scale, -1.0, 1.0)
     mse = jnp.mean((pred - target) ** 2)
     metrics = {
-        "loss": mse,
+        "action_mse": mse,
         "action_mae_m": jnp.mean(jnp.abs(pred - target)) * config.action_scale,
     }
-    return mse, metrics
+    total = mse
+    if aux_pred is not None:
+        layers.check_keys(
+            batch, ("aux_target",), f"batch for a {config.kind!r} policy with aux_keys"
+        )
+        mean = jnp.asarray(option(config, "aux_mean"), jnp.float32)
+        std = jnp.asarray(option(config, "aux_std"), jnp.float32)
+        if jnp.shape(batch["aux_target"])[-1] != aux_dim(config):
+            raise ValueError(
+                f"aux_target: expected [B, {aux_dim(config)}], got {jnp.shape(batch['aux_target'])}"
+            )
+        aux_target = (batch["aux_target"] - mean) / std
+        aux_mse = jnp.mean((aux_pred - aux_target) ** 2)
+        metrics["aux_mse"] = aux_mse
+        total = mse + option(config, "aux_weight") * aux_mse
+    metrics["loss"] = total
+    return total, metrics
 
 
 def act(params, config, image, goal_image_or_tokens, state=None) -> jax.Array:

@@ -62,8 +62,11 @@ demo: $(STAMP)
 demo-expert: $(STAMP)
 	$(PY) -m envs.demo --data data/tiny --out results/demo
 
+# The suite runs in TEST_WORKERS processes (whole test files per process: their fixtures are built
+# once); CI has 2 cores. TEST_WORKERS=0 runs it in this process.
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=15 tests
 
 test-fast: $(STAMP)
 	$(PY) -m pytest -m "not slow" -q tests

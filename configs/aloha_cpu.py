@@ -23,10 +23,12 @@ def get_config():
     # the 14 targets in force (the setpoint, as Language Table's effector target) and the 14
     # joint positions (ACT's observation), and regress each joint target as its offset from the
     # targets in force (so the head's zero keeps the setpoint: the env's idle action), up to
-    # 1 rad (or the whole gripper range) per dataset step.
-    policy = dict(channels=12, action_dim=14, action_scale=1.0, text_len=24,
+    # 0.4 rad (0.4 of the gripper's range) per dataset step: 99.9% of the expert's changes.
+    policy = dict(channels=12, action_dim=14, action_scale=0.4, text_len=24,
                   state_keys=("joint_targets", "joints"), state_dim=28, action_relative=True,
-                  aux_keys=("joints",))  # the goal frame's joints, read off its views
+                  # The goal frame's joints, read off its views; weighted so that the action's
+                  # loss (offsets of a few hundredths of a radian) is not drowned by it.
+                  aux_keys=("joints",), aux_weight=0.05)
     video_eval = dict(num_examples=256, batch_size=64, num_clips=32)
     held_out = dict(num_examples=512, batch_size=128)
 

@@ -13,9 +13,11 @@ def get_config():
     four_views, two_views = dict(channels=12), dict(channels=6, goal_len=24)
     # The policies read the 14 targets in force (the setpoint) and the 14 joint positions, and
     # regress each joint target as its offset from the targets in force (configs/aloha_cpu.py).
-    policy = dict(channels=12, action_dim=14, action_scale=1.0, text_len=24,
+    policy = dict(channels=12, action_dim=14, action_scale=0.4, text_len=24,
                   state_keys=("joint_targets", "joints"), state_dim=28, action_relative=True,
-                  aux_keys=("joints",))  # the goal frame's joints, read off its views
+                  # The goal frame's joints, read off its views; weighted so that the action's
+                  # loss (offsets of a few hundredths of a radian) is not drowned by it.
+                  aux_keys=("joints",), aux_weight=0.05)
 
     def entry(model, network):
         return sizes[model].to_dict() | dict(model=sizes[model].model.to_dict() | network)

@@ -29,7 +29,7 @@ def test_every_experiment_builds_and_keys_each_network_as_its_module_reads_it(na
 def test_the_config_file_reproduces_the_shipped_bundle(name):
     """bundles/cpu was trained before the configs became files, bundles/aloha_cpu after: their
     saved network configs are what configs/<name>.py builds (the tokenizer sets the vocabulary
-    sizes)."""
+    sizes; the policies' trainer measures their auxiliary targets' statistics)."""
     for model in ("video", "vlm", "goal_policy"):
         saved = bundle.load_model(f"bundles/{name}", model).config.to_dict()
         code = experiments.network(name, model).to_dict()
@@ -37,6 +37,8 @@ def test_the_config_file_reproduces_the_shipped_bundle(name):
             saved["text"].pop("vocab_size"), code["text"].pop("vocab_size")
         else:
             saved.pop("vocab_size"), code.pop("vocab_size")
+            # Measured by the trainer on the training split, not written in the config file.
+            saved.pop("aux_mean", None), saved.pop("aux_std", None)
         assert saved == code, model
 
 

@@ -106,7 +106,11 @@ def add_model_args(p: argparse.ArgumentParser, workdir_help: str, random_help: s
         action="store_true",
         help=f"untrained {random_help} (tests the machinery, not the method)",
     )
-    p.add_argument("--out", default="results")
+    p.add_argument(
+        "--out", default="workdirs/results",
+        help="folder of the tables, episodes and GIFs (default workdirs/results: never the shipped "
+        "results/, which `make eval` names)",
+    )
 
 
 def parse_args(argv=None) -> argparse.Namespace:

@@ -236,6 +236,14 @@ def test_judge_refuses_negative_steps_and_defaults_away_from_the_shipped_judge(t
     assert open(os.path.join(ROOT, "results", "judge.npz"), "rb").read() == shipped
 
 
+def test_the_evaluation_defaults_away_from_the_shipped_tables():
+    from eval.__main__ import parse_args
+
+    assert parse_args(["--random-models"]).out == "workdirs/results"
+    code, out, _ = cli("eval", "--help")
+    assert code == 0 and "never the shipped results/" in " ".join(out.split())
+
+
 @pytest.mark.parametrize("override, message", [
     ("--config.lr=-0.001", "config.lr must be a finite number > 0, got -0.001"),
     ("--config.seed=-1", r"config.seed must be in \[0, 4294967295\]"),

@@ -60,10 +60,11 @@ NETWORK = {
         state_keys=("effector_translation", "effector_target"),
         state_dim=4,
         action_relative=False,
-        # Training only: a second head reads where the pusher and the blocks are (now and in
-        # the goal frame) off the keypoints, so they learn to find them (see policy.py).
-        aux_keys=("effector_translation", "block_poses"),
-        aux_weight=1.0,
+        # No auxiliary head on the tabletop (aux_keys absent): reading the pusher's and blocks'
+        # state off the keypoints beside the action (aux_keys=("effector_translation",
+        # "block_poses"), aux_weight=1.0, 3000 steps) left the goal policy's held-out action
+        # error at 1.07 cm against 0.985 cm without (README, "Executors"). The kitchen's
+        # policies use one (configs/aloha_cpu.py).
     ),
 }
 

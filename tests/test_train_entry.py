@@ -136,12 +136,8 @@ def test_main_trains_a_baseline_policy_and_writes_the_summary(dataset, workdir):
     assert list(policies) == ["lang_policy_short"]
     model = policies["lang_policy_short"]
     assert model.config.kind == "language" and model.step == STEPS
-    # The trainer measured the auxiliary target (where the pusher and blocks are) and trained
-    # the head that reads it; the held-out report names each part beside its trivial baseline.
-    assert policy.aux_dim(model.config) == 2 + 8 * 3
-    assert {"aux_hidden", "aux_out"} <= set(model.params)
-    assert_finite(entry["held_out"], ["aux_mae_state_block_poses",
-                                      "aux_baseline_mae_state_block_poses"])
+    # The tabletop's policies train without the auxiliary head (configs/common.py says why).
+    assert policy.aux_dim(model.config) == 0 and not {"aux_hidden", "aux_out"} & set(model.params)
     images = np.zeros((2, 24, 40, 3), np.float32)
     tokens = model.tokenizer.encode(tasks.all_instruction_texts()[:2], model.config.text_len)
     state = np.zeros((2, policy.state_dim(model.config)), np.float32)  # pusher, setpoint
@@ -325,8 +321,16 @@ def test_every_family_trains_on_four_view_frames(tmp_path):
         if "action_dim" in c.model:  # the kitchen's policies: 14 joint targets from the joints
             c.model.action_dim, c.model.action_scale = 14, 1.0
             c.model.state_keys, c.model.state_dim, c.model.action_relative = ("joints",), 14, True
+            c.model.aux_keys = ("joints",)  # the trainer measures the target's statistics
         final = trainer.train_and_evaluate(c, str(tmp_path / "w" / model))
         assert final["step"] == STEPS and all(np.isfinite(v) for v in final.values()), model
+        if "action_dim" in c.model:  # the head read the joints off the views, beside a baseline
+            frames = ("state", "goal_state") if model == "goal_policy" else ("state",)
+            for frame in frames:
+                assert f"eval/aux_mae_{frame}_joints" in final, final
+                assert f"eval/aux_baseline_mae_{frame}_joints" in final, final
+            saved = bundle.load_model(str(tmp_path / "w"), model)
+            assert policy.aux_dim(saved.config) == 14 * len(frames)
     wrong = tiny("goal_policy", path)
     with pytest.raises(ValueError, match="12-channel frames .* reads 3"):
         policy_train.train_and_evaluate(wrong, str(tmp_path / "w" / "wrong"))

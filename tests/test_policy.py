@@ -114,7 +114,7 @@ def test_bad_inputs_raise():
 def test_a_four_view_bimanual_policy(kind):
     """The bimanual scene: 12-channel observations and goal images (4 views), 14-dim actions."""
     config = experiments.network("aloha_tiny", MODEL[kind])
-    assert (config.channels, config.action_dim, config.state_dim) == (12, 14, 14)
+    assert (config.channels, config.action_dim, config.state_dim) == (12, 14, 28)  # setpoint, joints
     assert config.action_relative
     rng = np.random.default_rng(0)
     x = jnp.asarray(rng.random((2, 24, 40, 12)), jnp.float32)  # [B, H, W, 12]

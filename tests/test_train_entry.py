@@ -369,4 +369,7 @@ def test_train_report_of_a_kitchen_workdir_compares_without_the_block_probe(tmp_
     ds = data.load_flat(path, data.EVAL_SPLIT, progress=False)
     assert hold == pytest.approx(np.abs(ds.action - ds.state["joints"]).mean())
     assert hold > 0.5
-    assert beats == {"video": [False, False], "goal_policy": [True, True]}
+    # Keeping the targets in force (the previous action, also a random draw) errs as much.
+    targets = models["goal_policy"]["held_out"]["hold_targets_mae"]
+    assert targets == pytest.approx(np.abs(ds.action - ds.state["joint_targets"]).mean())
+    assert beats == {"video": [False, False], "goal_policy": [True, True, True]}

@@ -114,7 +114,7 @@ def test_bad_inputs_raise():
 def test_a_four_view_bimanual_policy(kind):
     """The bimanual scene: 12-channel observations and goal images (4 views), 14-dim actions."""
     config = experiments.network("aloha_tiny", MODEL[kind])
-    assert (config.channels, config.action_dim, config.state_dim) == (12, 14, 28)  # setpoint, joints
+    assert (config.channels, config.action_dim, config.state_dim) == (12, 14, 28)
     assert config.action_relative
     rng = np.random.default_rng(0)
     x = jnp.asarray(rng.random((2, 24, 40, 12)), jnp.float32)  # [B, H, W, 12]
@@ -128,16 +128,18 @@ def test_a_four_view_bimanual_policy(kind):
         batch = {"image": x, "goal_image": cond}
     batch["action"] = jnp.asarray(rng.uniform(-0.2, 0.2, (2, 14)), jnp.float32)  # [B, 14]
     batch["joints"] = jnp.asarray(rng.uniform(-1.0, 1.0, (2, 14)), jnp.float32)  # [B, 14]
+    batch["joint_targets"] = batch["joints"] + 0.01  # the targets in force, [B, 14]
     params = policy.init(config, jax.random.key(0))
     value, metrics = jax.jit(lambda p: policy.loss(p, config, batch, jax.random.key(1)))(params)
     assert value.shape == () and np.isfinite(value) and np.isfinite(metrics["action_mae_m"])
-    state = batch["joints"]
+    state = policy.stack_state(config, batch)  # [B, 28]: targets in force, then joints
     u = jax.jit(lambda p, x, c, s: policy.act(p, config, x, c, s))(params, x, cond, state)
-    # Joint targets are offsets from the joints, at most action_scale away.
-    assert u.shape == (2, 14) and (jnp.abs(u - state) <= config.action_scale + 1e-6).all()
-    # The head's zero holds the arm where it is.
+    # Joint targets are offsets from the targets in force, at most action_scale away.
+    held = batch["joint_targets"]
+    assert u.shape == (2, 14) and (jnp.abs(u - held) <= config.action_scale + 1e-6).all()
+    # The head's zero keeps the targets in force (the arm's setpoint).
     zero = _zero_head(params)
-    np.testing.assert_allclose(policy.act(zero, config, x, cond, state), state, atol=1e-6)
+    np.testing.assert_allclose(policy.act(zero, config, x, cond, state), held, atol=1e-6)
     with pytest.raises(ValueError, match=r"image: expected shape \[B, 24, 40, 12\]"):
         policy.act(params, config, x[..., :3], cond, state)
 

@@ -97,6 +97,8 @@ def main(argv=None) -> dict:
         raise ValueError(
             f"--spacings must be >= 1 and 0 < --cap <= 0.1; got {args.spacings}, {args.cap}"
         )
+    from train.common import device_description
+
     chunk = args.frames * args.stride
     loop = LoopConfig(max_steps=args.max_steps, frames_per_plan=args.frames,
                       calls_per_frame=args.stride)
@@ -105,7 +107,7 @@ def main(argv=None) -> dict:
     out = {"rows": {}, "_meta": {
         "command": "python -m eval.waypoints " + " ".join(sys.argv[1:] if argv is None else argv),
         "reset_seed": RESET_SEED, "seed": args.seed, "replan_every": chunk,
-        "max_steps": args.max_steps, "cap_m": args.cap, "hardware": _hardware(),
+        "max_steps": args.max_steps, "cap_m": args.cap, "hardware": device_description(),
     }}
     envs = {task: BatchEnv(task, args.episodes, "cpu", (24, 40), held_out_goals=True)
             for task in T.TASKS}
@@ -126,12 +128,6 @@ def main(argv=None) -> dict:
         save_json(args.out, out)
         print(f"wrote {args.out}")
     return out
-
-
-def _hardware() -> str:
-    from train.common import device_description
-
-    return device_description()
 
 
 if __name__ == "__main__":

@@ -184,7 +184,9 @@ def test_auxiliary_head_learns_where_things_are_and_leaves_act_alone(adam_on_one
     signature and output shape, a wrong-width target is refused, and without aux_mean the network
     has no such head."""
     config = experiments.network("tiny", "goal_policy")
-    assert policy.option(config, "aux_keys")  # every experiment's policies carry one
+    assert not policy.option(config, "aux_keys")  # the tabletop ships without one (configs/common.py)
+    assert policy.aux_dim(config) == 0
+    config.aux_keys = ("effector_translation", "block_poses")  # the ablation's setting
     plain = policy.init(config, jax.random.key(0))
     assert not any(k.startswith("aux_") for k in plain)  # not measured yet: no head
     rng = np.random.default_rng(0)

@@ -33,8 +33,10 @@ def get_config():
     # The goal policy and inverse dynamics: their convs find the pusher late, so they train longer.
     low_level = dict(num_steps=1200, batch_size=64, lr=1e-3, warmup_steps=50, ema_decay=0.99,
                      ckpt_every=400, model=policy_net, eval=held_out)
-    language = dict(num_steps=600, batch_size=64, lr=1e-3, warmup_steps=50, ema_decay=0.99,
-                    ckpt_every=250, model=policy_net, eval=held_out)
+    # The language policies: at 600 steps they beat the mean action by only 14% / 17% (issue 20
+    # asks 20%); they read the instruction's block and place off the text, so they train longer.
+    language = dict(num_steps=1800, batch_size=64, lr=1e-3, warmup_steps=50, ema_decay=0.99,
+                    ckpt_every=300, model=policy_net, eval=held_out)
     return common.experiment(
         name="cpu",
         hardware="a 2-core x86-64 CPU, no GPU",

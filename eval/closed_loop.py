@@ -144,15 +144,19 @@ def video_chunk(video, goal_policy, inverse, config: LoopConfig, text=None) -> C
             )
         frame_of_step = 1 + steps // c
         # Once per plan frame, on the frame pair (k - 1, k) and the state the world is in when
-        # that frame's steps begin (the state of frame k - 1 when the execution keeps pace), then
-        # repeated: the mean action over the frame's `spacing` steps, as it was trained.
+        # that frame's steps begin (the state of frame k - 1 when the execution keeps pace): the
+        # mean action over the frame's `spacing` steps, repeated, as it was trained -- or, for a
+        # model that predicts the chunk of those `spacing` actions, each in turn.
         held = {}
+        chunked = getattr(inverse, "chunk", 1) > 1
 
         def act(i, obs):
             f = int(frame_of_step[i])
             if f not in held:
-                held[f] = inverse.act_images(video[:, f - 1], video[:, f], obs)
-            return held[f]
+                held[f] = (inverse.act_chunk_images if chunked else inverse.act_images)(
+                    video[:, f - 1], video[:, f], obs
+                )  # [N, spacing, A] or [N, A]
+            return held[f][:, i % c] if chunked else held[f]
     return Chunk(k * c, act, video=video, frame_of_step=frame_of_step, text=text)
 
 

@@ -84,19 +84,30 @@ def measure(models, ds: data.FlatDataset, frame_stride: int, num_pairs: int, see
     if part is not None:
         rng = np.random.default_rng((seed, 0))
         b = data.sample_inverse(ds, rng, num_pairs, part.spacing)
-        pred = _batched(part, b["image"], b["next_image"], b["state"])
-        rows[f"inverse, frames {part.spacing} steps apart"] = compare(
-            _motion(pred, b["state"]), _motion(b["action"], b["state"])
-        )
+        if getattr(part, "chunk", 1) > 1:  # each action of its chunk against the expert's
+            pred = _batched(part, b["image"], b["next_image"], b["state"], chunk=True)
+            k = pred.shape[1]
+            state = {key: np.repeat(v, k, axis=0) for key, v in b["state"].items()}
+            flat = lambda a: a.reshape(-1, a.shape[-1])  # [N * k, A]
+            rows[f"inverse, chunk of the {k} actions between frames {part.spacing} steps apart"] = (
+                compare(_motion(flat(pred), state), _motion(flat(b["actions"]), state))
+            )
+        else:
+            pred = _batched(part, b["image"], b["next_image"], b["state"])
+            rows[f"inverse, frames {part.spacing} steps apart"] = compare(
+                _motion(pred, b["state"]), _motion(b["action"], b["state"])
+            )
     return rows
 
 
-def _batched(part, images, goals, state, size: int = 256) -> np.ndarray:
-    """part.act_images over chunks of `size` pairs -> actions [N, A]."""
+def _batched(part, images, goals, state, size: int = 256, chunk: bool = False) -> np.ndarray:
+    """part.act_images (with chunk: act_chunk_images) over `size` pairs at a time -> actions
+    [N, A] ([N, chunk, A])."""
+    fn = part.act_chunk_images if chunk else part.act_images
     out = []
     for s in range(0, len(images), size):
         i = slice(s, s + size)
-        out.append(part.act_images(images[i], goals[i], {k: v[i] for k, v in state.items()}))
+        out.append(fn(images[i], goals[i], {k: v[i] for k, v in state.items()}))
     return np.concatenate(out)
 
 

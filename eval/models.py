@@ -57,14 +57,16 @@ class Part:
             )
         return out
 
+    def _jit_policy(self, fn):
+        """fn(params, config, image, condition, state) jitted with this part's config."""
+        config = self.config
+        return jax.jit(lambda params, image, condition, state: fn(
+            params, config, image, condition, state
+        ))
+
     @functools.cached_property
     def _act(self):
-        config = self.config
-        return jax.jit(
-            lambda params, image, condition, state: policy_model.act(
-                params, config, image, condition, state
-            )
-        )
+        return self._jit_policy(policy_model.act)
 
     def _state(self, obs):
         """The proprioception the policy reads, from the env's observation dict (or None)."""
@@ -76,6 +78,24 @@ class Part:
                 f"{list(policy_model.option(self.config, 'state_keys'))}; pass the observation"
             )
         return policy_model.stack_state(self.config, obs)
+
+    @property
+    def chunk(self) -> int:
+        """Actions the policy predicts per call (1, or an action chunk's length)."""
+        return int(policy_model.option(self.config, "chunk"))
+
+    @functools.cached_property
+    def _act_chunk(self):
+        return self._jit_policy(policy_model.act_chunk)
+
+    def act_chunk_images(self, images, goal_images, obs=None) -> np.ndarray:
+        """As `act_images`, every action of the policy's chunk: [N, chunk, A] (chunk 1 too)."""
+        out = self._finite(np.asarray(
+            self._act_chunk(
+                self.params, _float_images(images), _float_images(goal_images), self._state(obs)
+            )
+        ), "actions")
+        return out if self.chunk > 1 else out[:, None]
 
     def act_images(self, images, goal_images, obs=None) -> np.ndarray:
         """A goal or inverse policy: images, goal (or next) images [N, H, W, C] and the env's

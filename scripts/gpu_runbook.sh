@@ -202,6 +202,7 @@ CPU_POLICY_BATCH=${CPU_POLICY_BATCH:-512}
 CPU_VIDEO_ARGS=${CPU_VIDEO_ARGS:-"--config.lr=7e-4 --config.warmup_steps=200"}
 CPU_POLICY_ARGS=${CPU_POLICY_ARGS:-"--config.lr=1e-3"}
 CPU_PROBE_STEPS=${CPU_PROBE_STEPS:-40}
+CPU_MIN_STEPS=${CPU_MIN_STEPS:-50}                    # the fewest steps a model trains
 CPU_REPORT_ARGS=${CPU_REPORT_ARGS:-"--probe results/judge.npz"}
 CPU_BUNDLE=${CPU_BUNDLE:-bundles/cpu}                 # cpu3: a tracked (carried) bundle
 CPU_TABLE_ARGS=${CPU_TABLE_ARGS:-"--episodes 50 --num-envs 50 --gifs 0
@@ -216,7 +217,8 @@ fill() {  # MODEL SECONDS BATCH ARGS...: probe, then train MODEL to fill SECONDS
   $RUN -m train --model "$model" --config "$CPU_CONFIG" --workdir "$probe" --data "$DATA" "$@" $small \
     --config.num_steps="$CPU_PROBE_STEPS" --config.log_every=10 --config.eval_every=100000 \
     --config.ckpt_every=100000 > "$OUT/probe_$model.log" 2>&1 || true
-  steps=$($PY scripts/gpu_steps.py "$probe/$model" $((seconds - ($(date +%s) - t0) - 30)) "$batch")
+  steps=$($PY scripts/gpu_steps.py "$probe/$model" $((seconds - ($(date +%s) - t0) - 30)) "$batch" \
+    --min "$CPU_MIN_STEPS")
   log "train $model: $steps steps of $batch (probe $(($(date +%s) - t0)) s)"
   timeout $((seconds + 120)) $RUN -m train --model "$model" --config "$CPU_CONFIG" --workdir "$WORK" \
     --data "$DATA" "$@" --config.num_steps="$steps" --config.ckpt_every="$steps" \
@@ -248,7 +250,8 @@ cpu_stage() {  # TAG GROUP1 -- GROUP2 -- GROUP3: data, three groups side by side
   SIZE=$CPU_CONFIG; DATA=$SCRATCH/data/$CPU_CONFIG; WORK=$SCRATCH/work/cpu_$tag
   BUNDLE=$SCRATCH/bundle/cpu_$tag
   rm -rf "$WORK" "$BUNDLE"
-  export JAX_COMPILATION_CACHE_DIR=$SCRATCH/jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0
+  export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$SCRATCH/jax_cache} \
+    JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=${JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS:-0}
   if [ ! -f "$DATA/COMPLETE.json" ]; then
     # The C engine on the card's host cores: the same physics as the CPU-trained bundle's data.
     step gen_cpu "" "$LIMIT" $RUN -m envs.generate --config "$CPU_CONFIG" --backend cpu --storage flat \

@@ -1,5 +1,5 @@
-"""Test-session set-up: CPU only, 8 fake devices for sharding tests, a persistent compile cache;
-and the Adam loop the models' overfit tests share."""
+"""Test-session set-up: CPU only, 8 fake devices for sharding tests, a persistent compile cache
+shared with the subprocesses; and the Adam loop the models' overfit tests share."""
 
 import os
 
@@ -14,9 +14,16 @@ import jax  # noqa: E402
 import optax  # noqa: E402
 import pytest  # noqa: E402
 
+# One persistent compile cache for the session and every process it starts (the command-line
+# tests run `python -m ...` in subprocesses, which read the environment): a program compiled once
+# (a model's init, a train step, the planner) is read back in every later process instead of
+# compiled again, which takes a CLI test's start-up from about a minute to seconds on 2 cores.
 _CACHE = os.path.join(os.path.dirname(os.path.dirname(__file__)), ".cache", "jax")
-jax.config.update("jax_compilation_cache_dir", _CACHE)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _CACHE)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                  float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
 
 
 @pytest.fixture(scope="session")

@@ -121,7 +121,8 @@ def test_cpu_stage_trains_three_groups_side_by_side_and_ships_at_most_eight_file
     out = tmp_path / "out"
     env = dict(
         os.environ, JAX_PLATFORMS="cpu", OUT=str(out), SCRATCH=str(tmp_path / "scratch"),
-        PY=sys.executable, CPU_CONFIG="tiny", CPU_TRAIN_S="30", CPU_PROBE_STEPS="2",
+        PY=sys.executable, CPU_CONFIG="tiny", CPU_TRAIN_S="6", CPU_PROBE_STEPS="2",
+        CPU_MIN_STEPS="3",
         # Multiples of the 8 CPU devices the tests fake (conftest), which the subprocesses inherit.
         CPU_VIDEO_BATCH="8", CPU_POLICY_BATCH="8", CPU_REPORT_ARGS="--probe-steps 5 --clips 2",
         CPU1_GROUPS="video -- goal_policy vlm -- lang_policy_short",  # one of each trainer

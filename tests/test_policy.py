@@ -184,7 +184,7 @@ def test_auxiliary_head_learns_where_things_are_and_leaves_act_alone(adam_on_one
     signature and output shape, a wrong-width target is refused, and without aux_mean the network
     has no such head."""
     config = experiments.network("tiny", "goal_policy")
-    assert not policy.option(config, "aux_keys")  # the tabletop ships without one (configs/common.py)
+    assert not policy.option(config, "aux_keys")  # the tabletop ships without (configs/common.py)
     assert policy.aux_dim(config) == 0
     config.aux_keys = ("effector_translation", "block_poses")  # the ablation's setting
     plain = policy.init(config, jax.random.key(0))
@@ -212,3 +212,36 @@ def test_auxiliary_head_learns_where_things_are_and_leaves_act_alone(adam_on_one
     with pytest.raises(ValueError, match="aux_target: expected"):
         policy.loss(params, config, {**batch, "aux_target": batch["aux_target"][:, :3]},
                     jax.random.key(0))
+
+
+def test_an_action_chunk_overfits_in_order_and_act_keeps_its_first_action(adam_on_one_batch):
+    """chunk = k: the head predicts k actions [B, k, A] in order (ACT's action chunk); act still
+    returns one action per example (the chunk's first), act_chunk all k; a one-action target, a
+    chunk on the conv_pool network and a chunk below 1 are refused."""
+    config = experiments.network("tiny", "inverse")
+    config.chunk = 3
+    rng = np.random.default_rng(0)
+    batch = make_batch(config, rng)
+    steps = jnp.asarray([1.0, -0.5, 0.25])[None, :, None]  # the k actions differ in sign and size
+    batch["action"] = jnp.clip(batch["action"][:, None, :] * steps, -0.09, 0.09)  # [4, 3, 2]
+    assert policy.action_shape(config) == (3, 2)
+    params = policy.init(config, jax.random.key(0))
+    params, first, m = adam_on_one_batch(
+        lambda p, r: policy.loss(p, config, batch, r), params, 80
+    )
+    assert m["loss"] < 0.1 * first["loss"], (first, m)
+    state = policy.stack_state(config, batch)
+    chunk = policy.act_chunk(params, config, batch["image"], batch["goal_image"], state)
+    assert chunk.shape == (4, 3, 2)
+    np.testing.assert_allclose(chunk, batch["action"], atol=0.02)  # each action in its place
+    one = policy.act(params, config, batch["image"], batch["goal_image"], state)
+    np.testing.assert_allclose(one, chunk[:, 0], rtol=1e-6)
+    with pytest.raises(ValueError, match=r"action: expected \[B, 3, 2\]"):
+        policy.loss(params, config, {**batch, "action": batch["action"][:, 0]}, jax.random.key(0))
+    old = experiments.network("tiny", "inverse")
+    old.arch, old.chunk = "conv_pool", 3
+    with pytest.raises(ValueError, match="chunk > 1 needs arch='keypoints'"):
+        policy.init(old, jax.random.key(0))
+    config.chunk = 0
+    with pytest.raises(ValueError, match="chunk must be an int >= 1"):
+        policy.init(config, jax.random.key(0))

@@ -171,6 +171,50 @@ def test_inverse_dynamics_is_trained_and_applied_on_the_plan_frame_spacing(datas
         video_chunk(video, None, models.inverse, dataclasses.replace(loop, calls_per_frame=1))
 
 
+def test_an_inverse_chunk_is_trained_on_the_actions_between_frames_and_run_in_order(
+    dataset, tmp_path
+):
+    """model.chunk = the spacing: the inverse model regresses the spacing's actions themselves;
+    the closed loop asks once per plan frame and executes them one after another; eval.follow
+    compares each with the expert's. A chunk of another length, or on the goal policy, is refused
+    before training."""
+    from eval import follow
+    from eval.closed_loop import LoopConfig, video_chunk
+    from eval.models import load_models
+
+    workdir = str(tmp_path / "w")
+    config = tiny("inverse", dataset)
+    config.model.chunk = stride = config.data.frame_stride
+    final = policy_train.train_and_evaluate(config, os.path.join(workdir, "inverse"))
+    assert final["step"] == STEPS and np.isfinite(final["eval/action_mae_m"])
+    models = load_models(workdir)
+    assert models.inverse.chunk == models.inverse.spacing == stride
+    rng = np.random.default_rng(0)
+    video = rng.integers(0, 255, (2, 3, 24, 40, 3), dtype=np.uint8)
+    loop = LoopConfig(frames_per_plan=2, calls_per_frame=stride, extraction="inverse_dynamics")
+    chunk = video_chunk(video, None, models.inverse, loop)
+    obs = {"image": video[:, 0], "effector_translation": np.full((2, 2), 0.3, np.float32),
+           "effector_target": np.full((2, 2), 0.3, np.float32)}
+    expected = models.inverse.act_chunk_images(video[:, 0], video[:, 1], obs)  # [2, stride, 2]
+    assert expected.shape == (2, stride, 2)
+    for i in range(stride):
+        np.testing.assert_allclose(chunk.act(i, obs), expected[:, i], rtol=1e-6)
+    second = models.inverse.act_chunk_images(video[:, 1], video[:, 2], obs)
+    np.testing.assert_allclose(chunk.act(stride, obs), second[:, 0], rtol=1e-6)
+    ds = data.load_flat(dataset, "validation", progress=False)
+    rows = follow.measure(models, ds, stride, num_pairs=16, seed=0)
+    (name,) = rows
+    assert "chunk of the 4 actions" in name and rows[name]["pairs"] == 16 * stride
+    wrong = tiny("inverse", dataset)
+    wrong.model.chunk = 3
+    with pytest.raises(ValueError, match="chunk must be 1 .* or inverse_spacing=4, got 3"):
+        policy_train.train_and_evaluate(wrong, str(tmp_path / "wrong"))
+    goal = tiny("goal_policy", dataset)
+    goal.model.chunk = 2
+    with pytest.raises(ValueError, match="chunk > 1 is for the inverse kind"):
+        policy_train.train_and_evaluate(goal, str(tmp_path / "goal"))
+
+
 @pytest.mark.slow
 def test_load_gives_a_bundle_the_planner_plans_with(video_metrics, vlm_metrics, workdir):
     b = bundle.load(workdir)

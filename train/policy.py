@@ -7,7 +7,8 @@
   inverse            (x_t, x_{t+k}) -> mean of u_t .. u_{t+k-1}, inverse dynamics on frames k =
                      data.inverse_spacing steps apart (default data.frame_stride, the spacing of
                      plan frames, so it is trained on the spacing it is applied to; recorded in
-                     the checkpoint's config for the evaluation to check);
+                     the checkpoint's config for the evaluation to check); with model.chunk =
+                     k, the k actions themselves (an action chunk, executed in order);
   lang_policy        (x_t, goal text) -> u_t, the LAVA-style baseline;
   lang_policy_short  (x_t, instruction text) -> u_t, for the text-only planner baseline.
 
@@ -43,6 +44,8 @@ def _sampler(config: ml_collections.ConfigDict, tokenizer):
             out["aux_target"] = policy.aux_targets(config.model, b)
         return out
 
+    if kind != "inverse" and policy.option(config.model, "chunk") > 1:
+        raise ValueError(f"chunk > 1 is for the inverse kind, not {kind!r}")
     if kind == "goal":
         def sample(ds, rng, batch_size):
             b = data.sample_goal_policy(ds, rng, batch_size, config.data.max_horizon)
@@ -52,11 +55,18 @@ def _sampler(config: ml_collections.ConfigDict, tokenizer):
             }
     elif kind == "inverse":
         spacing = config.data.inverse_spacing
+        chunk = policy.option(config.model, "chunk")
+        if chunk not in (1, spacing):
+            raise ValueError(
+                f"an inverse model's chunk is the actions between its frames: chunk must be 1 "
+                f"(their mean) or inverse_spacing={spacing}, got {chunk}"
+            )
+        target = "actions" if chunk > 1 else "action"
 
         def sample(ds, rng, batch_size):
             b = data.sample_inverse(ds, rng, batch_size, spacing)
             return {
-                "image": b["image"], "goal_image": b["next_image"], "action": b["action"],
+                "image": b["image"], "goal_image": b["next_image"], "action": b[target],
                 **state(b),
             }
     elif kind == "language":
@@ -98,7 +108,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
     def act(params, batch):
         batch = common.to_float(batch, image_keys)
         state = policy.stack_state(model_config, batch)
-        return policy.act(params, model_config, batch["image"], batch[condition], state)
+        return policy.act_chunk(params, model_config, batch["image"], batch[condition], state)
 
     held = common.held_out(lambda r, n: sample(val, r, n), config.eval.num_examples, config.seed)
     inputs = ("image", condition, *state_keys)
@@ -106,7 +116,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
     def eval_fn(params, ema_params, step):
         del params, step
         chunks = common.chunks({k: held[k] for k in inputs}, config.eval.batch_size)
-        pred = np.concatenate([np.asarray(act(ema_params, c)) for c in chunks])  # [N, A]
+        pred = np.concatenate([np.asarray(act(ema_params, c)) for c in chunks])  # [N, (K,) A]
         scale = model_config.action_scale
         # The error against the action the policy can express (clipped to its head's range).
         origin = np.asarray(policy.origin(model_config, policy.stack_state(model_config, held)))

@@ -1199,6 +1199,7 @@ def sample_inverse(ds: FlatDataset, rng: np.random.Generator, batch: int, spacin
     model's `frame_stride` steps apart, so an inverse model applied to consecutive plan frames is
     trained with spacing = frame_stride.
     Returns {"image", "next_image": uint8 [B, ..., H, W, 3], "action": float32 [B, A],
+    "actions": float32 [B, spacing, A] (each action, in order: an action chunk's target),
     "state": the domain's state arrays at t, "goal_state": at t + spacing, "index": int64 [B]
     (the global step t)}.
     """
@@ -1211,6 +1212,7 @@ def sample_inverse(ds: FlatDataset, rng: np.random.Generator, batch: int, spacin
         "image": ds.image[idx],
         "next_image": ds.image[idx + spacing],
         "action": actions.mean(axis=1).astype(np.float32),
+        "actions": actions.astype(np.float32),
         "state": _state_at(ds, idx),
         "goal_state": _state_at(ds, idx + spacing),
         "index": idx,

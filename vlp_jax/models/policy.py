@@ -66,6 +66,10 @@ OPTIONAL_KEYS = layers.OPTIONAL_KEYS | {
     "aux_weight": 1.0,
     "aux_mean": (),
     "aux_std": (),
+    # Action chunks (ACT): the head predicts the `chunk` consecutive actions u_t .. u_{t+chunk-1}
+    # ("keypoints" only). The inverse kind's chunk is its spacing: the actions that lead from
+    # x_t to x_{t+spacing}, executed one after another instead of their mean repeated.
+    "chunk": 1,
 }
 ARCHS = ("keypoints", "conv_pool")
 
@@ -172,7 +176,10 @@ class Policy(nn.Module):
         hidden = jnp.concatenate(features, axis=-1)
         for _ in range(2):
             hidden = nn.gelu(nn.Dense(c.width * c.mlp_ratio)(hidden))
-        action = jnp.tanh(nn.Dense(c.action_dim)(hidden))  # [B, action_dim]
+        k_act = option(c, "chunk")
+        action = jnp.tanh(nn.Dense(c.action_dim * k_act)(hidden))  # [B, chunk * action_dim]
+        if k_act > 1:
+            action = action.reshape(b, k_act, c.action_dim)  # [B, chunk, action_dim]
         if not aux_dim(c):
             return (action, None) if aux else action
         # Built in every mode so init creates its params; only the loss reads it.
@@ -248,6 +255,11 @@ def _check_inputs(config, images, condition, state=None) -> int:
             f"action_relative needs a state of at least action_dim={config.action_dim} values "
             f"(state_keys {list(option(config, 'state_keys'))}, state_dim {state_dim(config)})"
         )
+    chunk = option(config, "chunk")
+    if not isinstance(chunk, (int, np.integer)) or isinstance(chunk, bool) or chunk < 1:
+        raise ValueError(f"config.chunk must be an int >= 1, got {chunk!r}")
+    if chunk > 1 and option(config, "arch") != "keypoints":
+        raise ValueError("chunk > 1 needs arch='keypoints'")
     if aux_dim(config):
         if option(config, "arch") != "keypoints":
             raise ValueError("aux_keys needs arch='keypoints'")
@@ -273,7 +285,8 @@ def _check_inputs(config, images, condition, state=None) -> int:
 
 
 def _apply(params, config, images, condition, state, train=False, rng=None):
-    """The normalised action in [-1, 1] (relative to the state where `action_relative`)."""
+    """The normalised action in [-1, 1] (relative to the state where `action_relative`):
+    [B, action_dim], or [B, chunk, action_dim] with chunk > 1."""
     return Policy(config).apply(
         {"params": params}, images, condition, state, train=train,
         rngs={"dropout": rng} if train else {},
@@ -282,10 +295,18 @@ def _apply(params, config, images, condition, state, train=False, rng=None):
 
 def origin(config, state):
     """What the head's zero means, in action units: the state's first action_dim values where
-    `action_relative` (hold where you are), else 0 (no motion)."""
+    `action_relative` (hold where you are), else 0 (no motion). [B, action_dim], or
+    [B, 1, action_dim] with chunk > 1 (every action of a chunk is relative to the state at t)."""
     if option(config, "action_relative"):
-        return state[:, : config.action_dim]
+        o = state[:, : config.action_dim]
+        return o[:, None] if option(config, "chunk") > 1 else o
     return 0.0
+
+
+def action_shape(config) -> tuple[int, ...]:
+    """One example's action target: (action_dim,), or (chunk, action_dim) with chunk > 1."""
+    k = option(config, "chunk")
+    return (k, config.action_dim) if k > 1 else (config.action_dim,)
 
 
 def init(config, rng) -> dict:
@@ -307,7 +328,8 @@ def loss(params, config, batch, rng, train: bool = True):
 
     batch: image f32 [B, H, W, C] in [0, 1]; goal_image f32 [B, H, W, C] ("goal": the next plan
     frame, "inverse": x_{t+1}) or text int32 [B, L] ("language"); action f32 [B, action_dim] in
-    metres (or radians); each of the config's `state_keys` [B, ...]. Returns (scalar, metrics).
+    metres (or radians), [B, chunk, action_dim] with chunk > 1 (`action_shape`); each of the
+    config's `state_keys` [B, ...]. Returns (scalar, metrics).
     """
     cond_key = _condition_key(config)
     layers.check_keys(
@@ -317,9 +339,10 @@ def loss(params, config, batch, rng, train: bool = True):
     state = stack_state(config, batch)
     _check_inputs(config, batch["image"], batch[cond_key], state)
     action = batch["action"]
-    if jnp.shape(action) != (jnp.shape(batch["image"])[0], config.action_dim):
+    if jnp.shape(action) != (jnp.shape(batch["image"])[0], *action_shape(config)):
         raise ValueError(
-            f"action: expected [B, {config.action_dim}], got shape {jnp.shape(action)}"
+            f"action: expected [B, {', '.join(map(str, action_shape(config)))}], got shape "
+            f"{jnp.shape(action)}"
         )
     if aux_dim(config):
         pred, aux_pred = Policy(config).apply(
@@ -358,7 +381,14 @@ def loss(params, config, batch, rng, train: bool = True):
 def act(params, config, image, goal_image_or_tokens, state=None) -> jax.Array:
     """Action f32 [M, action_dim] (metres; the kitchen's joint targets in radians) for images
     [M, H, W, C] f32, goal images / tokens, and the state [M, state_dim] where the policy reads
-    one (`stack_state`)."""
+    one (`stack_state`). With chunk > 1: the chunk's first action."""
+    out = act_chunk(params, config, image, goal_image_or_tokens, state)
+    return out[:, 0] if option(config, "chunk") > 1 else out
+
+
+def act_chunk(params, config, image, goal_image_or_tokens, state=None) -> jax.Array:
+    """As `act`, every action the head predicts: f32 [M, action_dim], or [M, chunk, action_dim]
+    with chunk > 1 (u_t .. u_{t+chunk-1}, to be executed one after another)."""
     _check_inputs(config, image, goal_image_or_tokens, state)
     pred = _apply(params, config, image, goal_image_or_tokens, state)
     return origin(config, state) + pred * config.action_scale

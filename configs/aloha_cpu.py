@@ -57,10 +57,16 @@ def get_config():
             unipi=entry("unipi", dict(channels=12), batch_size=16,
                         eval=sizes.unipi.eval.to_dict() | video_eval),
             vlm=entry("vlm", dict(channels=6, goal_len=24), eval=held_out),
-            goal_policy=entry("goal_policy", policy, batch_size=32, eval=held_out),
-            inverse=entry("inverse", policy, batch_size=32, eval=held_out),
-            lang_policy=entry("lang_policy", policy, batch_size=32, eval=held_out),
-            lang_policy_short=entry("lang_policy_short", policy, batch_size=32, eval=held_out),
+            # The steps the shipped bundle's policies trained for; the inverse model regresses
+            # the mean action between frames (the tabletop's 5-action chunk is not tried here).
+            goal_policy=entry("goal_policy", policy, batch_size=32, eval=held_out,
+                              num_steps=2000),
+            inverse=entry("inverse", policy | dict(chunk=1), batch_size=32, eval=held_out,
+                          num_steps=2000),
+            lang_policy=entry("lang_policy", policy, batch_size=32, eval=held_out,
+                              num_steps=1000),
+            lang_policy_short=entry("lang_policy_short", policy, batch_size=32, eval=held_out,
+                                    num_steps=1000),
         ),
         plan=cpu.get_config().plan.to_dict() | dict(value_clip=15.0),
     )

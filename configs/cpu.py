@@ -57,7 +57,10 @@ def get_config():
                            stage_channels=(32, 64), blocks_per_stage=1),
             ),
             goal_policy=low_level,
-            inverse=low_level,
+            # The inverse model regresses the 5 actions between two plan frames (an action
+            # chunk) and the loop executes them in order: on the expert's own frames it completes
+            # 40 / 50 / 35% of held-out boards where their mean, repeated, completed none.
+            inverse=low_level | dict(model=policy_net | dict(chunk=5)),
             lang_policy=language,
             lang_policy_short=language,
         ),

@@ -30,7 +30,7 @@ def test_the_config_file_reproduces_the_shipped_bundle(name):
     """bundles/cpu was trained before the configs became files, bundles/aloha_cpu after: their
     saved network configs are what configs/<name>.py builds (the tokenizer sets the vocabulary
     sizes; the policies' trainer measures their auxiliary targets' statistics)."""
-    for model in ("video", "vlm", "goal_policy"):
+    for model in ("video", "vlm", "goal_policy", "inverse", "lang_policy", "lang_policy_short"):
         saved = bundle.load_model(f"bundles/{name}", model).config.to_dict()
         code = experiments.network(name, model).to_dict()
         if model == "video":
@@ -39,6 +39,8 @@ def test_the_config_file_reproduces_the_shipped_bundle(name):
             saved.pop("vocab_size"), code.pop("vocab_size")
             # Measured by the trainer on the training split, not written in the config file.
             saved.pop("aux_mean", None), saved.pop("aux_std", None)
+            if code.get("chunk") == 1:  # what a config without `chunk` (trained before it) means
+                saved.setdefault("chunk", 1)
         assert saved == code, model
 
 

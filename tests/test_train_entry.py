@@ -171,6 +171,7 @@ def test_inverse_dynamics_is_trained_and_applied_on_the_plan_frame_spacing(datas
         video_chunk(video, None, models.inverse, dataclasses.replace(loop, calls_per_frame=1))
 
 
+@pytest.mark.slow
 def test_an_inverse_chunk_is_trained_on_the_actions_between_frames_and_run_in_order(
     dataset, tmp_path
 ):

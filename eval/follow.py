@@ -84,7 +84,7 @@ def measure(models, ds: data.FlatDataset, frame_stride: int, num_pairs: int, see
     if part is not None:
         rng = np.random.default_rng((seed, 0))
         b = data.sample_inverse(ds, rng, num_pairs, part.spacing)
-        if getattr(part, "chunk", 1) > 1:  # each action of its chunk against the expert's
+        if part.chunk > 1:  # each action of its chunk against the expert's
             pred = _batched(part, b["image"], b["next_image"], b["state"], chunk=True)
             k = pred.shape[1]
             state = {key: np.repeat(v, k, axis=0) for key, v in b["state"].items()}

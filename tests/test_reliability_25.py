@@ -444,6 +444,15 @@ def test_a_full_disk_writing_a_flat_dataset_names_the_dataset(tmp_path, monkeypa
     assert sorted(os.listdir(tmp_path)) == [".d.lock"]  # no half dataset left behind
 
 
+def size_limited_env() -> dict:
+    """The environment of a process run under a file-size limit (a full disk): this checkout on
+    CPU jax, without the test session's persistent compile cache (conftest), whose own writes
+    would fail there too and warn on stderr beside the one line under test."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_COMPILATION_CACHE",
+                                                                   "JAX_PERSISTENT_CACHE"))}
+    return {**env, "JAX_PLATFORMS": "cpu", "PYTHONPATH": ROOT}
+
+
 WRITE_UNDER_A_SIZE_LIMIT = """
 import resource, signal, sys
 import numpy as np
@@ -463,7 +472,7 @@ def test_a_full_disk_writing_an_rlds_dataset_is_one_line(tmp_path):
         [sys.executable, "-c", WRITE_UNDER_A_SIZE_LIMIT, str(tmp_path / "d"),
          os.path.join(ROOT, "tests")],
         capture_output=True, text=True, cwd=ROOT, timeout=120,
-        env={**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": ROOT},
+        env=size_limited_env(),
     )
     assert proc.returncode == 1, proc.stderr[-2000:]
     assert "Traceback" not in proc.stderr
@@ -493,7 +502,7 @@ def test_a_full_disk_during_a_checkpoint_save_is_one_line(tmp_path):
     proc = subprocess.run(
         [sys.executable, "-c", TRAIN_UNDER_A_SIZE_LIMIT, str(tmp_path / "w")],
         capture_output=True, text=True, cwd=ROOT, timeout=120,
-        env={**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": ROOT},
+        env=size_limited_env(),
     )
     lines = [line for line in proc.stderr.replace("\r", "\n").splitlines()
              if line.strip() and not line.startswith("train:")]

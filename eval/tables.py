@@ -289,6 +289,67 @@ def bar_chart(
     return path
 
 
+def line_chart(
+    path: str,
+    title: str,
+    panels: Sequence[tuple[str, Mapping[str, Sequence[tuple[float, float]]], float | None]],
+    footer: str = "",
+    size=(760, 220),
+) -> str:
+    """Lines against a log10 x axis (PIL), one panel per (y label, series -> [(x, y)], baseline);
+    the baseline (a trivial method's value) is drawn dashed. `footer` names the run and hardware."""
+    w, panel_h = size
+    top, foot_h = 24, 16 * (1 + footer.count("\n")) + 6 if footer else 0
+    h = top + panel_h * len(panels) + foot_h
+    img = Image.new("RGB", (w, h), (255, 255, 255))
+    draw = ImageDraw.Draw(img)
+    font = ImageFont.load_default()
+    draw.text((10, 6), title, fill=(0, 0, 0), font=font)
+    xs = [x for _, d, _ in panels for s in d.values() for x, _ in s if x > 0]
+    lo_x, hi_x = (math.log10(min(xs)), math.log10(max(xs))) if xs else (0.0, 1.0)
+    lo_x, hi_x = math.floor(lo_x), max(math.ceil(hi_x), math.floor(lo_x) + 1)
+    left, right, bottom = 56, 110, 30
+    for p, (ylabel, series, baseline) in enumerate(panels):
+        y0, y1 = top + p * panel_h + 14, top + (p + 1) * panel_h - bottom
+        values = [y for s in series.values() for _, y in s] + (
+            [baseline] if baseline is not None else [])
+        ymin, ymax = min(values), max(values)
+        pad = 0.08 * (ymax - ymin or abs(ymax) or 1.0)
+        ymin, ymax = ymin - pad, ymax + pad
+        xv = lambda x: left + (math.log10(max(x, 1e-12)) - lo_x) / (hi_x - lo_x) * (
+            w - left - right)
+        yv = lambda v, y0=y0, y1=y1, ymin=ymin, ymax=ymax: y1 - (v - ymin) / (ymax - ymin) * (
+            y1 - y0)
+        draw.line([(left, y0), (left, y1), (w - right, y1)], fill=(0, 0, 0))
+        for k in range(5):
+            tick = ymin + (ymax - ymin) * k / 4
+            draw.line([(left - 4, yv(tick)), (left, yv(tick))], fill=(0, 0, 0))
+            draw.text((4, yv(tick) - 6), f"{tick:.3g}", fill=(0, 0, 0), font=font)
+        for e in range(lo_x, hi_x + 1):
+            draw.line([(xv(10**e), y1), (xv(10**e), y1 + 4)], fill=(0, 0, 0))
+            draw.text((xv(10**e) - 10, y1 + 6), f"1e{e}", fill=(0, 0, 0), font=font)
+        draw.text((left + 6, y0 - 12), ylabel + "  (x: clips seen)", fill=(0, 0, 0), font=font)
+        if baseline is not None:
+            for x in range(left, w - right, 10):
+                draw.line([(x, yv(baseline)), (x + 5, yv(baseline))], fill=(200, 40, 40))
+            draw.text((w - right + 4, yv(baseline) - 6), "copy first", fill=(200, 40, 40),
+                      font=font)
+        for i, (name, pts) in enumerate(series.items()):
+            colour = _COLOURS[(i + 2) % len(_COLOURS)]
+            xy = [(xv(x), yv(y)) for x, y in sorted(pts) if x > 0]
+            if len(xy) > 1:
+                draw.line(xy, fill=colour, width=2)
+            for cx, cy in xy:
+                draw.ellipse([cx - 2, cy - 2, cx + 2, cy + 2], fill=colour)
+            if xy:
+                draw.text((w - right + 4, xy[-1][1] - 6), name, fill=colour, font=font)
+    if footer:
+        draw.multiline_text((10, h - foot_h + 2), footer, fill=(60, 60, 60), font=font)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    img.save(path)
+    return path
+
+
 def execution_panels(data: Mapping[str, Mapping[str, Mapping]]) -> list:
     """bar_chart panels (reward 0-100, completion %) of row -> task -> summarize_execution."""
     by_task = lambda f: {

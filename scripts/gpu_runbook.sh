@@ -202,6 +202,8 @@ CPU_POLICY_BATCH=${CPU_POLICY_BATCH:-512}
 CPU_VIDEO_ARGS=${CPU_VIDEO_ARGS:-"--config.lr=7e-4 --config.warmup_steps=200"}
 CPU_POLICY_ARGS=${CPU_POLICY_ARGS:-"--config.lr=1e-3"}
 CPU_PROBE_STEPS=${CPU_PROBE_STEPS:-40}
+CPU_CURVE_POINTS=${CPU_CURVE_POINTS:-12}              # video checkpoints kept for its learning curve
+CPU_CURVE_ARGS=${CPU_CURVE_ARGS:-"--clips 256"}
 CPU_MIN_STEPS=${CPU_MIN_STEPS:-50}                    # the fewest steps a model trains
 CPU_REPORT_ARGS=${CPU_REPORT_ARGS:-"--probe results/judge.npz"}
 CPU_BUNDLE=${CPU_BUNDLE:-bundles/cpu}                 # cpu3: a tracked (carried) bundle
@@ -220,9 +222,13 @@ fill() {  # MODEL SECONDS BATCH ARGS...: probe, then train MODEL to fill SECONDS
   steps=$($PY scripts/gpu_steps.py "$probe/$model" $((seconds - ($(date +%s) - t0) - 30)) "$batch" \
     --min "$CPU_MIN_STEPS")
   log "train $model: $steps steps of $batch (probe $(($(date +%s) - t0)) s)"
+  local every=$steps
+  # The video models keep CPU_CURVE_POINTS checkpoints for eval.video_curve (issue 23).
+  case $model in video|unipi) [ "$CPU_CURVE_POINTS" -gt 0 ] &&
+    every=$(( (steps + CPU_CURVE_POINTS - 1) / CPU_CURVE_POINTS ));; esac
   timeout $((seconds + 120)) $RUN -m train --model "$model" --config "$CPU_CONFIG" --workdir "$WORK" \
-    --data "$DATA" "$@" --config.num_steps="$steps" --config.ckpt_every="$steps" \
-    --config.eval_every="$steps" > "$OUT/train_$model.log" 2>&1
+    --data "$DATA" "$@" --config.num_steps="$steps" --config.ckpt_every="$every" \
+    --config.keep_checkpoints=1000 --config.eval_every="$steps" > "$OUT/train_$model.log" 2>&1
   log "end $model: rc $?, $(($(date +%s) - t0)) s"
 }
 
@@ -270,6 +276,11 @@ cpu_stage() {  # TAG GROUP1 -- GROUP2 -- GROUP3: data, three groups side by side
   cp "$WORK/train_summary.json" "$OUT/train_cpu_gpu_$tag.json" 2>/dev/null &&
     stamp "$OUT/train_cpu_gpu_$tag.json" "train_cpu_$tag" \
       "train --config $CPU_CONFIG (gpu_runbook.sh cpu$tag)"
+  for m in video unipi; do
+    [ -d "$WORK/$m" ] && [ "$CPU_CURVE_POINTS" -gt 0 ] &&
+      step "curve_$m" "$OUT/${m}_curve_gpu_$tag.json" 150 $RUN -m eval.video_curve \
+        --workdir "$WORK" --model "$m" --out "$OUT/${m}_curve_gpu_$tag" $CPU_CURVE_ARGS
+  done
   step report "$OUT/train_report_cpu_gpu_$tag.json" 150 $RUN -m eval.train_report \
     --workdir "$WORK" --out "$OUT/train_report_cpu_gpu_$tag.json" $CPU_REPORT_ARGS
   step export "" 120 $RUN -m train.export --workdir "$WORK" --out "$BUNDLE" --dtype bfloat16
@@ -278,11 +289,10 @@ cpu_stage() {  # TAG GROUP1 -- GROUP2 -- GROUP3: data, three groups side by side
     split -b 15000000 -d -a 1 "$SCRATCH/bundle_cpu_$tag.tgz" "$OUT/bundle_cpu_gpu_$tag.tgz.part"
     rm -f "$SCRATCH/bundle_cpu_$tag.tgz"
   fi
-  # At most 8 files come back: the logs of the probes are folded into one.
-  cat "$OUT"/probe_*.log > "$SCRATCH/probes.log" 2>/dev/null && rm -f "$OUT"/probe_*.log &&
-    tail -c 2000000 "$SCRATCH/probes.log" > "$OUT/probes_$tag.log"
-  cat "$OUT"/train_*.log > "$SCRATCH/train_logs.log" 2>/dev/null && rm -f "$OUT"/train_*.log &&
-    tail -c 4000000 "$SCRATCH/train_logs.log" > "$OUT/train_logs_$tag.log"
+  # At most 8 files come back: the probes' and the trainings' logs are folded into one.
+  cat "$OUT"/probe_*.log "$OUT"/train_*.log > "$SCRATCH/train_logs.log" 2>/dev/null &&
+    rm -f "$OUT"/probe_*.log "$OUT"/train_*.log &&
+    tail -c 6000000 "$SCRATCH/train_logs.log" > "$OUT/train_logs_$tag.log"
 }
 
 case $STAGE in

@@ -157,9 +157,9 @@ def _check_params(name: str, config, params, where: str) -> None:
         )
 
 
-def load_model(workdir, name: str) -> TrainedModel:
+def load_model(workdir, name: str, step: int | None = None) -> TrainedModel:
     """Restores model `name` (one of `registry.MODEL_NAMES`) from `workdir/<name>/`: EMA params (as
-    float32), config, tokenizer.
+    float32), config, tokenizer; of the newest checkpoint, or of `step`.
 
     Raises FileNotFoundError for a missing workdir, `CheckpointNotFoundError` when the model was
     never trained there (naming the make target that trains it), `CorruptCheckpointError` naming
@@ -180,7 +180,7 @@ def load_model(workdir, name: str) -> TrainedModel:
             f"no trained {name} model at {model_dir}: run `make {spec.make_target}`"
         )
     try:
-        restored = checkpoint.restore_params(ckpt_dir, items=(INFERENCE_PARAMS,))
+        restored = checkpoint.restore_params(ckpt_dir, step=step, items=(INFERENCE_PARAMS,))
     except checkpoint.CorruptCheckpointError as e:
         raise checkpoint.CorruptCheckpointError(f"the {name} model is damaged: {e}") from e
     saved, where = restored.config, ckpt_dir

@@ -253,6 +253,14 @@ def latest_step(directory: str | os.PathLike) -> int | None:
         return manager.latest_step()
 
 
+def all_steps(directory: str | os.PathLike) -> list[int]:
+    """Every finished step in `directory`, oldest first ([] when it is absent or holds none)."""
+    if not os.path.isdir(directory):
+        return []
+    with _reader(directory, ()) as manager:
+        return sorted(int(s) for s in manager.all_steps())
+
+
 def set_aside(directory: str | os.PathLike, step: int) -> str:
     """Moves step `step` out of `directory` (into `<directory>-set-aside/`); returns where to.
 

@@ -1,0 +1,22 @@
+"""video_curve_cpu: the `cpu` video model trained long, for its learning curve (issue 23).
+
+    python -m train --model video --config configs/video_curve_cpu.py \\
+        --workdir workdirs/video_curve_cpu --data data/cpu          # background; resumable
+    python -m eval.video_curve --workdir workdirs/video_curve_cpu --out results/video_curve_cpu
+
+The shipped `cpu` network, batch and learning rate, for 8000 steps (192k clips, 5x the shipped
+run) with a checkpoint every 250 steps, all kept: `eval.video_curve` reads each one with the
+shipped judge. On a 2-core CPU it runs at about 1.5 s a step alone (about 3.5 hours).
+"""
+
+from configs import cpu
+
+
+def get_config():
+    c = cpu.get_config()
+    v = c.models.video
+    v.num_steps = 8000
+    v.ckpt_every = 250
+    v.keep_checkpoints = 1000
+    v.eval.num_clips = 16  # the loop's own evaluation, kept short: the curve measures 256
+    return c

@@ -4,9 +4,10 @@
         --workdir workdirs/video_curve_cpu --data data/cpu          # background; resumable
     python -m eval.video_curve --workdir workdirs/video_curve_cpu --out results/video_curve_cpu
 
-The shipped `cpu` network, batch and learning rate, for 8000 steps (192k clips, 5x the shipped
+The shipped `cpu` network, batch and learning rate, for 4000 steps (96k clips, 2.5x the shipped
 run) with a checkpoint every 250 steps, all kept: `eval.video_curve` reads each one with the
-shipped judge. On a 2-core CPU it runs at about 1.5 s a step alone (about 3.5 hours).
+shipped judge. On a 2-core CPU it runs at about 1.5 s a step alone, 2.5-3 s beside other work
+(2-3 hours: one working session, since a session's machine keeps no workdir).
 """
 
 from configs import cpu
@@ -15,7 +16,7 @@ from configs import cpu
 def get_config():
     c = cpu.get_config()
     v = c.models.video
-    v.num_steps = 8000
+    v.num_steps = 4000
     v.ckpt_every = 250
     v.keep_checkpoints = 1000
     v.eval.num_clips = 16  # the loop's own evaluation, kept short: the curve measures 256

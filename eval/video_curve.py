@@ -193,7 +193,8 @@ def main(argv=None) -> None:
     data_path = args.data or saved["data"]["path"]
     probe = judge.StateProbe.load(args.judge)
     val = data.load_flat(data_path, data.EVAL_SPLIT, progress=False)
-    first = bundle_module.load_model(args.workdir, args.model, step=checkpoint.all_steps(ckpt_dir)[0])
+    first_step = checkpoint.all_steps(ckpt_dir)[0]
+    first = bundle_module.load_model(args.workdir, args.model, step=first_step)
     batch = held_out_clips(val, first.config, saved["data"], args.clips, args.seed)
     json_path = args.out + ".json"
     report = {"points": []}

@@ -126,6 +126,7 @@ def test_cpu_stage_trains_three_groups_side_by_side_and_ships_at_most_eight_file
         # Multiples of the 8 CPU devices the tests fake (conftest), which the subprocesses inherit.
         CPU_VIDEO_BATCH="8", CPU_POLICY_BATCH="8", CPU_REPORT_ARGS="--probe-steps 5 --clips 2",
         CPU1_GROUPS="video -- goal_policy vlm -- lang_policy_short",  # one of each trainer
+        CPU_CURVE_POINTS="2", CPU_CURVE_ARGS="--clips 4",
     )
     subprocess.run(
         ["bash", "scripts/gpu_runbook.sh", "cpu1"], cwd=ROOT, env=env, check=True, timeout=900,
@@ -140,6 +141,9 @@ def test_cpu_stage_trains_three_groups_side_by_side_and_ships_at_most_eight_file
     report = json.loads((out / "train_report_cpu_gpu_1.json").read_text())
     assert set(report["models"]) >= {"video", "goal_policy", "lang_policy_short"}
     assert glob.glob(str(out / "bundle_cpu_gpu_1.tgz.part*"))
+    curve = json.loads((out / "video_curve_gpu_1.json").read_text())  # the kept checkpoints
+    assert len(curve["points"]) >= 2 and "copy_block_error_m" in curve["baselines"]
+    assert (out / "video_curve_gpu_1.png").stat().st_size > 0
 
 
 @pytest.mark.slow

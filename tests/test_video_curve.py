@@ -1,0 +1,56 @@
+"""eval.video_curve's pieces: the named block, the extrapolation to the baseline, the chart."""
+
+import math
+
+import pytest
+from PIL import Image
+
+from envs import tabletop_constants as C
+from eval import video_curve as VC
+
+
+def test_named_block_is_the_first_block_the_instruction_names():
+    red_moon, blue_cube = C.BLOCK_NAMES.index("red moon"), C.BLOCK_NAMES.index("blue cube")
+    assert VC.named_block("push the red moon next to the blue cube") == red_moon
+    assert VC.named_block("slide blue cube toward the red moon") == blue_cube
+    assert VC.named_block("group the blocks by color") == -1
+
+
+def _points(values, start=1000):
+    return [{"clips_seen": start * 2 ** i, "block_error_m": v} for i, v in enumerate(values)]
+
+
+def test_extrapolation_meets_the_baseline_where_the_log_line_does():
+    # error = 0.10 - 0.01 * log10(clips / 1000): meets 0.05 at 10**5 * 1000 clips.
+    pts = [{"clips_seen": 1000 * 10 ** (i / 2), "block_error_m": 0.10 - 0.005 * i}
+           for i in range(6)]
+    out = VC.extrapolate(pts, "block_error_m", 0.05, higher=False)
+    assert out["status"] == "extrapolated"
+    assert math.isclose(out["clips_to_cross"], 1e8, rel_tol=1e-6)
+    assert math.isclose(out["slope_per_decade"], -0.01, rel_tol=1e-6)
+
+
+def test_extrapolation_says_when_it_has_crossed_stalled_or_too_little():
+    crossed = VC.extrapolate(_points([0.09, 0.07, 0.04, 0.03]), "block_error_m", 0.05, False)
+    assert crossed == {"status": "beats the baseline", "first_clips_seen": 4000}
+    flat = VC.extrapolate(_points([0.09, 0.08, 0.08, 0.09, 0.09]), "block_error_m", 0.05, False)
+    assert flat["status"] == "not improving over the last points"
+    assert VC.extrapolate(_points([0.09, 0.08]), "block_error_m", 0.05, False)["status"] == (
+        "too few points")
+    assert VC.extrapolate([], "psnr", 30.0, True) == {"status": "no points"}
+    # Higher is better: PSNR rising toward the copy baseline.
+    psnr = [{"clips_seen": 10 ** i, "psnr": 20.0 + i} for i in range(3, 7)]
+    out = VC.extrapolate(psnr, "psnr", 30.0, higher=True)
+    assert out["status"] == "extrapolated" and out["clips_to_cross"] == pytest.approx(1e10)
+
+
+def test_chart_draws_one_panel_per_measure_with_a_baseline(tmp_path):
+    points = [dict(clips_seen=c, block_error_m=0.08 - 0.005 * i, named_block_error_m=0.1,
+                   psnr=25.0 + i, ssim=0.8) for i, c in enumerate((1e3, 4e3, 1.6e4))]
+    report = dict(points=points, workdir="w", model="video", clips=8, seed=0, judge="j",
+                  device="cpu", baselines=dict(copy_block_error_m=0.05, copy_psnr=30.0))
+    path = VC.chart(str(tmp_path / "curve.png"), report)
+    img = Image.open(path)
+    assert img.size[0] == 760 and img.size[1] > 2 * 220  # two panels: the measures with a baseline
+    colors = {c for _, c in img.getcolors(maxcolors=1 << 16)}
+    assert len(colors) > 2  # lines drawn, not a blank canvas

@@ -8,12 +8,8 @@ LOCK   := requirements.lock
 # train-report and plan targets.
 CONFIG ?= tiny
 WORKDIR ?= workdirs/$(CONFIG)
-# The goal `make plan` plans for: the kitchen's for the aloha_* experiments.
-ifneq ($(findstring aloha,$(CONFIG)),)
-GOAL ?= stack the bowls, then put the cups in the bowls and the utensils in the cups
-else
-GOAL ?= group the blocks by color
-endif
+# The goal `make plan` plans for (empty: the experiment's scene's, envs.Scene.default_goal).
+GOAL ?=
 
 .PHONY: help demo demo-expert test test-fast data expert train train-video train-vlm train-policy \
         train-baselines bundle train-report plan judge eval eval-cost bench bench-env bench-planner \
@@ -60,7 +56,7 @@ demo: $(STAMP)
 	$(PY) -m eval.demo --config cpu --bundle bundles/cpu --out results/demo
 
 demo-expert: $(STAMP)
-	$(PY) -m envs.demo --data data/tiny --out results/demo
+	$(PY) -m envs.tabletop.demo --data data/tiny --out results/demo
 
 # The suite runs in TEST_WORKERS processes (whole test files per process: their fixtures are built
 # once); CI has 2 cores. TEST_WORKERS=0 runs it in this process.
@@ -92,44 +88,33 @@ train-video train-vlm train-policy train-baselines: train-%: $(STAMP)
 
 plan: $(STAMP)
 	$(PY) -m plan --config $(CONFIG) --bundle $(WORKDIR) --reset-seed 0 \
-	    --goal "$(GOAL)" --out results/plan/$(CONFIG)
+	    $(if $(GOAL),--goal "$(GOAL)") --out results/plan/$(CONFIG)
 
 judge: $(STAMP)
 	$(PY) -m eval.judge --out results/judge.npz
 
-# The tables from the shipped bundle at the evaluation budget of an experiment file
-# (configs/<EVAL_CONFIG>.py, its `tables` section): EVAL_CONFIG=cpu (default) is the budget that
-# fits 2 CPU cores in about 2 hours; EVAL_CONFIG=paper runs the paper's settings unchanged (a
-# GPU). Resumable: a stopped run continues where it stopped.
-EVAL_BUNDLE ?= bundles/cpu
+# The tables of an experiment file (configs/<EVAL_CONFIG>.py): its `tables` section names the
+# bundle (EVAL_BUNDLE overrides it) and the budget, and its scene the evaluator (python -m eval:
+# the tabletop's five tables, the kitchen's execution table). EVAL_CONFIG=cpu (default) is the
+# budget that fits 2 CPU cores in about 2 hours; paper runs the paper's settings unchanged (a
+# GPU); aloha_cpu the kitchen's table (about 25 min). Resumable: a stopped run continues where it
+# stopped.
+EVAL_BUNDLE ?=
 EVAL_CONFIG ?= cpu
 EVAL_OUT    ?= results
 
 eval: $(STAMP)
-ifneq ($(findstring aloha,$(EVAL_CONFIG)),)
-	$(MAKE) eval-aloha ALOHA_EVAL_CONFIG=$(EVAL_CONFIG)
-else
-	$(PY) -m eval --config $(EVAL_CONFIG) --workdir $(EVAL_BUNDLE) --out $(EVAL_OUT)
-endif
+	$(PY) -m eval --config $(EVAL_CONFIG) $(if $(EVAL_BUNDLE),--workdir $(EVAL_BUNDLE)) \
+	    --out $(EVAL_OUT)
 
 eval-cost: $(STAMP)
-	$(PY) -m eval.cost --config $(EVAL_CONFIG) --workdir $(EVAL_BUNDLE) \
+	$(PY) -m eval.cost --config $(EVAL_CONFIG) --workdir $(or $(EVAL_BUNDLE),bundles/cpu) \
 	    --out $(EVAL_OUT)/replan_cost.json
 
-# The kitchen's execution table (results/aloha_execution.*) from the shipped kitchen bundle:
-# `make eval-aloha` or `make eval EVAL_CONFIG=aloha_cpu` (python -m eval.aloha). Resumable.
+# The kitchen's execution table (results/aloha_execution.*): `make eval EVAL_CONFIG=aloha_cpu`.
 .PHONY: eval-aloha
-ALOHA_EVAL_CONFIG  ?= aloha_cpu
-ALOHA_EVAL_WORKDIR ?= bundles/$(ALOHA_EVAL_CONFIG)
-# Ten episodes per method with a greedy search (one beam, H 1: A 2 x D 2 clips per replan) take
-# about 25 min on the 2-core CPU (5 min per five episodes of a VLP method); the execution
-# setting's B 2, H 2 (16 clips per replan) is four times the clips.
-ALOHA_EVAL_EPISODES ?= 10
-ALOHA_EVAL_EXECUTION ?= beams=1 horizon=1
-
-eval-aloha: $(STAMP)
-	$(PY) -m eval.aloha --config $(ALOHA_EVAL_CONFIG) --workdir $(ALOHA_EVAL_WORKDIR) \
-	    --episodes $(ALOHA_EVAL_EPISODES) --execution $(ALOHA_EVAL_EXECUTION) --out $(EVAL_OUT)
+eval-aloha:
+	$(MAKE) eval EVAL_CONFIG=aloha_cpu
 
 bench: bench-env bench-planner
 

@@ -5,7 +5,7 @@ the tabletop's `cpu` sizes, on a 2-core x86-64 CPU, no GPU.
     make train CONFIG=aloha_cpu    # every model, workdirs/aloha_cpu
     make eval-aloha                # the kitchen's execution table
 
-Each dataset step is five 50 Hz control ticks (envs.aloha_generate); a frame holds the four views
+Each dataset step is five 50 Hz control ticks (envs.aloha.episodes); a frame holds the four views
 (top, front, left wrist, right wrist) concatenated on channels (12). The video model generates all
 four; the VLM policy and value read the top and front views (the first 6 channels), as in the
 paper; the policies regress the 14 joint targets (radians; grippers 0-1) from the 14 joint
@@ -69,4 +69,13 @@ def get_config():
                                     num_steps=1000),
         ),
         plan=cpu.get_config().plan.to_dict() | dict(value_clip=15.0),
+        # `make eval EVAL_CONFIG=aloha_cpu` (python -m eval.aloha): ten episodes per method with
+        # a greedy search (one beam, H 1: A 2 x D 2 clips per replan) take about 25 min on the
+        # 2-core CPU (5 min per five episodes of a VLP method); the execution setting's B 2, H 2
+        # (16 clips per replan) is four times the clips. Flags given win.
+        tables=dict(
+            bundle="bundles/aloha_cpu",
+            episodes=dict(execution=10),
+            execution=dict(beams=1, horizon=1),
+        ),
     )

@@ -70,12 +70,12 @@ NETWORK = {
 
 # The tabletop dataset's fixed settings (`python -m envs.generate`).
 DATA = dict(
-    domain="tabletop",  # the scene: "tabletop" (envs.tabletop) or "aloha" (envs.aloha)
+    domain="tabletop",  # the scene: "tabletop" (envs.tabletop.env) or "aloha" (envs.aloha.env)
     max_steps=600,  # expert step budget per episode (60 s at 10 Hz)
     image_shape=(24, 40),
     supersample=2,  # rendered at 2x and box-filtered
     seed=0,
-    task="",  # "": all three long-horizon tasks, uniformly; or one of envs.tasks.TASKS
+    task="",  # "": all three long-horizon tasks, uniformly; or one of envs.tabletop.tasks.TASKS
 )
 
 

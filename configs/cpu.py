@@ -37,6 +37,9 @@ def get_config():
     # asks 20%); they read the instruction's block and place off the text, so they train longer.
     language = dict(num_steps=1800, batch_size=64, lr=1e-3, warmup_steps=50, ema_decay=0.99,
                     ckpt_every=300, model=policy_net, eval=held_out)
+    # The planner's search at this size, written once: the demo's and `python -m plan`'s (with H 4)
+    # and every table's (each table sets its own horizon).
+    search = dict(beams=2, text_branch=2, video_branch=2, ddim_steps=8, guidance=2.0)
     return common.experiment(
         name="cpu",
         hardware="a 2-core x86-64 CPU, no GPU",
@@ -64,14 +67,14 @@ def get_config():
             lang_policy=language,
             lang_policy_short=language,
         ),
-        # The demo's and `python -m plan`'s search at this size.
-        plan=dict(beams=2, text_branch=2, video_branch=2, horizon=4, ddim_steps=8, guidance=2.0),
+        plan=search | dict(horizon=4),
         # `make eval`: the budget that fits 2 CPU cores in about 2 hours (sized from `make
         # eval-cost`, results/replan_cost.json); every table names it.
         tables=dict(
+            bundle="bundles/cpu",  # what `make eval` evaluates unless EVAL_BUNDLE says otherwise
             budget_name="cpu",
             num_envs=1,  # one board at a time plans faster per board here than ten
-            search=dict(beams=2, text_branch=2, video_branch=2, ddim_steps=8, guidance=2.0),
+            search=search,
             video_plans=dict(horizon=4),
             execution=dict(max_steps=200),
             episodes=dict(execution=10, extraction=10, video_accuracy=50, budget=10, horizon=10),

@@ -56,8 +56,8 @@ def get_config():
         plan=dict(beams=2, text_branch=4, video_branch=4, horizon=16, ddim_steps=64, guidance=5.0),
         # `make eval EVAL_CONFIG=paper`: the paper's planner settings unchanged, 50 episodes per
         # cell, Table 3's horizons 1, 2, 4, 16 (a GPU); every other field is python -m eval's
-        # default, the paper's budget (eval.__main__.PAPER_BUDGET).
-        tables=dict(budget_name="paper"),
+        # default, the paper's budget (eval.tabletop.PAPER_BUDGET).
+        tables=dict(budget_name="paper", bundle="bundles/cpu"),
         # The 2x super-resolution stage, 24x40 -> 48x80 (the paper goes on to 192x320).
         superres=dict(frames=16, low_height=24, low_width=40, height=48, width=80, base_width=64,
                       channel_mult=(1, 2, 4, 4), num_res_blocks=2, heads=8,

@@ -15,6 +15,7 @@ from configs import cpu
 
 def get_config():
     c = cpu.get_config()
+    c.name = "video_curve_cpu"  # its data: the `cpu` dataset, named by --data data/cpu
     v = c.models.video
     v.num_steps = 4000
     v.ckpt_every = 250

@@ -61,6 +61,52 @@ class Env(abc.ABC):
         return self
 
 
+class BatchEnv(abc.ABC):
+    """N worlds of one scene stepped together, numpy in and out: what the closed-loop evaluation,
+    the demo and the executors ask of a scene (`envs.tabletop.env.BatchEnv`,
+    `envs.aloha.batch.KitchenBatchEnv`). Every scene implements all of it, so no caller needs to
+    know which scene it holds.
+
+        obs = env.reset(seed)                      # obs["image"]: uint8 [N, H, W, channels]
+        obs, reward, success = env.step(actions)   # actions [N, action_size]
+    """
+
+    num_envs: int
+    image_shape: tuple[int, int]  # (H, W) of each view
+    channels: int  # 3 per camera view, the views concatenated on channels
+    action_size: int
+    task: str
+    goals: list[str]  # the long-horizon goal text of each world, set by reset
+
+    @abc.abstractmethod
+    def reset(self, seed: int) -> dict:
+        """Fresh worlds drawn from `seed`; their observation."""
+
+    @abc.abstractmethod
+    def step(self, actions) -> tuple[dict, np.ndarray, np.ndarray]:
+        """(observation, reward f32 [N], success bool [N]) one control step after `actions`."""
+
+    @abc.abstractmethod
+    def score(self, obs) -> tuple[np.ndarray, np.ndarray]:
+        """(reward f32 [N], success bool [N]) of an observation of these worlds."""
+
+    @abc.abstractmethod
+    def idle_actions(self) -> np.ndarray:
+        """[N, action_size]: what a finished world is given so that it stays as it is."""
+
+    @abc.abstractmethod
+    def expert(self, rng: jax.Array):
+        """The scripted expert of every world from the worlds as they are now: an object whose
+        `act(obs)` gives the actions [N, action_size] of the next step; `rng` draws whatever the
+        expert draws (a deterministic expert ignores it)."""
+
+    @abc.abstractmethod
+    def expert_video(self, num_frames: int, stride: int, seed: int = 0) -> np.ndarray:
+        """The expert's own future from the worlds as they are now: uint8 [N, 1 + num_frames, H,
+        W, channels], frame 0 the current image, then every `stride`-th step of its rollout (a
+        perfect video plan). The worlds are left as they were."""
+
+
 def _positive_int(value) -> bool:
     return isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 1
 

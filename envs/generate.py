@@ -15,7 +15,7 @@ writes the RLDS dataset that RLDS tooling reads.
 Only episodes the expert solved within the step budget are written (the value function regresses
 steps-to-go, which a failed episode does not define); the generation success rate is printed and
 saved in the dataset's `generation.json`. Generation gives up with an error when
-`MAX_FRUITLESS_BATCHES` batches of rollouts in a row (the kitchen: `aloha_generate.
+`MAX_FRUITLESS_BATCHES` batches of rollouts in a row (the kitchen: `envs.aloha.episodes.
 MAX_FAILED_EPISODES` episodes) yield no episode to write, e.g. a step budget too short for the
 expert, instead of trying forever.
 """
@@ -32,9 +32,10 @@ import numpy as np
 from tqdm import tqdm
 
 import configs as experiments
-from envs import tasks as T
-from envs.rollout import instruction_texts, rollout_expert, success_summary
-from vlp_jax import errors, files
+import envs
+from envs.tabletop import tasks as T
+from envs.tabletop.episodes import instruction_texts, rollout_expert, success_summary
+from vlp_jax import errors, files, hardware
 from vlp_jax.checks import MAX_SEED
 
 # Consecutive batches of rollouts without one episode to write before generation gives up.
@@ -139,7 +140,7 @@ class _Split:
 
 
 class _AlohaSplit:
-    """One split of the bimanual kitchen's expert episodes (`envs.aloha_generate`)."""
+    """One split of the bimanual kitchen's expert episodes (`envs.aloha.episodes`)."""
 
     def __init__(self, config, num_episodes: int, seed: int, progress: tqdm):
         self.config, self.num_episodes, self.seed, self.progress = (
@@ -148,9 +149,9 @@ class _AlohaSplit:
         self.stats = {"attempted": 0, "solved": 0, "written": 0}
 
     def __iter__(self):
-        from envs import aloha_generate
+        from envs.aloha import episodes as aloha_episodes
 
-        for episode in aloha_generate.episodes(
+        for episode in aloha_episodes.episodes(
             self.config, self.num_episodes, self.seed, self.stats
         ):
             self.stats["written"] += 1
@@ -158,18 +159,14 @@ class _AlohaSplit:
             yield episode
 
 
+_SPLITS = {"tabletop": _Split, "aloha": _AlohaSplit}  # each scene's expert episodes
+
+
 def _domain(config):
     """(split class, dataset Domain, per-step image shape) of the config's scene."""
-    from vlp_jax import data
-
+    scene = envs.get(config.domain)
     h, w = config.image_shape
-    if config.domain == "tabletop":
-        return _Split, data.TABLETOP, (h, w)
-    if config.domain == "aloha":
-        from envs import aloha_generate
-
-        return _AlohaSplit, aloha_generate.DOMAIN, (h, w)
-    raise ValueError(f"data.domain must be 'tabletop' or 'aloha', got {config.domain!r}")
+    return _SPLITS[scene.name], scene.domain(), (h, w)
 
 
 def generate(
@@ -233,9 +230,7 @@ def check_data_config(config: ml_collections.ConfigDict) -> None:
 
 
 def _device() -> str:
-    import jax
-
-    return f"{jax.device_count()}x {jax.devices()[0].device_kind}"
+    return hardware.devices()
 
 
 def main(argv=None):

@@ -12,7 +12,7 @@ Wilson 95% CI) and OUT/gifs/aloha_<method>_<seed>.gif for each video and oracle 
 of the first batch, its four views side by side, the executed frames over the plan frame each
 step aimed at.
 
-The worlds are `envs.aloha_batch.KitchenBatchEnv` (MuJoCo's C engine, one step = the dataset's
+The worlds are `envs.aloha.batch.KitchenBatchEnv` (MuJoCo's C engine, one step = the dataset's
 step of RECORD_EVERY control ticks), rendered at the experiment's data.image_shape and
 supersample. The planner runs the paper's "execution" setting with the experiment's `plan`
 section over it (value clip 15 for the kitchen) and --execution KEY=VALUE overrides (PlanConfig
@@ -37,20 +37,20 @@ import sys
 
 import jax
 import numpy as np
-from tqdm import tqdm
 
 import configs as experiments
-from envs import aloha_tasks as AT
-from envs.aloha_batch import KitchenBatchEnv
-from envs.aloha_generate import RECORD_EVERY
+import envs
+from envs.aloha import tasks as AT
+from envs.aloha.batch import KitchenBatchEnv
+from envs.aloha.episodes import RECORD_EVERY
 from eval import tables as TB
-from eval.__main__ import EVAL_SEED_BASE, add_model_args
 from eval.closed_loop import LoopConfig, execution_loop, run_episodes
 from eval.methods import ORACLE_METHODS, VIDEO_METHODS, check_method, replanner
 from eval.models import EvalModels, load_models, random_models
+from eval.runner import EVAL_SEED_BASE, add_model_args, default_workdir, run_cell
 from plan import config as plan_config
 from plan.config import PlanConfig, describe, setting
-from vlp_jax import checks, errors, files, viz
+from vlp_jax import checks, errors, files, hardware, viz
 
 METHODS = (
     "expert", "noop", "oracle_plan", "oracle_plan_inverse", "unipi", "vlp_no_value", "vlp",
@@ -71,7 +71,10 @@ def parse_args(argv=None) -> argparse.Namespace:
         p, "training workdir of a kitchen experiment", "models of the experiment's sizes"
     )
     experiments.add_argument(p, default="aloha_cpu", help_extra=" (its data and plan sections)")
-    p.add_argument("--episodes", type=checks.positive_int, default=10, help="episodes per method")
+    p.add_argument(
+        "--episodes", type=checks.positive_int,
+        help="episodes per method (default: the experiment's tables.episodes.execution, else 10)",
+    )
     p.add_argument("--methods", nargs="+", default=list(METHODS))
     p.add_argument("--seed", type=checks.seed, default=0)
     p.add_argument(
@@ -86,7 +89,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         nargs="+",
         default=[],
         metavar="KEY=VALUE",
-        help="overrides of the execution setting and loop, e.g. ddim_steps=4 frames_per_plan=2",
+        help="overrides of the execution setting and loop, e.g. ddim_steps=4 frames_per_plan=2 "
+        "(default: the experiment's tables.execution)",
     )
     p.add_argument("--budget-name", help="name of this budget in the table (default: config name)")
     p.add_argument(
@@ -96,6 +100,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     rest, overrides = experiments.split_overrides(argv)
     args = p.parse_args(rest)
     args.argv, args.overrides = argv, overrides
+    default_workdir(args, p)
+    # The experiment's `tables` section (configs/aloha_cpu.py) sets what the flags leave unset.
+    tables = experiments.load(args.config).get("tables", None)
+    tables = {} if tables is None else tables.to_dict()
+    if args.episodes is None:
+        args.episodes = tables.get("episodes", {}).get("execution", 10)
+    if not args.execution:
+        args.execution = [f"{k}={v}" for k, v in tables.get("execution", {}).items()]
     for m in args.methods:
         check_method(m)
     if args.episodes < 1 or (args.num_envs is not None and args.num_envs < 1):
@@ -115,10 +127,12 @@ class Runner:
     def __init__(self, args, models: EvalModels, experiment):
         self.args, self.models = args, models
         data = experiment.data
-        if data.domain != "aloha":
+        scene = envs.get(data.domain)
+        if scene.evaluator != "eval.aloha":
             raise ValueError(
-                f"experiment {experiment.name!r} is of the {data.domain!r} scene; python -m "
-                "eval.aloha evaluates kitchen experiments (aloha_tiny, aloha_cpu)"
+                f"experiment {experiment.name!r} is of the {scene.name!r} scene; python -m "
+                f"eval.aloha evaluates kitchen experiments (aloha_tiny, aloha_cpu), python -m "
+                f"{scene.evaluator} this one"
             )
         search = experiments.section(args.config, "plan", args.overrides)
         search = {} if search is None else search.to_dict()
@@ -151,34 +165,28 @@ class Runner:
             TB.episode_key("execution", method, AT.TASK, a.seed, e, settings)
             for e in range(a.episodes)
         ]
-        todo = [e for e in range(a.episodes) if not self.store.has(keys[e])]
         replan = replanner(method, self.models, self.loop, self.plan)
-        with tqdm(
-            total=a.episodes, initial=a.episodes - len(todo), desc=f"kitchen {method}"
-        ) as bar:
-            for batch in sorted({e // n for e in todo}):
-                reset_seed = EVAL_SEED_BASE + a.seed * 1_000_003 + batch
-                rng = jax.random.fold_in(jax.random.PRNGKey(a.seed), batch)
-                record = method in VIDEO_METHODS + ORACLE_METHODS and batch < a.gifs
-                res = run_episodes(self.env, reset_seed, replan, self.loop, rng, record=record)
-                if record:
-                    self._gif(method, batch, res)
-                for e in (e for e in todo if e // n == batch):
-                    i = e % n
-                    self.store.add(
-                        keys[e],
-                        {
-                            "reward": float(res.reward[i]),
-                            "success": bool(res.success[i]),
-                            "steps": int(res.steps[i]),
-                            "replans": res.replans,
-                            "method": method,
-                            "reset_seed": reset_seed,
-                            "world": i,
-                        },
-                    )
-                    bar.update(1)
-        s = TB.summarize_execution(self.store.get(k) for k in keys)
+
+        def run_batch(batch, reset_seed, rng):
+            record = method in VIDEO_METHODS + ORACLE_METHODS and batch < a.gifs
+            res = run_episodes(self.env, reset_seed, replan, self.loop, rng, record=record)
+            if record:
+                self._gif(method, batch, res)
+            return [
+                {
+                    "reward": float(res.reward[i]),
+                    "success": bool(res.success[i]),
+                    "steps": int(res.steps[i]),
+                    "replans": res.replans,
+                    "method": method,
+                    "reset_seed": reset_seed,
+                    "world": i,
+                }
+                for i in range(n)
+            ]
+
+        records = run_cell(self.store, keys, n, a.seed, f"kitchen {method}", run_batch)
+        s = TB.summarize_execution(records)
         s["budget"] = {"name": self.budget_name, "loop": dataclasses.asdict(self.loop)}
         if method in VIDEO_METHODS:
             s["budget"]["plan"] = describe("execution", self.plan)
@@ -199,12 +207,11 @@ class Runner:
 
 
 def _about(args, runner: Runner) -> list[str]:
-    device = jax.devices()[0]
     loop = runner.loop
     return [
         f"Command: `python -m eval.aloha {' '.join(shlex.quote(a) for a in args.argv)}`",
         f"Models: {runner.source} (digest {runner.settings['models_digest']}); seed {args.seed}; "
-        f"hardware: {device.platform} ({device.device_kind}), {os.cpu_count()} CPU cores; "
+        f"hardware: {hardware.describe()}; "
         f"physics MuJoCo's C engine, {args.num_envs} worlds at a time.",
         f"Budget: {runner.budget_name}. Planner (video methods): "
         f"{describe('execution', runner.plan)}.",

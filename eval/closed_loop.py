@@ -9,12 +9,9 @@ success or at the step budget (paper: 1500). A world that succeeds stops acting:
 gets the environment's idle action (zeros on the tabletop) and its reward and success are frozen
 at that step.
 
-The environment is the tabletop's `envs.tabletop.BatchEnv` or any env with its interface:
-`num_envs`, `image_shape` (H, W), `goals`, `reset(seed) -> obs` (obs["image"] uint8
-[N, H, W, C]), `step(actions [N, A]) -> (obs, reward [N], success [N])`, and, where it is not the
-tabletop, `score(obs) -> (reward, success)`, `action_size` (A), `channels` (C) and
-`idle_actions() -> [N, A]` (`envs.aloha_batch.KitchenBatchEnv`). An env without them is scored,
-sized and idled as the tabletop (its task's score of obs["block_poses"], A = 2, C = 3, zeros).
+The environment is any scene's batch env, the contract `envs.base.BatchEnv` that every scene
+implements in full (`num_envs`, `image_shape`, `channels`, `action_size`, `goals`, `reset`, `step`,
+`score`, `idle_actions`, `expert`, `expert_video`), so nothing here asks which scene it runs.
 
 `video_chunk` turns a video plan into a chunk with one of three action extractions:
   every_frame       policy toward plan frame k for calls_per_frame steps, k = 1..K (default);
@@ -37,8 +34,7 @@ from collections.abc import Callable
 import jax
 import numpy as np
 
-from envs import tasks as T
-from envs.tabletop import BatchEnv
+from envs.base import BatchEnv
 
 EXTRACTIONS = ("every_frame", "last_frame", "inverse_dynamics")
 
@@ -168,40 +164,13 @@ def check_env_images(env: BatchEnv, image_shape, what: str, channels: int | None
             f"{what} works on {tuple(image_shape)} images but the environment renders "
             f"{tuple(env.image_shape)}; build the env with image_shape={tuple(image_shape)}"
         )
-    env_channels = env_channels_of(env)
+    env_channels = env.channels
     if channels is not None and channels != env_channels:
         raise ValueError(
             f"{what} works on {channels}-channel frames ({channels // 3} view(s)) but the "
             f"environment renders {env_channels}-channel frames ({env_channels // 3} view(s)): a "
             "model of another scene"
         )
-
-
-def env_channels_of(env) -> int:
-    """C of the env's frames (3 per view; the tabletop's one view when it does not say)."""
-    return getattr(env, "channels", 3)
-
-
-def env_score(env, obs) -> tuple[np.ndarray, np.ndarray]:
-    """(reward f32 [N], success bool [N]) of `obs`: the env's own score, else the tabletop's."""
-    if hasattr(env, "score"):
-        reward, success = env.score(obs)
-    else:
-        reward, success = T.score(
-            env.task_id, np.asarray(env.argument), np.asarray(obs["block_poses"])
-        )
-    return np.asarray(reward).astype(np.float32), np.asarray(success).astype(bool)
-
-
-def env_action_size(env) -> int:
-    return getattr(env, "action_size", 2)
-
-
-def env_idle_actions(env) -> np.ndarray:
-    """[N, A]: what a finished world is given (the tabletop's zeros, no motion)."""
-    if hasattr(env, "idle_actions"):
-        return np.asarray(env.idle_actions(), np.float32)
-    return np.zeros((env.num_envs, env_action_size(env)), np.float32)
 
 
 def run_episodes(
@@ -217,8 +186,8 @@ def run_episodes(
     index)."""
     config.validate()
     obs = env.reset(seed)
-    n, action_size = env.num_envs, env_action_size(env)
-    reward, success = env_score(env, obs)
+    n, action_size = env.num_envs, env.action_size
+    reward, success = env.score(obs)
     steps = np.zeros(n, np.int32)
     frames, targets, texts = [obs["image"][0]], [], []
     t, replans = 0, 0
@@ -243,7 +212,7 @@ def run_episodes(
                 )
             active = ~success
             if not active.all():
-                actions = np.where(active[:, None], actions, env_idle_actions(env))
+                actions = np.where(active[:, None], actions, env.idle_actions())
             actions = actions.astype(np.float32)
             obs, r, s = env.step(actions)
             reward = np.where(active, r, reward).astype(np.float32)

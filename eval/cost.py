@@ -29,7 +29,7 @@ import time
 import jax
 
 import configs as experiments
-from envs.tabletop import BatchEnv
+from envs.tabletop.env import BatchEnv
 from eval import tables as TB
 from eval.closed_loop import execution_loop
 from eval.methods import replanner

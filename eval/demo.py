@@ -24,8 +24,8 @@ import jax
 import numpy as np
 
 import configs as experiments
-from envs import tasks as T
-from envs.tabletop import BatchEnv
+from envs.tabletop import tasks as T
+from envs.tabletop.env import BatchEnv
 from eval.closed_loop import LoopConfig, video_chunk
 from eval.models import EvalModels, load_models
 from plan import viz as plan_viz

@@ -7,7 +7,7 @@ finds each block as a keypoint: full-resolution convs give one heatmap per block
 position is the soft-argmax of its heatmap over the pixel centres' board coordinates; a validity
 head reads the keypoints' heatmap statistics and how close each keypoint is to the nearest other.
 It is trained on frames rendered by the environment's own renderer: random layouts
-(`envs.tabletop.sample_layout`) mixed, block by block, with layouts that solve a task (blocks on
+(`envs.tabletop.env.sample_layout`) mixed, block by block, with layouts that solve a task (blocks on
 the centre line, pairs side by side, blocks in a corner), so the probe sees solved, partly solved
 and unsolved boards. No dataset is needed.
 
@@ -45,12 +45,12 @@ import optax
 from flax import traverse_util
 from tqdm import tqdm
 
-from envs import expert as E
-from envs import tabletop_constants as C
-from envs import tasks as T
-from envs.render import pixel_centres, render
-from envs.tabletop import sample_layout
-from vlp_jax import checks, errors, files
+from envs.tabletop import constants as C
+from envs.tabletop import expert as E
+from envs.tabletop import tasks as T
+from envs.tabletop.env import sample_layout
+from envs.tabletop.render import pixel_centres, render
+from vlp_jax import checks, errors, files, hardware
 
 _CENTRE = np.array(C.BOARD_CENTER, np.float32)
 _HALF = np.array([(C.X_MAX - C.X_MIN) / 2, (C.Y_MAX - C.Y_MIN) / 2], np.float32)
@@ -483,7 +483,6 @@ def train_and_report(
     train_s = time.perf_counter() - start
     metrics = validate(probe, k_val, validation_frames)
     probe.save(out)
-    device = jax.devices()[0]
     report = dict(
         metrics,
         valid_threshold=VALID_THRESHOLD,
@@ -492,7 +491,7 @@ def train_and_report(
         seed=seed,
         image_shape=list(image_shape),
         train_s=round(train_s, 1),
-        hardware=f"{device.platform} ({device.device_kind}), {os.cpu_count()} CPU cores",
+        hardware=hardware.describe(),
         judge=os.path.basename(out),
         command=f"python -m eval.judge --out {out} --steps {steps} --batch {batch} "
         f"--seed {seed} --image-shape {image_shape[0]}x{image_shape[1]}",

@@ -9,8 +9,8 @@ Each `<method>(models, loop, plan_config) -> Replanner`; `replanner(name, ...)` 
   lava_bc       the language policy on the long-horizon goal text, every step, no planning.
   text_planner  the VLM policy's sampled text action, executed for `loop.text_steps` steps by the
                 language policy trained on short instructions, then a new text action.
-  expert        the scripted expert on ground-truth poses (the upper bound); an env with its own
-                (`env.expert()`, the kitchen's) is run with that one.
+  expert        the scene's scripted expert on ground-truth poses (`env.expert`, the upper
+                bound).
   oracle_plan   the scripted expert's own future frames from the worlds as they are (a perfect
                 video plan: `env.expert_video`), executed as a VLP plan is, by the goal policy
                 toward each of its first K frames; where the chain breaks when the video is right.
@@ -33,13 +33,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs import expert as E
 from eval.closed_loop import (
     Chunk,
     LoopConfig,
     Replanner,
     check_env_images,
-    env_idle_actions,
     video_chunk,
 )
 from eval.models import EvalModels
@@ -163,27 +161,8 @@ def expert(models: EvalModels, loop: LoopConfig, plan_config: PlanConfig) -> Rep
     """The scripted expert on ground-truth poses for the whole budget."""
 
     def replan(env, obs, rng) -> Chunk:
-        if hasattr(env, "expert"):  # a scene with its own scripted expert (the kitchen)
-            policy = env.expert()
-            return Chunk(loop.max_steps, lambda i, o: policy.act(o))
-        k_init, k_act = jax.random.split(rng)
-        state = {"expert": jax.vmap(E.init_state)(jax.random.split(k_init, env.num_envs))}
-        argument = jnp.asarray(env.argument)
-
-        def act(i, o):
-            keys = jax.random.split(jax.random.fold_in(k_act, i), env.num_envs)
-            action, state["expert"], _, _ = E.batch_act(
-                env.task_id,
-                argument,
-                state["expert"],
-                jnp.asarray(o["block_poses"]),
-                jnp.asarray(o["effector_translation"]),
-                jnp.asarray(o["effector_target"]),
-                keys,
-            )
-            return np.asarray(action)
-
-        return Chunk(loop.max_steps, act)
+        policy = env.expert(rng)  # one call per step, in order (run_episodes)
+        return Chunk(loop.max_steps, lambda i, o: policy.act(o))
 
     return replan
 
@@ -213,7 +192,7 @@ def noop(models: EvalModels, loop: LoopConfig, plan_config: PlanConfig) -> Repla
     """The env's idle action (the tabletop's zeros) for the whole budget."""
 
     def replan(env, obs, rng) -> Chunk:
-        idle = env_idle_actions(env)
+        idle = env.idle_actions()
         return Chunk(loop.max_steps, lambda i, o: idle)
 
     return replan

@@ -24,14 +24,14 @@ import ml_collections
 import numpy as np
 
 import configs as experiments
-from envs import tasks as T
+import envs
 from vlp_jax import bundle as bundle_lib
 from vlp_jax import registry
 from vlp_jax.bundle import Bundle
 from vlp_jax.models import policy as policy_model
 from vlp_jax.models import video as video_model
 from vlp_jax.models import vlm as vlm_model
-from vlp_jax.text import Tokenizer
+from vlp_jax.text import Tokenizer, with_vocab_size
 
 
 @dataclasses.dataclass(frozen=True)
@@ -202,17 +202,6 @@ def vlm_bundle(vlm: Part, video: Part, tokenizer: Tokenizer) -> Bundle:
     return bundle_lib.from_models(vlm.params, vlm.config, video.params, video.config, tokenizer)
 
 
-def scene_texts(domain: str) -> list[str]:
-    """Every goal and instruction text of a scene ("tabletop" or "aloha")."""
-    if domain == "aloha":
-        from envs import aloha_constants as AC
-        from envs import aloha_tasks as AT
-
-        pairs = [(o, t) for o in range(AC.NUM_OBJECTS) for t in range(AC.NUM_OBJECTS) if o != t]
-        return list(AT.GOAL_TEMPLATES) + [AT.instruction_text(o, t) for o, t in pairs]
-    return T.all_goal_texts() + T.all_instruction_texts()
-
-
 def random_models(seed: int = 0, size: str = "tiny") -> EvalModels:
     """Every part, randomly initialised at the networks of experiment `size` (its scene's frame
     channels and action size: "aloha_tiny" gives the kitchen's 12-channel, 14-action parts), with
@@ -222,21 +211,21 @@ def random_models(seed: int = 0, size: str = "tiny") -> EvalModels:
     Parts of one architecture share one init (goal policy and inverse dynamics; the two language
     policies; the planner's video model and UniPi's), which halves the start-up time."""
     experiment = experiments.load(size)
-    tokenizer = Tokenizer.build(scene_texts(experiment.data.domain))
+    tokenizer = Tokenizer.build(envs.get(experiment.data.domain).texts())
     k_vlm, k_video, k_goal, k_text = jax.random.split(jax.random.PRNGKey(seed), 4)
 
     networks = experiment.models
 
+    def network(name):
+        return with_vocab_size(networks[name], tokenizer.vocab_size).model
+
     def policy(name, key):
-        c = networks[name].model
-        c.vocab_size = tokenizer.vocab_size
+        c = network(name)
         return Part(policy_model.init(c, key), c, tokenizer, name=name)
 
-    vc = networks.video.model
-    vc.text.vocab_size = tokenizer.vocab_size
+    vc = network("video")
     video = Part(video_model.init(vc, k_video), vc, tokenizer, name="video")
-    mc = networks.vlm.model
-    mc.vocab_size = tokenizer.vocab_size
+    mc = network("vlm")
     vlm = Part(vlm_model.init(mc, k_vlm), mc, name="vlm")
     goal, language = policy("goal_policy", k_goal), policy("lang_policy", k_text)
     return EvalModels(

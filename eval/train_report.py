@@ -23,6 +23,7 @@ import sys
 import jax
 import numpy as np
 
+import envs
 from eval import judge
 from train import common
 from vlp_jax import bundle as bundle_module
@@ -159,10 +160,9 @@ def main(argv=None) -> None:
     with open(summary_path) as f:
         summary = json.load(f)
     # The state probe reads the tabletop's blocks: other scenes' clips are not probed.
-    domains = {data.dataset_domain(e["data"]).name
-               for e in summary.values() if "data" in e}
+    domains = {data.dataset_domain(e["data"]).name for e in summary.values() if "data" in e}
     probe = None
-    if domains <= {"tabletop"}:
+    if all(getattr(envs.of_data_domain(d), "block_probe", False) for d in domains):
         if args.probe:
             probe = judge.StateProbe.load(args.probe)
         else:

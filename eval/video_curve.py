@@ -36,7 +36,7 @@ import time
 import jax
 import numpy as np
 
-from envs import tabletop_constants as C
+from envs.tabletop import constants as C
 from eval import judge
 from eval import tables as TB
 from train import common

@@ -27,9 +27,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs import expert as E
-from envs import tasks as T
-from envs.tabletop import BatchEnv
+from envs.tabletop import expert as E
+from envs.tabletop import tasks as T
+from envs.tabletop.env import BatchEnv
 from eval.closed_loop import Chunk, LoopConfig, run_episodes
 from vlp_jax import errors
 from vlp_jax.files import save_json

@@ -40,10 +40,19 @@ def _load_bundle(args):
     return bundle_module.load(args.bundle)
 
 
+def _scene(args, channels: int):
+    """The scene of --config's experiment, else the one whose frames the bundle takes."""
+    import envs
+
+    if args.config:
+        return envs.get(experiments.load(args.config).data.domain)
+    return envs.of_channels(channels)
+
+
 def _first_image(args, image_shape, channels: int = 3) -> np.ndarray:
     """uint8 [h, w, channels] from --image (resized to the bundle's image_shape; 3 channels only)
-    or a reset of the bundle's scene: the tabletop (3 channels) or the bimanual kitchen (12, its
-    four views)."""
+    or a reset of the bundle's scene (`envs.Scene.first_frame`: the tabletop's one view, the
+    kitchen's four on channels)."""
     h, w = image_shape
     if args.image:
         if channels != 3:
@@ -59,16 +68,11 @@ def _first_image(args, image_shape, channels: int = 3) -> np.ndarray:
 
         position = np.random.default_rng(args.reset_seed).uniform(0.0, 1.0)
         return np.asarray(stand_in.render(position, image_shape) * 255 + 0.5).astype(np.uint8)
-    if channels == 12:
-        from envs import aloha_generate
-
-        return aloha_generate.first_frame(args.reset_seed, tuple(image_shape))
     try:
-        from envs.tabletop import TabletopEnv
+        scene = _scene(args, channels)
+        return scene.first_frame(args.reset_seed, tuple(image_shape))
     except ImportError as error:
-        sys.exit(f"--reset-seed needs envs.tabletop.TabletopEnv, which is not importable ({error})")
-    state = TabletopEnv(image_shape=tuple(image_shape)).reset(jax.random.key(args.reset_seed))
-    return np.asarray(state.obs["image"], np.uint8)
+        sys.exit(f"--reset-seed needs the scene's simulator, which is not importable ({error})")
 
 
 def goal_notes(bundle, goal: str) -> list[str]:
@@ -124,7 +128,9 @@ def main(argv=None) -> None:
     start.add_argument(
         "--reset-seed", type=checks.seed, help="take the first frame from an environment reset"
     )
-    parser.add_argument("--goal", required=True, help="the long-horizon language goal")
+    parser.add_argument(
+        "--goal", help="the long-horizon language goal (default: the scene's, envs.Scene)"
+    )
     parser.add_argument("--out", required=True, help="output directory")
     parser.add_argument(
         "--setting",
@@ -146,6 +152,11 @@ def main(argv=None) -> None:
     base = setting(args.setting, use_value=not args.no_value, **search)
     config = plan_from_flags(args, base)
     bundle = _load_bundle(args)
+    if args.goal is None:
+        if args.stand_in:
+            parser.error("--goal is required with --stand-in")
+        args.goal = _scene(args, bundle.channels).default_goal
+        print(f"goal: {args.goal}")
     for note in goal_notes(bundle, args.goal):
         print(note, file=sys.stderr)
     image = _first_image(args, bundle.image_shape, bundle.channels)  # [h, w, C] uint8

@@ -1,6 +1,6 @@
 """Which installed distributions the GPU path really loads, and which of them the GPU image lacks.
 
-    python scripts/gpu_imports.py modules envs.bench train.__main__     # import, report (JSON)
+    python scripts/gpu_imports.py modules envs.tabletop.bench train.__main__  # import, report
     python scripts/gpu_imports.py -m train --model all ...              # run like `python -m`,
                                        # appending what was loaded to $VLP_IMPORT_LOG (JSON lines)
     python scripts/gpu_imports.py requirements [LOG ...]    # name==version to fetch: what the
@@ -41,14 +41,15 @@ OPTIONAL_IMPORTS = {
 }
 # The modules every GPU stage starts from (scripts/gpu_runbook.sh runs these).
 GPU_ENTRY_POINTS = (
-    "envs.bench",
+    "envs.tabletop.bench",
     "envs.generate",
-    "envs.measure_expert",
+    "envs.tabletop.measure_expert",
     "train.__main__",
     "train.export",
     "plan.bench",
     "plan.__main__",
     "eval.__main__",
+    "eval.tabletop",
 )
 
 

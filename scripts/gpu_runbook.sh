@@ -174,11 +174,11 @@ plan_bundle() {  # planner benchmark on the trained models, if both planner mode
 }
 
 bench() {
-  step bench_env "$OUT/bench_env.json" "$LIMIT" $RUN -m envs.bench --out "$OUT/bench_env.json" \
+  step bench_env "$OUT/bench_env.json" "$LIMIT" $RUN -m envs.tabletop.bench --out "$OUT/bench_env.json" \
     $BENCH_ENV_ARGS
   step plan_stand_in "$OUT/planner_bench.json" "$LIMIT" $RUN -m plan.bench \
     --out "$OUT/planner_bench.json" $PLAN_ARGS
-  step expert_mjx "$OUT/expert_mjx.json" "$LIMIT" $RUN -m envs.measure_expert --backend "$EXPERT_BACKEND" \
+  step expert_mjx "$OUT/expert_mjx.json" "$LIMIT" $RUN -m envs.tabletop.measure_expert --backend "$EXPERT_BACKEND" \
     --out "$OUT/expert_mjx.json" $EXPERT_ARGS
 }
 
@@ -299,8 +299,8 @@ case $STAGE in
   smoke)
     versions; persistence
     step imports "" 120 $PY -c "import importlib, sys
-for m in ('envs.bench', 'envs.generate', 'envs.measure_expert', 'train.__main__', 'train.export',
-          'plan.bench', 'eval.__main__'):
+for m in ('envs.tabletop.bench', 'envs.generate', 'envs.tabletop.measure_expert', 'train.__main__', 'train.export',
+          'plan.bench', 'eval.__main__', 'eval.tabletop'):
     importlib.import_module(m)
 bad = [m for m in ('tensorflow_datasets', 'brax', 'array_record') if m in sys.modules]
 assert not bad, bad

@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from envs import aloha as A
-from envs import aloha_constants as C
-from envs import aloha_tasks as T
-from envs.aloha_expert import (
+from envs.aloha import constants as C
+from envs.aloha import env as A
+from envs.aloha import tasks as T
+from envs.aloha.expert import (
     grasp_pose,
     gripper_rotation,
     plan_substeps,
@@ -29,8 +29,8 @@ from envs.aloha_expert import (
     solve_grasp_ik,
     solve_ik,
 )
-from envs.aloha_render import camera_rays, project
-from envs.aloha_scene import WALL_CLEARANCE, mj_model, wall_plates
+from envs.aloha.render import camera_rays, project
+from envs.aloha.scene import WALL_CLEARANCE, mj_model, wall_plates
 from envs.physics import physics_step
 
 # ---------------------------------------------------------------- scene
@@ -143,7 +143,7 @@ def test_layouts_keep_each_object_in_its_reach_region():
 
 def test_every_sampled_object_is_in_grasp_reach_of_the_arm_on_its_side():
     """The regions' premise: each object's grasp is within reach of the arm on its side."""
-    from envs.aloha_expert import arm_for
+    from envs.aloha.expert import arm_for
 
     m = mj_model()
     for poses in _layouts(4):
@@ -159,7 +159,7 @@ def test_every_sampled_object_is_in_grasp_reach_of_the_arm_on_its_side():
 def test_reachable_layouts_draw_again_where_the_arm_on_a_side_cannot_serve_it():
     """Seed 0's layout is served as sampled; seed 4's puts the far bowl where only the arm across
     the table reaches it, so it is drawn again, from a key split from the seed's."""
-    from envs.aloha_expert import REACH_TOL, sample_reachable_layout, side_reach_error
+    from envs.aloha.expert import REACH_TOL, sample_reachable_layout, side_reach_error
 
     m = mj_model()
     poses, draws = sample_reachable_layout(jax.random.key(0), m)
@@ -395,7 +395,7 @@ def test_expert_stacks_seeded_layouts(seed):
 
 
 def test_cup_slots_lie_on_the_bowl_floor_diagonal_toward_the_arm():
-    from envs.aloha_expert import CUP_SLOT, slot_offset
+    from envs.aloha.expert import CUP_SLOT, slot_offset
 
     for yaw in np.linspace(-np.pi, np.pi, 7):
         bowl = np.array([0, 0, 0, np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)])
@@ -408,7 +408,7 @@ def test_cup_slots_lie_on_the_bowl_floor_diagonal_toward_the_arm():
 
 
 def test_utensil_goes_in_head_down_with_the_gripper_pointing_away_from_the_arm():
-    from envs.aloha_expert import SubStep, place_tcp, quat_to_mat
+    from envs.aloha.expert import SubStep, place_tcp, quat_to_mat
 
     cup = np.array([0.02, 0.05, 0.024, 1, 0, 0, 0])
     spoon = _far_layout()[4]
@@ -425,7 +425,7 @@ def test_utensil_goes_in_head_down_with_the_gripper_pointing_away_from_the_arm()
 
 
 def test_utensils_are_grasped_at_the_centre_of_mass_with_the_pads_clear_of_the_table():
-    from envs.aloha_expert import PAD_TABLE_CLEARANCE, quat_to_mat
+    from envs.aloha.expert import PAD_TABLE_CLEARANCE, quat_to_mat
 
     for obj in C.UTENSILS:
         pose = _far_layout()[obj].copy()
@@ -440,7 +440,7 @@ def test_utensils_are_grasped_at_the_centre_of_mass_with_the_pads_clear_of_the_t
 
 
 def test_a_cup_tilted_in_the_hand_is_placed_upright():
-    from envs.aloha_expert import DROP, SubStep, mat_to_quat, place_tcp, quat_to_mat, slot_offset
+    from envs.aloha.expert import DROP, SubStep, mat_to_quat, place_tcp, quat_to_mat, slot_offset
 
     bowl = np.array([0.0, 0.05, 0.012, 1, 0, 0, 0])
     cup = _far_layout()[2].copy()
@@ -567,8 +567,9 @@ def test_camera_rays_span_the_field_of_view():
 _GL_SCRIPT = textwrap.dedent(
     """
     import numpy as np
-    from envs import aloha as A, aloha_constants as C
-    from envs.aloha_render import GLRenderer
+    from envs.aloha import env as A
+    from envs.aloha import constants as C
+    from envs.aloha.render import GLRenderer
     poses = np.zeros((6, 7), np.float32); poses[:, 3] = 1
     poses[:, 0] = np.linspace(-0.3, 0.3, 6)
     renderer = GLRenderer()
@@ -754,10 +755,10 @@ def test_action_controls_round_trip():
 
 @pytest.mark.slow
 def test_an_expert_run_becomes_a_dataset_episode_that_round_trips(tmp_path):
-    """aloha_generate.episode_from_run: one step per RECORD_EVERY ticks, the four views of the
+    """aloha_episodes.episode_from_run: one step per RECORD_EVERY ticks, the four views of the
     world at its first tick, the target commanded at its last, steps-to-go per sub-step and
     episode; the episode writes and reads back in both dataset layouts."""
-    from envs import aloha_generate as G
+    from envs.aloha import episodes as G
     from vlp_jax import data
 
     poses = np.asarray(A.sample_layout(jax.random.PRNGKey(3)))

@@ -7,9 +7,9 @@ import jax
 import numpy as np
 import pytest
 
-from envs import aloha_constants as C
-from envs import aloha_tasks as AT
-from envs.aloha_batch import KitchenBatchEnv
+from envs.aloha import constants as C
+from envs.aloha import tasks as AT
+from envs.aloha.batch import KitchenBatchEnv
 from eval.aloha import main as aloha_main
 from eval.closed_loop import Chunk, LoopConfig, check_env_images, run_episodes
 from eval.methods import replanner

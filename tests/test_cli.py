@@ -101,11 +101,12 @@ def test_a_torn_summary_is_set_aside_not_fatal(tmp_path, capsys):
     (["eval.demo", "--bundle", "{tmp}/absent"], "no bundle at"),
     (["eval.train_report", "--workdir", "{tmp}/absent"], "train_summary.json: train first"),
     (["eval.judge", "--out", "{tmp}/j.npz", "--image-shape", "24by40"], "--image-shape must be"),
-    (["envs.measure_expert", "--out", "{tmp}/e.json", "--config.max_step=3"], "no key 'max_step'"),
+    (["envs.tabletop.measure_expert", "--out", "{tmp}/e.json", "--config.max_step=3"],
+     "no key 'max_step'"),
     (["plan", "--stand-in", "--reset-seed", "0", "--goal", "g", "--out", "{tmp}/p",
       "--config", "cpu", "--config.beam=3"], "no key 'beam'"),
     (["eval", "--random-models", "--out", "{tmp}/e", "--config", "tiny"], "no 'tables' section"),
-    (["eval", "--random-models", "--out", "{tmp}/e", "--config", "aloha_cpu"],
+    (["eval.tabletop", "--random-models", "--out", "{tmp}/e", "--config", "aloha_cpu"],
      "its table is `python -m eval.aloha --config aloha_cpu`"),
 ])
 def test_the_demo_report_and_judge_errors_are_one_line(tmp_path, argv, message):

@@ -10,12 +10,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs import expert as E
-from envs import tabletop_constants as C
-from envs import tasks as T
-from envs.render import render, world_to_pixel
-from envs.rollout import rollout_expert, success_summary
-from envs.tabletop import (
+from envs.tabletop import constants as C
+from envs.tabletop import expert as E
+from envs.tabletop import tasks as T
+from envs.tabletop.env import (
     BatchEnv,
     CEngine,
     TabletopEnv,
@@ -23,6 +21,8 @@ from envs.tabletop import (
     poses_from_qpos,
     sample_layout,
 )
+from envs.tabletop.episodes import rollout_expert, success_summary
+from envs.tabletop.render import render, world_to_pixel
 
 R = C.BLOCK_RADIUS
 
@@ -154,7 +154,7 @@ _MJX_SCRIPT = textwrap.dedent(
     import os
     os.environ["JAX_PLATFORMS"] = "cpu"
     import jax, jax.numpy as jnp, numpy as np
-    from envs.tabletop import TabletopEnv
+    from envs.tabletop.env import TabletopEnv
     env = TabletopEnv("group_by_color")
     reset, step = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
     state = reset(jax.random.split(jax.random.PRNGKey(0), 4))
@@ -192,7 +192,7 @@ def test_mjx_and_c_engine_agree_on_the_same_actions():
     from mujoco import mjx
 
     from envs.physics import physics_step
-    from envs.tabletop import qpos_from
+    from envs.tabletop.env import qpos_from
 
     def run(p, e, actions):
         d = mjx.forward(env.sys, mjx.make_data(env.sys).replace(qpos=qpos_from(p, e), ctrl=e))

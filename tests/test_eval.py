@@ -10,14 +10,14 @@ import pytest
 from PIL import Image
 
 import configs as experiments
-from envs import tasks as T
-from envs.tabletop import BatchEnv
+from envs.tabletop import tasks as T
+from envs.tabletop.env import BatchEnv
 from eval import judge as J
 from eval import tables as TB
-from eval.__main__ import main as eval_main
 from eval.closed_loop import EXTRACTIONS, Chunk, LoopConfig, execution_loop, run_episodes
 from eval.methods import METHODS, replanner
 from eval.models import EvalModels, Part
+from eval.tabletop import main as eval_main
 from plan import stand_in
 from plan.config import SETTINGS, PlanConfig, describe, setting
 from vlp_jax.models import policy as P
@@ -132,7 +132,15 @@ class _FakeEnv:
     """Two worlds; world 0 succeeds at its second step. Records the actions it is given."""
 
     task, task_id, num_envs, image_shape = "make_line", T.task_index("make_line"), 2, (24, 40)
+    channels, action_size = 3, 2
     goals = ["make a line in the center of the board"] * 2
+
+    def score(self, obs):
+        reward, success = T.score(self.task_id, self.argument, obs["block_poses"])
+        return np.asarray(reward, np.float32), np.asarray(success, bool)
+
+    def idle_actions(self):
+        return np.zeros((2, 2), np.float32)
 
     def _obs(self):
         return {
@@ -283,7 +291,7 @@ def test_store_repairs_a_torn_last_line_so_the_next_record_is_kept(tmp_path):
 
 
 def test_stored_episodes_are_keyed_by_the_models_params_not_only_the_path(models, tmp_path):
-    from eval.__main__ import Runner, parse_args
+    from eval.tabletop import Runner, parse_args
 
     args = parse_args(["--workdir", "workdirs/tiny", "--out", str(tmp_path)])
     retrained = dataclasses.replace(
@@ -409,7 +417,7 @@ def test_each_table_uses_its_setting_and_sweeps_run_the_papers_points(models, pr
 
 
 def test_evaluation_boards_and_goal_phrasings_are_not_the_training_ones():
-    from eval.__main__ import EVAL_SEED_BASE
+    from eval.runner import EVAL_SEED_BASE
 
     # The generator's reset seeds are (2 * seed + 1) * 1_000_003 + batch at most (envs.generate).
     assert (2 * 499 + 1) * 1_000_003 + 10_000 < EVAL_SEED_BASE
@@ -462,7 +470,7 @@ def test_planner_flags_are_defined_once_from_plan_config():
 
 @pytest.mark.slow
 def test_stored_plan_verdicts_are_keyed_by_the_judge(models, probe, tmp_path):
-    from eval.__main__ import Runner, parse_args
+    from eval.tabletop import Runner, parse_args
 
     other = J.StateProbe(jax.tree.map(lambda p: p + 0.01, probe.params), probe.image_shape, 16)
     keys = []
@@ -494,7 +502,7 @@ def test_models_digest_is_the_same_in_every_process():
 
 
 def test_a_config_sets_the_budget_and_the_flags_win():
-    from eval.__main__ import parse_args
+    from eval.tabletop import parse_args
 
     args = parse_args(["--random-models", "--config", "cpu", "--config.episodes.budget=3"])
     assert args.budget_name == "cpu" and args.num_envs == 1 and args.horizons == [1, 2, 4]
@@ -513,7 +521,7 @@ def test_a_config_sets_the_budget_and_the_flags_win():
     assert flags.execution_loop == {"max_steps": 9} and flags.horizons == [1]
     paper = parse_args(["--random-models"])
     assert paper.budget_name == "paper" and paper.num_envs == 10 and paper.horizons == [1, 2, 4, 16]
-    with pytest.raises(ValueError, match="no .tables. section; these have one: cpu, paper"):
+    with pytest.raises(ValueError, match="no .tables. section; these have one: aloha_cpu, cpu"):
         parse_args(["--random-models", "--config", "tiny"])
     with pytest.raises(ValueError, match="need --config"):
         parse_args(["--random-models", "--config.num_envs=2"])

@@ -85,7 +85,8 @@ def test_runbook_smoke_runs_every_stage_on_tiny(tmp_path, allowed):
     assert glob.glob(str(out / "tables" / "*"))
     rows = [json.loads(line) for line in log.read_text().splitlines()]
     modules = {row["module"] for row in rows}
-    assert {"envs.generate", "train", "train.export", "envs.bench", "plan.bench", "eval"} <= modules
+    wanted = {"envs.generate", "train", "train.export", "envs.tabletop.bench", "plan.bench", "eval"}
+    assert wanted <= modules
     loaded = {canonical(d) for row in rows for d in row["distributions"]}
     assert not loaded & ABSENT_ON_GPU
     assert loaded <= allowed, sorted(loaded - allowed)

@@ -7,8 +7,8 @@ import jax
 import numpy as np
 import pytest
 
-from envs import tabletop_constants as C
-from envs import tasks as T
+from envs.tabletop import constants as C
+from envs.tabletop import tasks as T
 from eval import judge as J
 
 N = 48

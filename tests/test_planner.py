@@ -393,3 +393,12 @@ def test_views_are_shown_side_by_side(four_view_plan, tmp_path):
     assert gif.n_frames == four_view_plan.video.shape[1] and gif.size[0] == 4 * 40 * scale
     tree = viz.tree_image(four_view_plan, 1, scale=scale)
     assert tree.shape[1] > VIEWS_CONFIG.video_branch * 4 * 40 * scale
+
+
+def test_the_planner_is_the_plan_package_s_not_the_library_s():
+    import vlp_jax
+    from plan import plan as public
+
+    assert public is plan
+    with pytest.raises(AttributeError, match="use `from plan import plan`"):
+        vlp_jax.plan  # noqa: B018

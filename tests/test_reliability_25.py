@@ -203,7 +203,7 @@ def test_generation_refuses_numbers_it_cannot_use(tmp_path, override, message):
 
 
 def test_seeds_out_of_range_are_refused_not_wrapped():
-    from envs.tabletop import BatchEnv
+    from envs.tabletop.env import BatchEnv
     from vlp_jax import checks
 
     assert checks.check_seed(2**32 - 1) == 2**32 - 1
@@ -216,7 +216,7 @@ def test_seeds_out_of_range_are_refused_not_wrapped():
 
 
 def test_score_with_misshapen_poses_says_what_it_expects():
-    from envs import tasks
+    from envs.tabletop import tasks
 
     with pytest.raises(ValueError, match=r"block poses \[..., 8, 3\] .*got \(8, 2\)"):
         tasks.score(0, 0, jnp.zeros((8, 2)))
@@ -237,7 +237,7 @@ def test_judge_refuses_negative_steps_and_defaults_away_from_the_shipped_judge(t
 
 
 def test_the_evaluation_defaults_away_from_the_shipped_tables():
-    from eval.__main__ import parse_args
+    from eval.tabletop import parse_args
 
     assert parse_args(["--random-models"]).out == "workdirs/results"
     code, out, _ = cli("eval", "--help")
@@ -274,9 +274,11 @@ def test_a_config_value_of_the_wrong_kind_names_the_file_and_key(tmp_path):
 
 def test_demo_of_a_file_instead_of_a_dataset_is_one_line(tmp_path):
     (tmp_path / "file").write_text("x")
-    code, _, err = cli("envs.demo", "--data", str(tmp_path / "file"), "--out", str(tmp_path / "o"))
+    out = str(tmp_path / "o")
+    code, _, err = cli("envs.tabletop.demo", "--data", str(tmp_path / "file"), "--out", out)
     assert code == 1 and err.strip().splitlines() == [
-        f"python -m envs.demo: error: dataset at {tmp_path / 'file'} is incomplete (half-written?) "
+        f"python -m envs.tabletop.demo: error: dataset at {tmp_path / 'file'} is incomplete "
+        "(half-written?) "
         f"or not a dataset: no COMPLETE.json"]
 
 

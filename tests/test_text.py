@@ -1,7 +1,8 @@
+import ml_collections
 import numpy as np
 import pytest
 
-from vlp_jax.text import BOS, EOS, PAD, UNK, Tokenizer, split_words
+from vlp_jax.text import BOS, EOS, PAD, UNK, Tokenizer, split_words, with_vocab_size
 
 TEXTS = [
     "Push the red star to the left.",
@@ -111,3 +112,12 @@ def test_lost_words_names_unknown_and_cut_words():
     assert tok.lost_words("push the purple block", 8) == (["purple"], [])
     # max_len 5 leaves 3 words: "gently" is past them, and not reported as unknown too.
     assert tok.lost_words("push the red block gently", 5) == ([], ["block", "gently"])
+
+
+def test_with_vocab_size_sets_it_where_each_network_reads_it(tok):
+    video = ml_collections.ConfigDict({"model": {"text": {"vocab_size": 512}, "width": 8}})
+    vlm = ml_collections.ConfigDict({"model": {"vocab_size": 128, "width": 8}})
+    got_video, got_vlm = (with_vocab_size(c, tok.vocab_size) for c in (video, vlm))
+    assert got_video.model.text.vocab_size == got_vlm.model.vocab_size == tok.vocab_size
+    assert "vocab_size" not in got_video.model and got_video.model.width == 8
+    assert video.model.text.vocab_size == 512 and vlm.model.vocab_size == 128  # copies

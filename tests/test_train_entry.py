@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 
 import configs as experiments
-from envs import generate, tasks
+from envs import generate
+from envs.tabletop import tasks
 from plan.config import PlanConfig
 from plan.search import plan
 from train import __main__ as train_main
@@ -351,7 +352,9 @@ def _four_view_dataset(path):
 @pytest.mark.slow
 def test_every_family_trains_on_four_view_frames(tmp_path):
     """The views come concatenated on channels (12); the VLM reads the first two views (6), the
-    video model and the policies all four; the policies regress 14-dim actions."""
+    video model and the policies all four; the policies regress 14-dim actions. One model of each
+    trainer: the language policies share the goal policy's (tests/test_policy.py runs a four-view
+    language policy)."""
     path = _four_view_dataset(str(tmp_path / "kitchen"))
     train, _ = common.load_splits(tiny("video", path))
     assert train.image.shape[1:] == (24, 40, 12)
@@ -359,8 +362,7 @@ def test_every_family_trains_on_four_view_frames(tmp_path):
         train.image[..., 3:6], data.load_flat(path, progress=False).image[:, 1]
     )
     for model, trainer, channels in (("video", video, 12), ("vlm", vlm, 6),
-                                     ("goal_policy", policy_train, 12),
-                                     ("lang_policy", policy_train, 12)):
+                                     ("goal_policy", policy_train, 12)):
         c = tiny(model, path)
         c.model.channels = channels
         if "action_dim" in c.model:  # the kitchen's policies: 14 joint targets from the joints

@@ -4,9 +4,8 @@ import json
 
 import numpy as np
 
-from envs.tabletop import BatchEnv
+from envs.tabletop.env import BatchEnv
 from eval import waypoints
-from eval.closed_loop import env_score
 
 
 def test_replay_is_the_expert_and_a_follower_steers_at_its_pusher(tmp_path):
@@ -17,7 +16,7 @@ def test_replay_is_the_expert_and_a_follower_steers_at_its_pusher(tmp_path):
     rows = res["rows"]
     assert set(rows) == {"replay (the expert, replanned)", "waypoints every 1 steps"}
     env = BatchEnv("make_line", 2, "cpu", (24, 40), held_out_goals=True)
-    start, _ = env_score(env, env.reset(waypoints.RESET_SEED))
+    start, _ = env.score(env.reset(waypoints.RESET_SEED))
     for name, cells in rows.items():
         c = cells["make_line"]
         assert c["n"] == 2 and 0.0 <= c["reward"] <= 100.0

@@ -32,26 +32,17 @@ import ml_collections
 import numpy as np
 
 import configs as experiments
-from envs import tasks
+from envs.tabletop import tasks
 from train import common, configs, loop
 from vlp_jax import registry, sharding
 from vlp_jax.flops import best_seconds, compiled_flops, matmul_peak, record_row
 from vlp_jax.models import policy, video, vlm
 from vlp_jax.models.layers import to_float_images
+from vlp_jax.text import with_vocab_size
 
 MODELS = registry.MODEL_NAMES
 # PlanConfig.temperature's default; train does not import plan, so the value is repeated here.
 PLANNER_TEMPERATURE = 0.3
-
-
-def _with_vocab(config: ml_collections.ConfigDict, vocab_size: int) -> ml_collections.ConfigDict:
-    """`config` with the model's vocabulary size set, where `train.common.prepare` sets it."""
-    config = config.copy_and_resolve_references()
-    if "text" in config.model:
-        config.model.text.vocab_size = vocab_size
-    else:
-        config.model.vocab_size = vocab_size
-    return config
 
 
 def _tokens(tokenizer, rng: np.random.Generator, texts: list[str], batch_size: int, length: int):
@@ -221,7 +212,7 @@ def bench_model(
     """One row of the table: training throughput and FLOPs, and the sampler's where it has one.
     `overrides` are "KEY=VALUE" settings of the model's config (`--config.KEY=VALUE`)."""
     config = configs.get_config(model, config_name, overrides)
-    config = _with_vocab(config, tokenizer.vocab_size)
+    config = with_vocab_size(config, tokenizer.vocab_size)
     batch_size = batch_size or config.batch_size
     train, params = _bench_train(config, tokenizer, batch_size, steps, repeats)
     row = {"model": model, "batch": batch_size, **train}

@@ -10,17 +10,16 @@ from __future__ import annotations
 import os
 from collections.abc import Callable, Mapping
 
-import jax
 import ml_collections
 import numpy as np
 
 import configs as experiments
+import envs
 from envs import generate as envs_generate
-from envs import tasks
-from vlp_jax import data
+from vlp_jax import data, hardware
 from vlp_jax.models import layers
 from vlp_jax.models.layers import to_float_images
-from vlp_jax.text import Tokenizer
+from vlp_jax.text import Tokenizer, with_vocab_size
 
 
 def ensure_dataset(path: str, name: str) -> str:
@@ -60,10 +59,11 @@ def load_splits(config: ml_collections.ConfigDict) -> tuple[data.FlatDataset, da
     return _LOADED[key]
 
 
-def build_tokenizer(*splits: data.FlatDataset) -> Tokenizer:
-    """Vocabulary of every text in `splits` plus every instruction and goal the world can
-    produce, so that no label a task or the planner uses maps to UNK."""
-    texts = set(tasks.all_instruction_texts()) | set(tasks.all_goal_texts())
+def build_tokenizer(*splits: data.FlatDataset, scene: str | None = "tabletop") -> Tokenizer:
+    """Vocabulary of every text in `splits` plus every instruction and goal the scene can
+    produce (`envs.Scene.texts`; none for a dataset of no registered scene), so that no label a
+    task or the planner uses maps to UNK."""
+    texts = set(envs.get(scene).texts()) if scene is not None else set()
     for split in splits:
         texts |= set(data.all_texts(split))
     return Tokenizer.build(sorted(texts))
@@ -85,13 +85,9 @@ def prepare(config: ml_collections.ConfigDict):
             f"dataset {config.data.path} has {have}-channel frames ({have // 3} views), the "
             f"{config.model_name} config reads {channels} (config.model.channels)"
         )
-    tokenizer = build_tokenizer(train, val)
-    config = config.copy_and_resolve_references()
-    if "text" in config.model:  # video models keep text settings in a sub-config
-        config.model.text.vocab_size = tokenizer.vocab_size
-    else:
-        config.model.vocab_size = tokenizer.vocab_size
-    return config, train, val, tokenizer
+    scene = envs.of_data_domain(data.dataset_domain(config.data.path).name)
+    tokenizer = build_tokenizer(train, val, scene=scene.name if scene else None)
+    return with_vocab_size(config, tokenizer.vocab_size), train, val, tokenizer
 
 
 def _image_size(model: ml_collections.ConfigDict) -> tuple[int, int]:
@@ -124,5 +120,4 @@ def chunks(batch: Mapping, size: int):
 
 def device_description() -> str:
     """E.g. '1x NVIDIA H100 80GB HBM3' or '8x cpu'."""
-    devices = jax.devices()
-    return f"{len(devices)}x {devices[0].device_kind}"
+    return hardware.devices()

@@ -40,6 +40,7 @@ from plan import search, stand_in
 from plan.config import PlanConfig, add_plan_flags, plan_from_flags
 from train import bench, common, configs
 from vlp_jax.flops import best_seconds, record_row
+from vlp_jax.text import with_vocab_size
 
 
 def train_row(config, tokenizer, k: int, per_device_batch: int, steps: int, repeats: int) -> dict:
@@ -159,7 +160,7 @@ def main(argv=None) -> list[dict]:
     tokenizer = config = bundle = None
     if "train" in kinds:
         tokenizer = common.build_tokenizer()
-        config = bench._with_vocab(
+        config = with_vocab_size(
             configs.get_config(args.model, args.config, overrides), tokenizer.vocab_size
         )
         with config.unlocked():

@@ -3,6 +3,10 @@
 The vocabulary is built from the dataset's own strings (short-horizon instructions and long-horizon
 goals), so it is small and closed; anything unseen maps to UNK. Ids 0..3 are reserved:
 PAD=0, BOS=1, EOS=2, UNK=3. Every encoded row is `BOS w1 ... wn EOS PAD ... PAD`.
+
+A network's vocabulary is the tokenizer's, known only once the tokenizer is built; `with_vocab_size`
+is the one place that writes it into a model config, because the networks read it from different
+keys.
 """
 
 from __future__ import annotations
@@ -164,3 +168,16 @@ class Tokenizer:
 
     def __repr__(self) -> str:
         return f"Tokenizer(vocab_size={self.vocab_size})"
+
+
+def with_vocab_size(config, vocab_size: int):
+    """A copy of one model's config (an `ml_collections.ConfigDict` holding its network under
+    `model`) with the vocabulary size set where the network reads it: `model.text.vocab_size` for
+    the video models, whose text encoder's settings are a sub-config, else `model.vocab_size`.
+    The input config is not changed."""
+    config = config.copy_and_resolve_references()
+    if "text" in config.model:
+        config.model.text.vocab_size = vocab_size
+    else:
+        config.model.vocab_size = vocab_size
+    return config

@@ -1,14 +1,14 @@
 """Throughput of the bimanual scene's routes, side by side: physics steps/s and rendered frames/s.
 
-    MUJOCO_GL=egl python -m envs.aloha_bench          # CPU: C engine, mjx.ray renderer, MuJoCo GL
-    MUJOCO_GL=egl python -m envs.aloha_bench --mjx --batches 1,256 --out results/bench_aloha.json
+    MUJOCO_GL=egl python -m envs.aloha.bench          # CPU: C engine, mjx.ray renderer, MuJoCo GL
+    MUJOCO_GL=egl python -m envs.aloha.bench --mjx --batches 1,256 --out results/bench_aloha.json
 
 Rows (all measured in this one run, after compilation / warm-up):
-* `C engine Nt`     — `envs.aloha.CEngine` (mujoco.rollout over N threads), physics only; one
+* `C engine Nt`     — `envs.aloha.env.CEngine` (mujoco.rollout over N threads), physics only; one
                       world step is one 50 Hz control step (N_SUBSTEPS physics steps);
 * `MJX step`        — jitted, vmapped `AlohaEnv.step` (physics, four views, score), with --mjx
                       (its compile takes minutes on a CPU);
-* `ray HxW ssS`     — `envs.aloha_render.render` (mjx.ray, S x S rays per pixel), jitted, vmapped;
+* `ray HxW ssS`     — `envs.aloha.render.render` (mjx.ray, S x S rays per pixel), jitted, vmapped;
 * `GL HxW`          — MuJoCo's OpenGL renderer (`GLRenderer`), one world at a time; MUJOCO_GL
                       must be set before the process imports mujoco (headless: egl).
 Render rows count frames: one frame is one view; an observation is four.
@@ -22,10 +22,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs import aloha as A
-from envs import aloha_constants as C
-from envs.aloha_render import GLRenderer, RayRenderer
-from envs.bench import bench_parser, device_name, seconds_per_call
+from envs.aloha import constants as C
+from envs.aloha import env as A
+from envs.aloha.render import GLRenderer, RayRenderer
+from envs.tabletop.bench import bench_parser, device_name, seconds_per_call
 from vlp_jax.files import save_json
 
 
@@ -107,7 +107,7 @@ def main(argv=None):
         rows.append({"row": name, "batch": batch, "per_s": per_s, "unit": unit})
         print(f"{name:18s} {batch:6d} {per_s:12.1f}  {unit}/s", flush=True)
         if args.out:
-            info = {"device": device, "gl": gl, "command": "python -m envs.aloha_bench"}
+            info = {"device": device, "gl": gl, "command": "python -m envs.aloha.bench"}
             save_json(args.out, {**info, "args": vars(args), "rows": rows}, indent=2)
 
     try:

@@ -16,7 +16,7 @@ CTRL_DT = 0.1  # 10 Hz control
 SIM_DT = 0.02  # physics step; CTRL_DT / SIM_DT substeps in a lax.scan
 N_SUBSTEPS = int(round(CTRL_DT / SIM_DT))
 ACTION_LIMIT = 0.1  # |delta x|, |delta y| of the pusher target per control step
-# The camera draws IMAGE_MARGIN of border around the board (envs.render). The pusher may move over
+# The camera draws IMAGE_MARGIN of border around the board (render.py). The pusher may move over
 # the board's rim (it passes above the walls, as Language Table's arm does) by exactly that much:
 # its centre never leaves the picture (as Language Table bounds its workspace inside the camera's
 # view), and a pusher on the rim touches a block lying against the wall (BLOCK_RADIUS + IMAGE_MARGIN

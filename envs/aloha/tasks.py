@@ -11,7 +11,7 @@ top bowl, then the utensils into the cups. Five placements:
 
 reward = 100 x (share of the five placements done); success = all five. Thresholds are inclusive.
 
-"A rests in B" from ground-truth poses (envs.aloha.object_poses: body position and quaternion;
+"A rests in B" from ground-truth poses (envs.aloha.env.object_poses: body position and quaternion;
 a container's body frame is its bottom centre, z up):
 * containers (bowl in bowl, cup in bowl): B and A are upright (tilt <= MAX_TILT), A's bottom
   centre is within `radius` of B's axis horizontally and 0 <= z_A - z_B <= `height` (A's bottom
@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs import aloha_constants as C
+from envs.aloha import constants as C
 
 MAX_TILT = np.deg2rad(25.0)
 BOWL_IN_BOWL_RADIUS = 0.03  # identical bowls nest nearly concentrically

@@ -16,9 +16,9 @@ import functools
 import mujoco
 import numpy as np
 
-from envs import aloha_constants as C
-from envs import aloha_tasks as T
-from envs.aloha_scene import mj_model, wall_plates
+from envs.aloha import constants as C
+from envs.aloha import tasks as T
+from envs.aloha.scene import mj_model, wall_plates
 
 
 def arm_joint_ids(model: mujoco.MjModel, arm: str) -> np.ndarray:
@@ -213,7 +213,7 @@ class SubStep:
 
     @property
     def placement(self) -> int:
-        """Index of the placement (aloha_tasks.PLACEMENTS) this sub-step makes."""
+        """Index of the placement (tasks.PLACEMENTS) this sub-step makes."""
         if self.obj in C.BOWLS:
             return 0
         return 1 + (C.CUPS + C.UTENSILS).index(self.obj)
@@ -371,7 +371,7 @@ class PickPlace:
     }
 
     def __init__(self, model: mujoco.MjModel, step: SubStep, qpos, action):
-        from envs import aloha as A
+        from envs.aloha import env as A
 
         self._A = A
         self.model, self.step = model, step
@@ -501,7 +501,7 @@ def planned_substeps(poses, model: mujoco.MjModel | None = None) -> list[tuple[S
     comes from (the left arm's toward -x), so that the two cups never cross; two cups of one arm
     go to its front and back. Each utensil goes into the cup its own arm placed, or, where one arm
     placed both, the two utensils into different cups."""
-    from envs import aloha as A
+    from envs.aloha import env as A
 
     model = mj_model() if model is None else model
     poses = np.asarray(poses, float)
@@ -556,7 +556,7 @@ MAX_LAYOUT_DRAWS = 16
 
 
 def sample_reachable_layout(rng, model: mujoco.MjModel | None = None) -> tuple[np.ndarray, int]:
-    """(object poses [6, 7], draws) of a layout from envs.aloha.sample_layout in which the arm on
+    """(object poses [6, 7], draws) of a layout from env.sample_layout in which the arm on
     each object's side reaches its grasp and place (side_reach_error <= REACH_TOL), and how many
     layouts were drawn for it: `rng` itself first, then keys split from it, up to
     MAX_LAYOUT_DRAWS (the last is kept whatever its reach).
@@ -567,7 +567,7 @@ def sample_reachable_layout(rng, model: mujoco.MjModel | None = None) -> tuple[n
     AlohaEnv.reset draws from the unfiltered sampler."""
     import jax
 
-    from envs import aloha as A
+    from envs.aloha import env as A
 
     model = mj_model() if model is None else model
     key = rng
@@ -583,7 +583,7 @@ def run_episode(poses, engine=None, steps: list[SubStep] | None = None, attempts
     """One expert episode on MuJoCo's C engine from object poses [6, 7], arms at home.
 
     Each sub-step is tried up to `attempts` times: after a try its placement is read from the
-    world (aloha_tasks.placements), and a grasp that slipped or a placement that missed is tried
+    world (tasks.placements), and a grasp that slipped or a placement that missed is tried
     again from where the object lies now, under the same instruction. A sub-step that fails every
     try is left undone and the episode goes on with the next.
 
@@ -591,7 +591,7 @@ def run_episode(poses, engine=None, steps: list[SubStep] | None = None, attempts
     `texts`, the sub-step each action belongs to), texts, reward [T + 1], tries [sub-steps] (how
     many tries each sub-step took; 0 for those never started) and ik_error [tries, 2] (each try's IK
     position error at the grasp and at the place; NaN for a place never planned)."""
-    from envs import aloha as A
+    from envs.aloha import env as A
 
     engine = A.CEngine(num_threads=1) if engine is None else engine
     steps = plan_substeps(poses, engine.model) if steps is None else steps

@@ -12,7 +12,7 @@ Long-horizon tasks (the paper's Appendix definitions, in board units):
 
 Success is reward == 100 (every block / colour satisfied). Thresholds are inclusive.
 
-Image orientation (see envs.render): the top of the image is the far side of the board (large x),
+Image orientation (see render.py): the top of the image is the far side of the board (large x),
 the left of the image is +y. So "top left corner" is (x, y) = (0.60, 0.3048).
 
 Short-horizon primitives, in Language Table's style, each naming one block and one place:
@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs import tabletop_constants as C
+from envs.tabletop import constants as C
 
 # ---------------------------------------------------------------- long-horizon tasks
 

@@ -23,8 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs import tabletop_constants as C
-from envs import tasks as T
+from envs.tabletop import constants as C
+from envs.tabletop import tasks as T
 
 CONTACT = C.BLOCK_RADIUS + C.PUSHER_RADIUS  # centre distance of pusher and block in contact
 ORBIT_RADIUS = CONTACT + 0.03
@@ -42,7 +42,7 @@ LINE_SLOTS_Y = np.linspace(0.245, -0.245, C.NUM_BLOCKS).astype(np.float32)  # le
 class ExpertState:
     block: jax.Array  # int32, block being pushed (-1: none chosen yet)
     target: jax.Array  # [2] float32, where that block should go
-    primitive: jax.Array  # int32 primitive id (envs.tasks) of the active segment
+    primitive: jax.Array  # int32 primitive id (envs.tabletop.tasks) of the active segment
     segment: jax.Array  # int32 segment index
     segment_steps: jax.Array  # int32 steps spent in the current segment
     speed: jax.Array  # float32 metres per control step for this episode

@@ -1,15 +1,15 @@
 """N kitchens stepped together on MuJoCo's C engine, numpy in and out, at the dataset's step: the
-bimanual scene's counterpart of `envs.tabletop.BatchEnv` for the closed loop.
+bimanual scene's counterpart of `envs.tabletop.env.BatchEnv` for the closed loop.
 
     env = KitchenBatchEnv(num_envs=4)
     obs = env.reset(seed=0)   # image uint8 [N, H, W, 12], joints [N, 14], object_poses [N, 6, 7]
     obs, reward, success = env.step(actions)   # actions [N, 14]: absolute joint targets
 
-One step holds each world's action for `aloha_generate.RECORD_EVERY` 50 Hz control ticks, as one
+One step holds each world's action for `episodes.RECORD_EVERY` 50 Hz control ticks, as one
 dataset step does, so a policy trained on the dataset acts once per step. A frame is the four
 views (top, front, left wrist, right wrist) concatenated on channels, as the models take them.
 Actions are clipped to [ACTION_LOW, ACTION_HIGH] and a non-finite one holds the previous targets
-(`envs.aloha.next_target`, as on MJX); a learned policy's out-of-range output is thus executed as
+(`env.next_target`, as on MJX); a learned policy's out-of-range output is thus executed as
 the nearest reachable target, not refused. Only a wrong shape is an error.
 
 `KitchenExpert` is the scripted expert at the same step, for the closed loop's upper bound.
@@ -22,11 +22,12 @@ import functools
 import jax
 import numpy as np
 
-from envs import aloha as A
-from envs import aloha_constants as C
-from envs import aloha_tasks as T
-from envs.aloha_expert import PickPlace, plan_substeps, sample_reachable_layout
-from envs.aloha_generate import RECORD_EVERY, _renderer
+from envs import base
+from envs.aloha import constants as C
+from envs.aloha import env as A
+from envs.aloha import tasks as T
+from envs.aloha.episodes import RECORD_EVERY, _renderer
+from envs.aloha.expert import PickPlace, plan_substeps, sample_reachable_layout
 from envs.base import check_batch_args
 from vlp_jax.checks import check_seed
 
@@ -36,7 +37,7 @@ def _score():
     return jax.jit(T.score)
 
 
-class KitchenBatchEnv:
+class KitchenBatchEnv(base.BatchEnv):
     """`num_envs` kitchens (see the module docstring).
 
     Args:
@@ -105,8 +106,10 @@ class KitchenBatchEnv:
         arms to the joints' zero)."""
         return self._target.copy()
 
-    def expert(self) -> KitchenExpert:
-        """The scripted expert of every world, planned from the worlds as they are now."""
+    def expert(self, rng: jax.Array | None = None) -> KitchenExpert:
+        """The scripted expert of every world, planned from the worlds as they are now (it is
+        deterministic: `rng` is unused)."""
+        del rng
         return KitchenExpert(self.engine.model, self._qpos, self._target)
 
     def expert_video(self, num_frames: int, stride: int, seed: int = 0) -> np.ndarray:
@@ -150,7 +153,7 @@ class KitchenBatchEnv:
 class _WorldExpert:
     """One world's scripted expert at the dataset's step: the sub-steps `plan_substeps` gives for
     the poses it starts from, less the placements already made, each a `PickPlace` tried up to
-    `attempts` times as in `aloha_expert.run_episode`. A call advances the primitive by
+    `attempts` times as in `expert.run_episode`. A call advances the primitive by
     RECORD_EVERY ticks (or to its end) and returns its target at the last of them, the dataset's
     action; once every sub-step is over it holds its last targets."""
 

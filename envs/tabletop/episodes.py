@@ -21,11 +21,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs import expert as E
-from envs import tabletop_constants as C
-from envs import tasks as T
-from envs.render import render
-from envs.tabletop import TabletopEnv, check_backend, sample_layout
+from envs.tabletop import constants as C
+from envs.tabletop import expert as E
+from envs.tabletop import tasks as T
+from envs.tabletop.env import TabletopEnv, check_backend, sample_layout
+from envs.tabletop.render import render
 
 
 @functools.cache
@@ -97,7 +97,7 @@ def rollout_expert(
     image [N, T+1, H, W, 3] uint8 (zeros after an episode's first success; absent when
     render_images is False), block_poses [N, T+1, 8, 3], effector_translation [N, T+1, 2],
     effector_target [N, T+1, 2], reward [N, T+1], success [N, T+1], action [N, T, 2],
-    primitive [N, T] (envs.tasks ids), segment [N, T], plus first_success [N], task_id [N],
+    primitive [N, T] (envs.tabletop.tasks ids), segment [N, T], plus first_success [N], task_id [N],
     argument [N], paraphrase [N]."""
     check_backend(backend)
     rng = jax.random.PRNGKey(seed)

@@ -1,7 +1,7 @@
 """Expert demo: generates the `tiny` dataset (if absent) and writes, per long-horizon task, a GIF
 of one stored episode captioned with its active short-horizon instruction.
 
-    python -m envs.demo --out results/demo        # what `make demo-expert` runs
+    python -m envs.tabletop.demo --out results/demo        # what `make demo-expert` runs
 """
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ import argparse
 import os
 
 import configs as experiments
-from envs import tasks as T
 from envs.generate import generate
+from envs.tabletop import tasks as T
 from vlp_jax import checks, errors
 from vlp_jax.data import open_dataset
 from vlp_jax.viz import write_gif

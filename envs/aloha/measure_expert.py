@@ -1,12 +1,12 @@
 """The scripted expert's success on the bimanual stacking task, over seeded episodes on MuJoCo's C
 engine: prints a table and writes a JSON record.
 
-    python -m envs.aloha_measure_expert --episodes 100 --out results/aloha_expert.json
+    python -m envs.aloha.measure_expert --episodes 100 --out results/aloha_expert.json
 
-Episode k starts from `envs.aloha_expert.sample_reachable_layout(jax.random.key(seed + k))` (the
-layout of envs.aloha.sample_layout for that key, drawn again from keys split from it where the arm
+Episode k starts from `envs.aloha.expert.sample_reachable_layout(jax.random.key(seed + k))` (the
+layout of env.sample_layout for that key, drawn again from keys split from it where the arm
 on an object's side cannot reach its grasp or place), arms at home, and runs
-`envs.aloha_expert.run_episode` (its plan of five labelled sub-steps, each tried up to --attempts
+`envs.aloha.expert.run_episode` (its plan of five labelled sub-steps, each tried up to --attempts
 times). Recorded: the success rate with its 95% Wilson interval, the steps (50 Hz control steps) of
 the successful episodes, each placement's completion rate, the final reward, episodes/s and
 control steps/s of the whole loop (planning, IK and physics, one thread), the seeds, the command,
@@ -25,11 +25,11 @@ import time
 import jax
 import numpy as np
 
-from envs import aloha as A
-from envs import aloha_tasks as T
-from envs.aloha_expert import run_episode, sample_reachable_layout
-from eval.tables import wilson
+from envs.aloha import env as A
+from envs.aloha import tasks as T
+from envs.aloha.expert import run_episode, sample_reachable_layout
 from vlp_jax.files import save_json
+from vlp_jax.stats import wilson
 
 
 def _commit() -> str:
@@ -106,7 +106,7 @@ def main(argv=None) -> None:
     record = measure(args.episodes, args.seed, args.attempts)
     record = dict(
         command=shlex.join(
-            ["python", "-m", "envs.aloha_measure_expert", *(sys.argv[1:] if argv is None else argv)]
+            ["python", "-m", "envs.aloha.measure_expert", *(sys.argv[1:] if argv is None else argv)]
         ),
         hardware=args.hardware,
         commit=_commit(),

@@ -157,7 +157,7 @@ ARM_RGB = (40, 40, 45)
 FINGER_RGB = (90, 90, 95)
 BACKGROUND_RGB = (60, 62, 70)
 
-# Layout (envs.aloha.sample_layout): footprints inside |x| <= WORKSPACE_X (clear of the arms'
+# Layout (envs.aloha.env.sample_layout): footprints inside |x| <= WORKSPACE_X (clear of the arms'
 # bases) and WORKSPACE_Y, at least LAYOUT_MARGIN apart; each object takes the first free one of
 # LAYOUT_CANDIDATES uniform draws inside its reach region.
 WORKSPACE_X = 0.40

@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs import tabletop_constants as C
+from envs.tabletop import constants as C
 
 MARGIN = C.IMAGE_MARGIN  # metres of border drawn around the board (the pusher's reach)
 CUBE_HALF_SIDE = 0.024

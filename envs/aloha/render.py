@@ -9,7 +9,7 @@ background colour. Each pixel averages `supersample`^2 rays. Camera poses and fi
 from the MJCF's cameras, so a camera moves with the gripper it rides on.
 
 `GLRenderer` draws the same cameras with MuJoCo's OpenGL renderer (`mujoco.Renderer`), on the host,
-one world at a time: a reference and a throughput comparison (`python -m envs.aloha_bench`), not
+one world at a time: a reference and a throughput comparison (`python -m envs.aloha.bench`), not
 a route for data. Headless it needs MUJOCO_GL=egl (Mesa's software EGL works on the 2-core CPU
 machine; OSMesa is not installed there).
 """
@@ -24,8 +24,8 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs import aloha_constants as C
-from envs.aloha_scene import VISIBLE_GROUPS, mj_model
+from envs.aloha import constants as C
+from envs.aloha.scene import VISIBLE_GROUPS, mj_model
 
 LIGHT_DIR = np.array([0.0, 0.3, -1.0]) / np.linalg.norm([0.0, 0.3, -1.0])  # as the MJCF's light
 AMBIENT, DIFFUSE = 0.45, 0.55

@@ -1,6 +1,6 @@
 """A figure of one kitchen episode's four views at a few moments, with the sub-step active then.
 
-    python -m envs.aloha_views --data data/aloha_tiny --out results/aloha_views.png
+    python -m envs.aloha.views --data data/aloha_tiny --out results/aloha_views.png
 
 Rows are moments (evenly spaced dataset steps, first and last included), columns the views (top,
 front, left wrist, right wrist), each view upscaled.
@@ -13,7 +13,7 @@ import argparse
 import numpy as np
 from PIL import Image, ImageDraw
 
-from envs import aloha_constants as C
+from envs.aloha import constants as C
 from vlp_jax import data, errors
 
 

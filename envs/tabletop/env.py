@@ -2,7 +2,7 @@
 
 `TabletopEnv` is pure and Brax-style (`reset(rng)`, `step(state, action)`, jit- and vmap-able; brax
 wrappers apply, though the interface comes from `envs.base` and brax itself is not imported). Its
-`step` is the world's only control step: data generation (`envs.rollout`, a `lax.scan` over
+`step` is the world's only control step: data generation (`episodes`, a `lax.scan` over
 `vmap(env.step)`) and the closed loop (`BatchEnv`) both run it.
 
 The physics behind it is a backend: "mjx" (`MjxPhysics`, everything inside jit: the accelerator
@@ -27,13 +27,13 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from envs import expert as E
-from envs import physics
-from envs import tabletop_constants as C
-from envs import tasks as T
+from envs import base, physics
 from envs.base import Env, State, check_batch_args
 from envs.physics import physics_step
-from envs.render import render
+from envs.tabletop import constants as C
+from envs.tabletop import expert as E
+from envs.tabletop import tasks as T
+from envs.tabletop.render import render
 from vlp_jax.checks import check_seed
 
 ASSET = os.path.join(os.path.dirname(__file__), "assets", "tabletop.xml")
@@ -123,7 +123,7 @@ class TabletopEnv(Env):
     """Language-Table-like block pushing.
 
     Args:
-      task: a name from envs.tasks.TASKS, or None to draw one uniformly at each reset.
+      task: a name from envs.tabletop.tasks.TASKS, or None to draw one uniformly at each reset.
       image_shape: (H, W) of the rendered image (paper base: 24 x 40; 48 x 80 supported).
       supersample: sub-pixel samples per axis in the renderer.
       backend: the physics, "mjx" (`MjxPhysics`; State.pipeline_state is `mjx.Data`) or "cpu"
@@ -289,7 +289,7 @@ class CEngine(physics.CEngine):
 # ---------------------------------------------------------------- a batched numpy-facing world
 
 
-class BatchEnv:
+class BatchEnv(base.BatchEnv):
     """N worlds of one task stepped together, numpy in and out, on either physics route.
 
     The closed-loop evaluation and the demo use this. It steps the jitted, vmapped TabletopEnv
@@ -303,6 +303,9 @@ class BatchEnv:
     `held_out_goals` phrases the goals with `tasks.HELD_OUT_GOAL_TEMPLATES`, which no dataset
     uses (evaluation); the boards and goals are otherwise the same.
     """
+
+    channels = 3  # one camera
+    action_size = 2  # (dx, dy) of the pusher's target
 
     def __init__(
         self,
@@ -346,6 +349,23 @@ class BatchEnv:
         s = self._state
         return jax.tree.map(np.asarray, s.obs), np.asarray(s.reward), np.asarray(s.done) > 0
 
+    def score(self, obs) -> tuple[np.ndarray, np.ndarray]:
+        """(reward f32 [N], success bool [N]) of an observation's block poses."""
+        reward, success = T.score(
+            self.task_id, np.asarray(self.argument), np.asarray(obs["block_poses"])
+        )
+        return np.asarray(reward).astype(np.float32), np.asarray(success).astype(bool)
+
+    def idle_actions(self) -> np.ndarray:
+        """[N, 2] zeros: the pusher's target stays where it is."""
+        return np.zeros((self.num_envs, self.action_size), np.float32)
+
+    def expert(self, rng: jax.Array) -> TabletopExpert:
+        """The scripted expert of every world; `rng` draws its speed and action noise."""
+        if not hasattr(self, "argument"):
+            raise RuntimeError("BatchEnv.expert before reset: call reset(seed) first")
+        return TabletopExpert(self.task_id, self.argument, self.num_envs, rng)
+
     def expert_video(self, num_frames: int, stride: int, seed: int = 0) -> np.ndarray:
         """The scripted expert's own future from the worlds as they are now: uint8 [N, 1 +
         num_frames, H, W, 3], frame 0 the current image, then every `stride`-th control step of
@@ -356,21 +376,38 @@ class BatchEnv:
         if num_frames < 1 or stride < 1:
             raise ValueError(f"num_frames and stride must be >= 1, got {num_frames}, {stride}")
         saved = self._state
-        k_init, k_act = jax.random.split(jax.random.PRNGKey(check_seed(seed)))
-        expert = jax.vmap(E.init_state)(jax.random.split(k_init, self.num_envs))
-        argument = jnp.asarray(self.argument)
+        expert = self.expert(jax.random.PRNGKey(check_seed(seed)))
         frames = [np.asarray(saved.obs["image"])]
         try:
             for t in range(num_frames * stride):
-                o = self._state.obs
-                keys = jax.random.split(jax.random.fold_in(k_act, t), self.num_envs)
-                action, expert, _, _ = E.batch_act(
-                    self.task_id, argument, expert, o["block_poses"],
-                    o["effector_translation"], o["effector_target"], keys,
-                )
-                self._state = self._step(self._state, action)
+                self._state = self._step(self._state, jnp.asarray(expert.act(self._state.obs)))
                 if (t + 1) % stride == 0:
                     frames.append(np.asarray(self._state.obs["image"]))
         finally:
             self._state = saved
         return np.stack(frames, axis=1)  # [N, 1 + num_frames, H, W, 3]
+
+
+class TabletopExpert:
+    """The scripted expert of N boards on ground-truth poses: `act(obs) -> actions [N, 2]`, one
+    call per control step (the k-th call's noise is drawn from `fold_in(k_act, k)`)."""
+
+    def __init__(self, task_id: int, argument, num_envs: int, rng: jax.Array):
+        k_init, self._k_act = jax.random.split(rng)
+        self._state = jax.vmap(E.init_state)(jax.random.split(k_init, num_envs))
+        self._task_id, self._argument = task_id, jnp.asarray(argument)
+        self._num_envs, self._calls = num_envs, 0
+
+    def act(self, obs) -> np.ndarray:
+        keys = jax.random.split(jax.random.fold_in(self._k_act, self._calls), self._num_envs)
+        action, self._state, _, _ = E.batch_act(
+            self._task_id,
+            self._argument,
+            self._state,
+            jnp.asarray(obs["block_poses"]),
+            jnp.asarray(obs["effector_translation"]),
+            jnp.asarray(obs["effector_target"]),
+            keys,
+        )
+        self._calls += 1
+        return np.asarray(action)

@@ -4,7 +4,7 @@ C engine.
 `AlohaEnv` is pure and Brax-style (`reset(rng)`, `step(state, action)`, jit- and vmap-able), the
 accelerator path. `CEngine` steps the same model with MuJoCo's C engine (`mujoco.rollout`, batched
 over worlds and threads), the CPU path. Both consume the same control vector (`ctrl_from_action`)
-and both are rendered by the same renderer (`envs.aloha_render.render`, a function of qpos).
+and both are rendered by the same renderer (`envs.aloha.render.render`, a function of qpos).
 
 Action (ACT's layout, 14 numbers): per arm, left first, the 6 joint targets in radians (waist,
 shoulder, elbow, forearm roll, wrist angle, wrist rotate) and the gripper command in [0, 1]
@@ -15,7 +15,7 @@ previous targets, an out-of-range one is clipped, and both are counted in
 `metrics["invalid_action"]`.
 
 qpos layout [58]: per arm, left first, the 6 joints then the two fingers (their inner faces'
-distance from the gripper's centre plane); then per object (envs.aloha_constants.OBJECTS) a free
+distance from the gripper's centre plane); then per object (envs.aloha.constants.OBJECTS) a free
 joint: position [3] and quaternion [4] (w, x, y, z) of its body frame (a container's bottom
 centre, a utensil's handle centre).
 """
@@ -27,11 +27,11 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from envs import aloha_constants as C
-from envs import aloha_tasks as T
 from envs import physics
-from envs.aloha_render import render
-from envs.aloha_scene import mj_model
+from envs.aloha import constants as C
+from envs.aloha import tasks as T
+from envs.aloha.render import render
+from envs.aloha.scene import mj_model
 from envs.base import Env, State
 from envs.physics import physics_step
 
@@ -174,7 +174,7 @@ PLACING_ORDER = (*C.BOWLS, *C.UTENSILS, *C.CUPS)
 
 def sample_layout(rng: jax.Array) -> jax.Array:
     """Random upright object poses [6, 7] on the table, footprints apart, each object inside its
-    reach region (aloha_constants), jit-able: a random one of the two bowls in the middle, the other
+    reach region (constants), jit-able: a random one of the two bowls in the middle, the other
     on a random side, and one cup and one utensil on each side (which one where at random). One of
     each kind per side keeps both arms busy and leaves each side room for what it holds.
 

@@ -1,4 +1,4 @@
-"""The MJCF of the bimanual ALOHA-style kitchen scene, generated from `envs.aloha_constants`.
+"""The MJCF of the bimanual ALOHA-style kitchen scene, generated from `envs.aloha.constants`.
 
 Two ViperX-300-like arms (6 revolute joints each: waist, shoulder, elbow, forearm roll, wrist angle,
 wrist rotate; a parallel two-finger gripper on two slide joints), a table, two bowls, two cups and
@@ -6,7 +6,7 @@ two utensils with free joints.
 
 Why primitives and not the robot's meshes: ACT's ViperX meshes need an old MuJoCo, and Menagerie's
 model draws and collides with STL meshes; meshes cost MJX a convex-convex collision per pair (its
-slowest path, limited to small hulls), and the renderer (`envs.aloha_render`, `mjx.ray`) would
+slowest path, limited to small hulls), and the renderer (`envs.aloha.render`, `mjx.ray`) would
 cast against every triangle. Every geom here is a plane, capsule or box, so the scene has five
 collision pair types (plane-box, plane-capsule, box-box, capsule-box, capsule-capsule), each one
 MJX implements in 3.17 (`mjx.put_model` raises NotImplementedError otherwise: it lacks
@@ -29,10 +29,10 @@ together side by side meet only at their bases, after their rims have overlapped
 for two bowls); a wall dragged into another container's wall passes through it. The expert keeps
 containers apart. MJX's `max_geom_pairs` (the nearest candidates of each collision function) and
 `max_contact_points` (the deepest contacts) are custom numerics, ignored by the C engine, that keep
-a step's constraint count near what is ever in contact (aloha_constants.MJX_MAX_*).
+a step's constraint count near what is ever in contact (constants.MJX_MAX_*).
 
 Options: Euler integration (joint damping is implicit in it), the CG solver and a sparse
-Jacobian: MJX on CPU once hung inside LAPACK with Newton's dense Cholesky (see envs/assets/
+Jacobian: MJX on CPU once hung inside LAPACK with Newton's dense Cholesky (see envs/tabletop/assets/
 tabletop.xml).
 """
 
@@ -43,7 +43,7 @@ import functools
 import mujoco
 import numpy as np
 
-from envs import aloha_constants as C
+from envs.aloha import constants as C
 
 # Contact bits: contype marks what a geom is, conaffinity what it accepts (module docstring).
 _TABLE, _BOWL_BASE, _CUP_BASE, _BOWL_WALL, _CUP_WALL, _UTENSIL, _PAD = 1, 2, 4, 8, 16, 32, 64

@@ -21,8 +21,8 @@ from collections.abc import Iterator
 import jax
 import numpy as np
 
-from envs import aloha_constants as C
-from envs import aloha_tasks as T
+from envs.aloha import constants as C
+from envs.aloha import tasks as T
 from vlp_jax import data
 
 RECORD_EVERY = 5
@@ -48,8 +48,8 @@ DOMAIN = data.Domain(
 def _renderer(image_shape: tuple[int, int], supersample: int):
     from mujoco import mjx
 
-    from envs.aloha_render import render
-    from envs.aloha_scene import mj_model
+    from envs.aloha.render import render
+    from envs.aloha.scene import mj_model
 
     sys = mjx.put_model(mj_model())
     h, w = image_shape
@@ -59,8 +59,8 @@ def _renderer(image_shape: tuple[int, int], supersample: int):
 def first_frame(seed: int, image_shape=C.IMAGE_SHAPE, supersample: int = 2) -> np.ndarray:
     """The four views of a fresh layout (seed `seed`, arms at home) as one frame uint8
     [H, W, 12], the views concatenated on channels as the models take them."""
-    from envs import aloha as A
-    from envs.aloha_expert import sample_reachable_layout
+    from envs.aloha import env as A
+    from envs.aloha.expert import sample_reachable_layout
 
     poses, _ = sample_reachable_layout(jax.random.PRNGKey(seed))
     views = np.asarray(
@@ -76,8 +76,8 @@ def record_steps(num_ticks: int) -> np.ndarray:
 
 def episode_from_run(run: dict, goal: str, seed: int, image_shape, supersample: int) -> dict:
     """A dataset episode (the flat dict `vlp_jax.data.write_dataset` takes, in DOMAIN) from one
-    `aloha_expert.run_episode` result: qpos [T + 1, nq], action [T, 14], instruction [T]."""
-    from envs import aloha as A
+    `expert.run_episode` result: qpos [T + 1, nq], action [T, 14], instruction [T]."""
+    from envs.aloha import env as A
 
     ticks = len(run["action"])
     at = record_steps(ticks)  # [S]
@@ -116,8 +116,8 @@ def episodes(config, num_episodes: int, seed: int, stats: dict) -> Iterator[dict
     """`num_episodes` finished expert episodes of the kitchen, from layouts drawn from seeds
     seed * 1_000_003 + k (k = 0, 1, ...), on MuJoCo's C engine; `stats` counts the attempts.
     Raises ValueError after `MAX_FAILED_EPISODES` failed episodes in a row."""
-    from envs import aloha as A
-    from envs.aloha_expert import run_episode, sample_reachable_layout
+    from envs.aloha import env as A
+    from envs.aloha.expert import run_episode, sample_reachable_layout
 
     engine = A.CEngine(num_threads=1)
     written, failed = 0, 0

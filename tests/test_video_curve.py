@@ -5,7 +5,7 @@ import math
 import pytest
 from PIL import Image
 
-from envs import tabletop_constants as C
+from envs.tabletop import constants as C
 from eval import video_curve as VC
 
 

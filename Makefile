@@ -65,7 +65,7 @@ test: $(STAMP)
 	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=15 tests
 
 test-fast: $(STAMP)
-	$(PY) -m pytest -m "not slow" -q tests
+	$(PY) -m pytest -m "not slow" -q -n $(TEST_WORKERS) --dist loadfile tests
 
 data: $(STAMP)
 	$(PY) -m envs.generate --config $(CONFIG)

@@ -11,24 +11,17 @@ Every flag is the evaluator's (`python -m eval.tabletop --help`, `python -m eval
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import sys
 
-import configs as experiments
 import envs
 from vlp_jax import errors
 
 
 def evaluator(argv=None) -> str:
     """The module that evaluates --config's experiment (the tabletop's without one)."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    p = argparse.ArgumentParser(add_help=False)
-    p.add_argument("--config", default="")
-    known, _ = p.parse_known_args([a for a in argv if not a.startswith("--config.")])
-    if not known.config:
-        return envs.get("tabletop").evaluator
-    return envs.get(experiments.load(known.config).data.domain).evaluator
+    scene, _ = envs.from_argv(list(sys.argv[1:] if argv is None else argv))
+    return scene.evaluator
 
 
 def main(argv=None, models=None) -> dict:

@@ -13,7 +13,12 @@ import copy
 
 import ml_collections
 
+from envs.tabletop import constants as _tabletop
 from vlp_jax import registry
+
+# The tabletop camera's image extent (x top, x bottom, y left, y right; metres): the pixel grid
+# of a "reader" policy's keypoints.
+TABLETOP_IMAGE_EXTENT = tuple(float(v) for v in _tabletop.IMAGE_EXTENT)
 
 # Loop keys of `train.loop` every model shares.
 LOOP = dict(weight_decay=1e-4, grad_clip=1.0, keep_checkpoints=2, seed=0)

@@ -30,6 +30,15 @@ def get_config():
         width=64, heads=4, depth=2, text_depth=1, stage_channels=(32, 64), blocks_per_stage=1
     )
     held_out = dict(num_examples=1024, batch_size=256)
+    # The goal policy reads, then acts (vlp_jax.models.policy, "reader"): a keypoint reader of
+    # the 8 blocks and the pusher (4000 steps on the dataset's frames), then an MLP on its
+    # readings of the observation and the goal frame, the effector and the steps left to the
+    # goal frame (the MLP's steps cost milliseconds, so it takes many).
+    reader_net = policy_net | dict(
+        arch="reader", width=128, reader_extent=common.TABLETOP_IMAGE_EXTENT,
+        state_keys=("effector_translation", "effector_target", "goal_steps"), state_dim=5,
+        goal_steps=True, goal_steps_scale=5, reader_steps=4000, reader_batch=64,
+    )
     # The goal policy and inverse dynamics: their convs find the pusher late, so they train longer.
     low_level = dict(num_steps=1200, batch_size=64, lr=1e-3, warmup_steps=50, ema_decay=0.99,
                      ckpt_every=400, model=policy_net, eval=held_out)
@@ -59,7 +68,8 @@ def get_config():
                 model=dict(width=96, heads=4, text_depth=1, fusion_depth=2, decoder_depth=1,
                            stage_channels=(32, 64), blocks_per_stage=1),
             ),
-            goal_policy=low_level,
+            goal_policy=low_level | dict(num_steps=20000, batch_size=512, ckpt_every=2000,
+                                         warmup_steps=200, model=reader_net),
             # The inverse model regresses the 5 actions between two plan frames (an action
             # chunk) and the loop executes them in order: on the expert's own frames it completes
             # 40 / 50 / 35% of held-out boards where their mean, repeated, completed none.

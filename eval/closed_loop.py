@@ -125,11 +125,13 @@ def video_chunk(video, goal_policy, inverse, config: LoopConfig, text=None) -> C
     if config.extraction == "every_frame":
         frame_of_step = 1 + steps // c
         act = lambda i, obs: goal_policy.act_images(
-            obs["image"], video[:, frame_of_step[i]], obs
+            obs["image"], video[:, frame_of_step[i]], with_goal_steps(obs, c - i % c)
         )
     elif config.extraction == "last_frame":
         frame_of_step = np.full(k * c, k)
-        act = lambda i, obs: goal_policy.act_images(obs["image"], video[:, k], obs)
+        act = lambda i, obs: goal_policy.act_images(
+            obs["image"], video[:, k], with_goal_steps(obs, k * c - i)
+        )
     else:
         spacing = getattr(inverse, "spacing", 1)
         if spacing != c:
@@ -154,6 +156,14 @@ def video_chunk(video, goal_policy, inverse, config: LoopConfig, text=None) -> C
                 )  # [N, spacing, A] or [N, A]
             return held[f][:, i % c] if chunked else held[f]
     return Chunk(k * c, act, video=video, frame_of_step=frame_of_step, text=text)
+
+
+def with_goal_steps(obs: dict, steps: int) -> dict:
+    """The observation dict with "goal_steps" f32 [N]: the control steps left before the world
+    should look like the plan frame the policy aims at (a goal policy with `goal_steps` reads
+    it; others ignore it)."""
+    n = len(obs["image"])
+    return {**obs, "goal_steps": np.full(n, steps, np.float32)}
 
 
 def check_env_images(env: BatchEnv, image_shape, what: str, channels: int | None = None) -> None:

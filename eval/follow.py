@@ -75,7 +75,8 @@ def measure(models, ds: data.FlatDataset, frame_stride: int, num_pairs: int, see
             idx = data.sample_inverse(ds, np.random.default_rng((seed, h)), num_pairs, h)
             t = idx["index"]
             b = {"image": ds.image[t], "goal_image": ds.image[t + h], "action": ds.action[t],
-                 "state": {k: v[t] for k, v in ds.state.items()}}
+                 "state": {k: v[t] for k, v in ds.state.items()}
+                 | {"goal_steps": np.full(len(t), h, np.float32)}}
             pred = _batched(part, b["image"], b["goal_image"], b["state"])
             rows[f"goal_policy, goal {h} steps ahead"] = compare(
                 _motion(pred, b["state"]), _motion(b["action"], b["state"])

@@ -172,6 +172,49 @@ def test_inverse_dynamics_is_trained_and_applied_on_the_plan_frame_spacing(datas
         video_chunk(video, None, models.inverse, dataclasses.replace(loop, calls_per_frame=1))
 
 
+def test_a_read_then_act_goal_policy_trains_its_reader_first_and_keeps_it_frozen(
+    dataset, tmp_path
+):
+    """arch="reader": the reader's own run in workdir/reader (held-out position errors), then
+    the head on its readings with the reader frozen: the trained policy carries exactly the
+    reader's params, reads the steps left to its goal frame, and runs in the closed loop."""
+    from eval.closed_loop import LoopConfig, video_chunk
+    from eval.models import load_models
+    from envs.tabletop import constants
+
+    workdir = str(tmp_path / "w")
+    config = tiny("goal_policy", dataset)
+    config.model.update(
+        arch="reader", reader_extent=tuple(constants.IMAGE_EXTENT), reader_steps=STEPS,
+        state_keys=("effector_translation", "effector_target", "goal_steps"), state_dim=5,
+        goal_steps=True,
+    )
+    final = policy_train.train_and_evaluate(config, os.path.join(workdir, "goal_policy"))
+    assert final["step"] == STEPS and np.isfinite(final["eval/action_mae_m"])
+    reader_dir = os.path.join(workdir, "goal_policy", policy_train.READER_DIR)
+    with open(os.path.join(reader_dir, "final_metrics.json")) as f:
+        reader_metrics = json.load(f)
+    assert_finite(reader_metrics, ["eval/position_error_first_m", "eval/position_error_last_m"])
+    reader = checkpoint.restore_params(checkpoint.checkpoint_dir(reader_dir),
+                                       items=("ema_params",)).state["ema_params"]
+    model = bundle.load_model(workdir, "goal_policy")
+    for a, b in zip(jax.tree.leaves(reader), jax.tree.leaves(model.params["reader"])):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    models = load_models(workdir)
+    rng = np.random.default_rng(0)
+    video = rng.integers(0, 255, (2, 3, 24, 40, 3), dtype=np.uint8)
+    chunk = video_chunk(video, models.goal_policy, None,
+                        LoopConfig(frames_per_plan=2, calls_per_frame=4))
+    obs = {"image": video[:, 0], "effector_translation": np.full((2, 2), 0.3, np.float32),
+           "effector_target": np.full((2, 2), 0.3, np.float32)}
+    first, last = chunk.act(0, obs), chunk.act(3, obs)  # 4 steps left, then 1
+    assert first.shape == (2, 2) and not np.allclose(first, last)
+    with_steps = dict(obs, goal_steps=np.full(2, 4.0, np.float32))
+    np.testing.assert_allclose(
+        first, models.goal_policy.act_images(video[:, 0], video[:, 1], with_steps), rtol=1e-6
+    )
+
+
 @pytest.mark.slow
 def test_an_inverse_chunk_is_trained_on_the_actions_between_frames_and_run_in_order(
     dataset, tmp_path

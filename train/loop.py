@@ -25,6 +25,8 @@ Config keys (an `ml_collections.ConfigDict`; model keys may sit beside these):
   keep_checkpoints  how many of the newest checkpoints to keep.
   seed              seeds params, the per-step rng stream and the data stream.
   fsdp (optional)   shard large params and optimiser moments over devices (default False).
+  frozen (optional) names of top-level param subtrees no step changes (no update, no weight
+                    decay): a pretrained part, e.g. the "reader" of a read-then-act policy.
 
 Workdir layout: `checkpoints/<step>/` (Orbax), `tensorboard/` (event files), `metrics.jsonl`
 (one JSON object per log or eval point), `final_metrics.json` (written atomically) and `.lock`.
@@ -100,6 +102,19 @@ def make_optimizer(config: ml_collections.ConfigDict) -> tuple[optax.GradientTra
         optax.clip_by_global_norm(config.grad_clip),
         optax.adamw(schedule, weight_decay=config.weight_decay),
     )
+    frozen = tuple(config.get("frozen", ()))
+    if frozen:
+        def labels(params):
+            missing = sorted(set(frozen) - set(params))
+            if missing:
+                raise ValueError(
+                    f"config.frozen names {missing}, which the params do not have (top-level "
+                    f"subtrees: {sorted(params)})"
+                )
+            return {k: jax.tree.map(lambda _, k=k: "frozen" if k in frozen else "train", v)
+                    for k, v in params.items()}
+
+        tx = optax.multi_transform({"train": tx, "frozen": optax.set_to_zero()}, labels)
     return tx, schedule
 
 
@@ -171,6 +186,9 @@ def check_config(config: ml_collections.ConfigDict) -> None:
               and math.isfinite(value) and (value > 0 if low == "> 0" else value >= 0))
         if not ok:
             raise ValueError(f"config.{key} must be a finite number {low}, got {value!r}")
+    frozen = config.get("frozen", ())
+    if isinstance(frozen, str) or not all(isinstance(k, str) for k in frozen):
+        raise ValueError(f"config.frozen must be a list of param names, got {frozen!r}")
     if not 0.0 <= config.ema_decay < 1.0:
         raise ValueError(f"config.ema_decay must be in [0, 1), got {config.ema_decay}")
     checks.check_seed(config.seed, "config.seed")

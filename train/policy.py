@@ -19,13 +19,15 @@ absolute action error in metres.
 
 from __future__ import annotations
 
+import os
+
 import jax
 import ml_collections
 import numpy as np
 
 from train import common, loop
 from vlp_jax import data, registry
-from vlp_jax.models import policy
+from vlp_jax.models import layers, policy
 
 MODEL_NAMES = registry.names(trainer="train.policy")
 
@@ -38,8 +40,10 @@ def _sampler(config: ml_collections.ConfigDict, tokenizer):
 
     aux = bool(policy.option(config.model, "aux_keys"))
 
-    def state(b):  # the proprioception the policy reads, and the auxiliary head's target
-        out = {k: b["state"][k] for k in state_keys}
+    def state(b, steps=None):  # the proprioception the policy reads, the auxiliary target
+        out = {k: b["state"][k] for k in state_keys if k != policy.GOAL_STEPS}
+        if policy.GOAL_STEPS in state_keys:  # the control steps left to the goal frame
+            out[policy.GOAL_STEPS] = np.asarray(steps, np.float32)
         if aux:
             out["aux_target"] = policy.aux_targets(config.model, b)
         return out
@@ -51,7 +55,8 @@ def _sampler(config: ml_collections.ConfigDict, tokenizer):
             b = data.sample_goal_policy(ds, rng, batch_size, config.data.max_horizon)
             return {
                 "image": b["image"], "goal_image": b["goal_image"], "action": b["action"],
-                **state(b),
+                "index": b["index"], "goal_index": b["index"] + b["horizon"],
+                **state(b, b["horizon"]),
             }
     elif kind == "inverse":
         spacing = config.data.inverse_spacing
@@ -67,7 +72,7 @@ def _sampler(config: ml_collections.ConfigDict, tokenizer):
             b = data.sample_inverse(ds, rng, batch_size, spacing)
             return {
                 "image": b["image"], "goal_image": b["next_image"], "action": b[target],
-                **state(b),
+                "index": b["index"], "goal_index": b["index"] + spacing, **state(b),
             }
     elif kind == "language":
         if config.data.text not in ("instruction", "goal"):
@@ -78,7 +83,8 @@ def _sampler(config: ml_collections.ConfigDict, tokenizer):
         def sample(ds, rng, batch_size):
             b = data.sample_language_policy(ds, rng, batch_size, config.data.text)
             text = tokenizer.encode(b["text"], config.model.text_len)  # int32 [B, L]
-            return {"image": b["image"], "text": text, "action": b["action"], **state(b)}
+            return {"image": b["image"], "text": text, "action": b["action"],
+                    "index": b["index"], **state(b)}
     else:
         raise ValueError(f"config.model.kind must be one of {policy.KINDS}, got {kind!r}")
     return sample
@@ -163,15 +169,119 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
     else:
         evaluate = eval_fn
 
+    init_fn = lambda rng: policy.init(model_config, rng)
+    batch_fn = lambda rng, batch_size: sample(train, rng, batch_size)
+    if policy.option(model_config, "arch") == "reader":
+        # Read, then act: the reader first (its own resumable run in workdir/reader), then the
+        # head on its frozen readings of every training frame (no image passes per step).
+        reader_params = train_reader(config, train, val, os.path.join(workdir, READER_DIR))
+        readings = read_frames(model_config, reader_params, train.image)  # [N, K, 2]
+        init_fn = lambda rng: {**policy.init(model_config, rng), "reader": reader_params}
+        frames = ("index",) if model_config.kind == "language" else ("index", "goal_index")
+
+        def batch_fn(rng, batch_size):
+            b = sample(train, rng, batch_size)
+            points = np.stack([readings[b[k]] for k in frames], axis=1)  # [B, F, K, 2]
+            keep = ("action", "text", *state_keys)
+            return {"points": points, **{k: v for k, v in b.items() if k in keep}}
+
+        loss_fn = lambda params, batch, rng: policy.head_loss(params, model_config, batch, rng)
+        with config.unlocked():
+            config.frozen = ("reader",)
     return loop.train_and_evaluate(
         config,
         workdir,
-        init_fn=lambda rng: policy.init(model_config, rng),
+        init_fn=init_fn,
         loss_fn=loss_fn,
-        batch_fn=lambda rng, batch_size: sample(train, rng, batch_size),
+        batch_fn=batch_fn,
         eval_fn=evaluate,
         extras=common.extras(tokenizer),
     )
+
+
+READER_DIR = "reader"  # the reader's own run, inside the policy's workdir
+_READER_NOISE = 0.03  # training frames get Gaussian noise of std uniform in [0, this]
+
+
+def reader_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """The loop config of a "reader" policy's reader run: the policy's, with the reader's
+    steps, batch and learning rate (`reader_*`), checkpointed four times."""
+    m = config.model
+    out = ml_collections.ConfigDict(config.to_dict())
+    steps = int(policy.option(m, "reader_steps"))
+    with out.unlocked():
+        out.num_steps, out.batch_size = steps, int(policy.option(m, "reader_batch"))
+        out.lr, out.warmup_steps = float(policy.option(m, "reader_lr")), min(100, steps // 10)
+        out.ema_decay, out.eval_every = 0.99, steps
+        out.ckpt_every = max(1, steps // 4)
+        out.frozen = ()
+    return out
+
+
+def train_reader(config, train, val, workdir: str, num_eval: int = 1024):
+    """Trains (or resumes, or reads back) the reader of a "reader" policy on the dataset's own
+    frames against the true positions of `reader_targets`; returns its EMA params. Its held-out
+    position error (metres; the blocks and the last object, the pusher, apart) is in
+    workdir/final_metrics.json."""
+    from vlp_jax import bundle, checkpoint
+
+    m = config.model
+    rconfig = reader_config(config)
+    channels = layers.channels(m)
+    h, w = m.image_size
+
+    def frames(ds, idx):
+        image = ds.image[idx]
+        target = policy.reader_targets(m, {k: ds.state[k][idx] for k in ds.state})
+        return {"image": image, "target": target}
+
+    def batch_fn(rng, batch_size):
+        return frames(train, rng.integers(0, train.num_steps, batch_size))
+
+    def loss_fn(params, batch, rng):
+        image = common.to_float_images(batch["image"])
+        k_std, k_noise = jax.random.split(rng)
+        std = _READER_NOISE * jax.random.uniform(k_std, (image.shape[0], 1, 1, 1))
+        image = image + std * jax.random.normal(k_noise, image.shape)
+        return policy.reader_loss(params, m, {"image": image, "target": batch["target"]})
+
+    held = frames(val, np.random.default_rng((config.seed, 3)).integers(0, val.num_steps,
+                                                                      num_eval))
+
+    def eval_fn(params, ema_params, step):
+        del params, step
+        pred = read_frames(m, ema_params, held["image"])
+        err = np.linalg.norm(pred - held["target"], axis=-1)  # [N, K]
+        return {"position_error_m": float(err.mean()),
+                "position_error_first_m": float(err[:, :-1].mean()),
+                "position_error_last_m": float(err[:, -1].mean())}
+
+    reader = policy.Reader(policy.option(m, "reader_points"), policy.option(m, "reader_width"),
+                           policy.option(m, "reader_extent"))
+    loop.train_and_evaluate(
+        rconfig, workdir,
+        init_fn=lambda rng: reader.init(rng, jax.numpy.zeros((1, h, w, channels)))["params"],
+        loss_fn=loss_fn, batch_fn=batch_fn, eval_fn=eval_fn,
+    )
+    restored = checkpoint.restore_params(
+        checkpoint.checkpoint_dir(workdir), items=(bundle.INFERENCE_PARAMS,)
+    )
+    return restored.state[bundle.INFERENCE_PARAMS]
+
+
+def read_frames(model_config, reader_params, images, size: int = 1024) -> np.ndarray:
+    """The reader's positions f32 [N, points, 2] (metres) of uint8 frames [N, H, W, C]."""
+    fn = _reader_apply(model_config)
+    out = [np.asarray(fn(reader_params, images[s : s + size]))
+           for s in range(0, len(images), size)]
+    return np.concatenate(out).astype(np.float32)
+
+
+def _reader_apply(model_config):
+    reader = policy.Reader(policy.option(model_config, "reader_points"),
+                           policy.option(model_config, "reader_width"),
+                           policy.option(model_config, "reader_extent"))
+    return jax.jit(lambda p, x: reader.apply({"params": p}, common.to_float_images(x)))
 
 
 def _measure_aux(config: ml_collections.ConfigDict, train, count: int = 4096) -> None:

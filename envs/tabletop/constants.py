@@ -25,6 +25,10 @@ IMAGE_MARGIN = 0.012
 PUSHER_REACH_MARGIN = IMAGE_MARGIN
 PUSHER_X_RANGE = (X_MIN - PUSHER_REACH_MARGIN, X_MAX + PUSHER_REACH_MARGIN)
 PUSHER_Y_RANGE = (Y_MIN - PUSHER_REACH_MARGIN, Y_MAX + PUSHER_REACH_MARGIN)
+# What the top-down camera's image spans: x at its top and bottom edges, y at its left and right
+# edges (metres; render.pixel_centres). A policy's keypoint reader places its pixel grid on it.
+IMAGE_EXTENT = (X_MAX + IMAGE_MARGIN, X_MIN - IMAGE_MARGIN, Y_MAX + IMAGE_MARGIN,
+                Y_MIN - IMAGE_MARGIN)
 
 # The 8-block set: 4 colours x 2 shapes. Order is the block index everywhere (qpos, poses, labels).
 COLORS = ("red", "blue", "green", "yellow")

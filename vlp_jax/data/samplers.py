@@ -124,7 +124,8 @@ def sample_goal_policy(
     t is uniform over steps with a successor; h is uniform in [1, min(max_horizon, steps left
     in the episode)], so the goal frame is always a real later frame of the same episode.
     Returns {"image", "goal_image": uint8 [B, ..., H, W, 3], "action": float32 [B, A],
-    "horizon": int32 [B], "state": the domain's state arrays at t, "goal_state": at t + h}.
+    "horizon": int32 [B], "state": the domain's state arrays at t, "goal_state": at t + h,
+    "index": int64 [B] (the global step t)}.
     """
     _check_sampler_args(ds, rng, batch)
     if max_horizon < 1:
@@ -139,6 +140,7 @@ def sample_goal_policy(
         "horizon": horizon.astype(np.int32),
         "state": _state_at(ds, idx),
         "goal_state": _state_at(ds, idx + horizon),
+        "index": idx,
     }
 
 
@@ -177,7 +179,7 @@ def sample_language_policy(
     """Examples for a language-conditioned policy baseline: image, text -> action.
 
     Returns {"image": uint8 [B, ..., H, W, 3], "text": list[str], "action": float32 [B, A],
-    "state": the domain's state arrays}.
+    "state": the domain's state arrays, "index": int64 [B] (the global step)}.
     """
     _check_sampler_args(ds, rng, batch)
     idx = _any_step(ds, rng, batch)  # [B]
@@ -186,6 +188,7 @@ def sample_language_policy(
         "text": _texts(ds, idx, text),
         "action": ds.action[idx],
         "state": _state_at(ds, idx),
+        "index": idx,
     }
 
 

@@ -24,6 +24,16 @@ Two networks (`config.arch`):
     kitchen's 14 joints) joins the keypoints before the MLP head. With `action_relative`, the
     action is regressed as its offset from the state's first `action_dim` values (the kitchen's
     joint targets from the joints), so holding still is the zero of the head.
+  * "reader" (the tabletop's goal policy): read, then act. A keypoint reader (`Reader`: three
+    small full-resolution convs, one spatial-softmax heatmap per object) finds the scene's
+    objects -- the 8 blocks and the pusher -- in the observation and in the goal image, in the
+    board's own frame (metres); an MLP reads both sets of positions, their difference, the
+    proprioception and, where `goal_steps` is set, the control steps left to reach the goal
+    frame. `train.policy` trains the reader first on the dataset's own frames against the true
+    positions (`reader_targets`), then the MLP on the frozen reader's readings: with perfect
+    positions the same MLP follows the expert's frames to 90 / 80 / 80% of the expert's
+    completions (README, "Executors"), so the network spends its capacity where the plan's
+    information is.
   * "conv_pool" (bundles trained before keypoints; a config without `arch`): three 3x3 convs and
     a global average pool: a 7x7 receptive field and no position information.
 """
@@ -70,14 +80,34 @@ OPTIONAL_KEYS = layers.OPTIONAL_KEYS | {
     # ("keypoints" only). The inverse kind's chunk is its spacing: the actions that lead from
     # x_t to x_{t+spacing}, executed one after another instead of their mean repeated.
     "chunk": 1,
+    # The "reader" arch: `reader_points` keypoints (one per object of `reader_targets`, the
+    # dataset state arrays whose first two values per object are its (x, y): the tabletop's 8
+    # blocks and its pusher), from convs `reader_width` wide, on a pixel grid spanning
+    # `reader_extent` = (x of the top edge, x of the bottom edge, y of the left edge, y of the
+    # right edge) in metres (the scene's orthographic camera). The reader trains first
+    # (`reader_steps` at batch `reader_batch`, Adam at `reader_lr`, cosine-decayed).
+    "reader_points": 9,
+    "reader_width": 16,
+    "reader_extent": (),
+    "reader_targets": ("block_poses", "effector_translation"),
+    "reader_steps": 4000,
+    "reader_batch": 64,
+    "reader_lr": 1e-3,
+    # The goal kind: the policy also reads how many control steps are left before it should
+    # be at the goal frame (the state key "goal_steps"; the closed loop and the sampler give it),
+    # divided by `goal_steps_scale` (the plan's frame spacing).
+    "goal_steps": False,
+    "goal_steps_scale": 5,
 }
-ARCHS = ("keypoints", "conv_pool")
+ARCHS = ("keypoints", "conv_pool", "reader")
+GOAL_STEPS = "goal_steps"  # the state key of the steps left to the goal frame
 
 
 def option(config, key: str):
     """config[key], or what omitting it means (OPTIONAL_KEYS)."""
     value = config.get(key, OPTIONAL_KEYS[key])
-    return tuple(value) if key in ("state_keys", "aux_keys", "aux_mean", "aux_std") else value
+    tuples = ("state_keys", "aux_keys", "aux_mean", "aux_std", "reader_extent", "reader_targets")
+    return tuple(value) if key in tuples else value
 
 
 def required_keys(config: ml_collections.ConfigDict) -> set[str]:
@@ -93,10 +123,13 @@ class Policy(nn.Module):
     config: ml_collections.ConfigDict
 
     @nn.compact
-    def __call__(self, images, condition, state=None, train: bool = False, aux: bool = False):
+    def __call__(self, images, condition, state=None, train: bool = False, aux: bool = False,
+                 points=None):
         c = self.config
         if option(c, "arch") == "keypoints":
             return self._keypoints(images, condition, state, train, aux)
+        if option(c, "arch") == "reader":
+            return self._read_then_act(images, condition, state, train, points)
         if c.kind == "language":
             obs, _ = layers.ImageEncoder(
                 c.width,
@@ -189,6 +222,140 @@ class Policy(nn.Module):
         return (action, aux_pred) if aux else action
 
 
+    def _read_then_act(self, images, condition, state, train, points=None):
+        """`points`: the reader's readings of (image, goal) [B, 2, K, 2] when the caller has them
+        (training the head on a frozen reader); else the reader reads both images."""
+        c = self.config
+        reader = Reader(option(c, "reader_points"), option(c, "reader_width"),
+                        option(c, "reader_extent"), name="reader")
+        centre, half = board_frame(c)
+        if points is None:
+            if c.kind == "language":
+                points = reader(images)[:, None]
+            else:
+                points = jnp.stack([reader(images), reader(condition)], axis=1)
+        points = jax.lax.stop_gradient((points - centre) / half)  # [B, F, K, 2], board units
+        b = points.shape[0]
+        features = [points.reshape(b, -1)]
+        if c.kind != "language":
+            features.append((points[:, 1] - points[:, 0]).reshape(b, -1))
+        else:
+            text, text_mask = layers.TextEncoder(
+                c.vocab_size, c.width, c.text_depth, c.heads, c.text_len, c.mlp_ratio,
+                c.dropout, name="text_encoder",
+            )(condition, train)  # [B, L, D], [B, L]
+            m = text_mask[..., None].astype(text.dtype)
+            features.append((text * m).sum(axis=1) / jnp.maximum(m.sum(axis=1), 1.0))
+        if state_dim(c):
+            body = state[:, : state_dim(c) - goal_steps_dim(c)]
+            pairs = body.reshape(b, -1, 2)
+            features.append(((pairs - centre) / half).reshape(b, -1))  # positions, board units
+            if goal_steps_dim(c):
+                features.append(state[:, -1:] / option(c, "goal_steps_scale"))
+        hidden = jnp.concatenate(features, axis=-1)
+        for _ in range(3):
+            hidden = nn.gelu(nn.Dense(c.width * c.mlp_ratio)(hidden))
+        k_act = option(c, "chunk")
+        action = jnp.tanh(nn.Dense(c.action_dim * k_act)(hidden))
+        return action.reshape(b, k_act, c.action_dim) if k_act > 1 else action
+
+
+class Reader(nn.Module):
+    """Keypoint reader: f32 images [M, H, W, C] in [0, 1] -> positions [M, points, 2] (metres,
+    in the frame of `extent`). Each keypoint is the expectation of its heatmap's softmax over
+    the pixel centres' board coordinates (translation-equivariant, a fraction of a pixel), plus
+    an offset that each keypoint reads off the features under its own heatmap: what a block
+    looks like says where its centre is (a moon's drawn crescent lies a centimetre off its
+    centre, on the side its yaw points away from; heatmaps alone read the crescent)."""
+
+    points: int
+    width: int
+    extent: tuple
+
+    @nn.compact
+    def __call__(self, images):
+        m, h, w, _ = images.shape
+        x = images * 2.0 - 1.0
+        # 16 channels: 32 made each step 4x slower on a 2-core CPU (XLA's small convs) for
+        # little accuracy; a 13x13 receptive field spans a block and its neighbours.
+        for size, dilation in ((5, 1), (3, 2), (3, 2)):
+            x = nn.relu(nn.Conv(self.width, (size, size), kernel_dilation=dilation)(x))
+        heat = nn.Conv(self.points, (1, 1), name="heatmaps")(x).reshape(m, h * w, self.points)
+        grid = jnp.asarray(reader_grid(h, w, self.extent)).reshape(h * w, 2)  # [P, 2]
+        attention = jax.nn.softmax(heat, axis=1)  # [M, P, K]
+        centroid = jnp.einsum("mpk,pc->mkc", attention, grid)  # [M, K, 2]
+        pixel = jnp.abs(grid[w + 1] - grid[0])  # [2] one pixel's size (x, y), metres
+        # What lies under each heatmap: the features it pools and its spread (second moments,
+        # in pixels), which together say how the object under it is turned.
+        local = jnp.einsum("mpk,mpc->mkc", attention, x.reshape(m, h * w, self.width))
+        d = (grid[None, :, None, :] - centroid[:, None]) / pixel  # [M, P, K, 2]
+        moments = jnp.stack([jnp.einsum("mpk,mpk->mk", attention, d[..., i] * d[..., j])
+                             for i, j in ((0, 0), (0, 1), (1, 1))], -1)  # [M, K, 3]
+        features = jnp.concatenate([local, moments], -1)  # [M, K, width + 3]
+        # A small MLP per keypoint; its output layer starts at zero, so training starts at the
+        # plain soft-argmax.
+        f, hidden = features.shape[-1], 32
+        w1 = self.param("offset_hidden", nn.initializers.lecun_normal(batch_axis=(0,)),
+                        (self.points, f, hidden))
+        b1 = self.param("offset_hidden_bias", nn.initializers.zeros, (self.points, hidden))
+        w2 = self.param("offset_kernel", nn.initializers.zeros, (self.points, hidden, 2))
+        b2 = self.param("offset_bias", nn.initializers.zeros, (self.points, 2))
+        a = nn.gelu(jnp.einsum("mkf,kfh->mkh", features, w1) + b1)
+        offset = jnp.einsum("mkh,khd->mkd", a, w2) + b2  # [M, K, 2] pixels
+        return centroid + offset * pixel
+
+
+def reader_grid(height: int, width: int, extent) -> np.ndarray:
+    """(x, y) metres of every pixel centre [height, width, 2] for an image spanning `extent` =
+    (x at the top edge, x at the bottom edge, y at the left edge, y at the right edge)."""
+    if len(extent) != 4:
+        raise ValueError(
+            f"reader_extent must be (x_top, x_bottom, y_left, y_right) in metres, got {extent!r}"
+        )
+    x_top, x_bottom, y_left, y_right = (float(v) for v in extent)
+    x = x_top + (np.arange(height) + 0.5) * (x_bottom - x_top) / height
+    y = y_left + (np.arange(width) + 0.5) * (y_right - y_left) / width
+    return np.stack(np.meshgrid(x, y, indexing="ij"), axis=-1).astype(np.float32)
+
+
+def board_frame(config) -> tuple[np.ndarray, np.ndarray]:
+    """(centre [2], half extent [2]) of the reader's image in metres: positions are divided into
+    board units (-1..1 over the image) before the head reads them."""
+    x_top, x_bottom, y_left, y_right = (float(v) for v in option(config, "reader_extent"))
+    centre = np.array([(x_top + x_bottom) / 2, (y_left + y_right) / 2], np.float32)
+    half = np.array([abs(x_top - x_bottom) / 2, abs(y_left - y_right) / 2], np.float32)
+    return centre, half
+
+
+def read(params, config, images) -> jax.Array:
+    """The reader's positions [M, points, 2] (metres) of images f32 [M, H, W, C] ("reader")."""
+    reader = Reader(option(config, "reader_points"), option(config, "reader_width"),
+                    option(config, "reader_extent"))
+    return reader.apply({"params": params["reader"]}, images)
+
+
+def reader_targets(config, states: dict) -> np.ndarray:
+    """The reader's targets f32 [B, points, 2]: the first two values of every object of the
+    `reader_targets` state arrays (e.g. block_poses [B, 8, 3] -> 8 points, the pusher [B, 2] ->
+    1), in order."""
+    parts = []
+    for key in option(config, "reader_targets"):
+        value = np.asarray(states[key], np.float32)
+        parts.append(value.reshape(value.shape[0], -1, value.shape[-1])[..., :2])
+    out = np.concatenate(parts, axis=1)
+    if out.shape[1] != option(config, "reader_points"):
+        raise ValueError(
+            f"reader_targets {list(option(config, 'reader_targets'))} hold {out.shape[1]} "
+            f"objects but the reader has reader_points={option(config, 'reader_points')}"
+        )
+    return out
+
+
+def goal_steps_dim(config) -> int:
+    """1 where the policy reads the steps left to its goal frame (the last state value)."""
+    return int(bool(option(config, "goal_steps")))
+
+
 def aux_dim(config) -> int:
     """Size of the auxiliary head's output: len(aux_mean) (0 without aux_keys or before the
     trainer measured aux_mean)."""
@@ -258,8 +425,10 @@ def _check_inputs(config, images, condition, state=None) -> int:
     chunk = option(config, "chunk")
     if not isinstance(chunk, (int, np.integer)) or isinstance(chunk, bool) or chunk < 1:
         raise ValueError(f"config.chunk must be an int >= 1, got {chunk!r}")
-    if chunk > 1 and option(config, "arch") != "keypoints":
-        raise ValueError("chunk > 1 needs arch='keypoints'")
+    if chunk > 1 and option(config, "arch") not in ("keypoints", "reader"):
+        raise ValueError("chunk > 1 needs arch='keypoints' or 'reader'")
+    if option(config, "arch") == "reader":
+        check_reader(config)
     if aux_dim(config):
         if option(config, "arch") != "keypoints":
             raise ValueError("aux_keys needs arch='keypoints'")
@@ -282,6 +451,36 @@ def _check_inputs(config, images, condition, state=None) -> int:
             )
         return layers.check_batch(image=images, condition=condition, state=state)
     return layers.check_batch(image=images, condition=condition)
+
+
+def check_reader(config) -> None:
+    """ValueError naming the first "reader" setting no network can be built from."""
+    extent = option(config, "reader_extent")
+    if len(extent) != 4 or extent[0] == extent[1] or extent[2] == extent[3]:
+        raise ValueError(
+            f"reader_extent must be (x_top, x_bottom, y_left, y_right) in metres with two "
+            f"distinct values per axis, got {extent!r}"
+        )
+    for key in ("reader_points", "reader_width", "reader_steps", "reader_batch"):
+        value = option(config, key)
+        if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
+            raise ValueError(f"config.{key} must be an int >= 1, got {value!r}")
+    lr = option(config, "reader_lr")
+    if not isinstance(lr, (int, float)) or isinstance(lr, bool) or not 0 < lr < float("inf"):
+        raise ValueError(f"config.reader_lr must be a finite number > 0, got {lr!r}")
+    keys = option(config, "state_keys")
+    if goal_steps_dim(config):
+        if config.kind != "goal":
+            raise ValueError(f"goal_steps is for the goal kind, not {config.kind!r}")
+        if not keys or keys[-1] != GOAL_STEPS:
+            raise ValueError(
+                f"goal_steps needs {GOAL_STEPS!r} as the last of state_keys, got {list(keys)}"
+            )
+    if (state_dim(config) - goal_steps_dim(config)) % 2:
+        raise ValueError(
+            f"the reader arch reads its state as (x, y) positions in metres: state_dim "
+            f"{state_dim(config)} (without goal_steps) must be even"
+        )
 
 
 def _apply(params, config, images, condition, state, train=False, rng=None):
@@ -392,3 +591,44 @@ def act_chunk(params, config, image, goal_image_or_tokens, state=None) -> jax.Ar
     _check_inputs(config, image, goal_image_or_tokens, state)
     pred = _apply(params, config, image, goal_image_or_tokens, state)
     return origin(config, state) + pred * config.action_scale
+
+
+def reader_loss(reader_params, config, batch, rng=None, train: bool = True):
+    """The reader's training loss ("reader" arch): mean squared position error in board units.
+
+    batch: image f32 [B, H, W, C] in [0, 1], target f32 [B, points, 2] metres (`reader_targets`).
+    Returns (scalar, metrics with the mean position error in metres)."""
+    del rng, train
+    layers.check_keys(batch, ("image", "target"), "batch for a policy's reader")
+    centre, half = board_frame(config)
+    reader = Reader(option(config, "reader_points"), option(config, "reader_width"),
+                    option(config, "reader_extent"))
+    pred = reader.apply({"params": reader_params}, batch["image"])  # [B, K, 2]
+    mse = jnp.mean(((pred - batch["target"]) / half) ** 2)
+    error = jnp.mean(jnp.linalg.norm(pred - batch["target"], axis=-1))
+    return mse, {"position_mse": mse, "position_error_m": error}
+
+
+def head_loss(params, config, batch, rng, train: bool = True):
+    """The "reader" arch's head trained on a frozen reader's readings: MSE on normalised actions,
+    as `loss`, from batch["points"] f32 [B, F, points, 2] (metres; F = 2 frames, the
+    observation's and the goal's, or 1 for the language kind) instead of images."""
+    cond = ("text",) if config.kind == "language" else ()
+    layers.check_keys(
+        batch, ("points", "action", *cond, *option(config, "state_keys")),
+        f"batch for a {config.kind!r} policy's head",
+    )
+    state = stack_state(config, batch)
+    condition = batch["text"] if config.kind == "language" else None
+    pred = Policy(config).apply(
+        {"params": params}, None, condition, state, train=train, points=batch["points"],
+        rngs={"dropout": rng} if train else {},
+    )
+    offset = batch["action"].astype(jnp.float32) - origin(config, state)
+    target = jnp.clip(offset / config.action_scale, -1.0, 1.0)
+    mse = jnp.mean((pred - target) ** 2)
+    return mse, {
+        "action_mse": mse,
+        "action_mae_m": jnp.mean(jnp.abs(pred - target)) * config.action_scale,
+        "loss": mse,
+    }

@@ -1,0 +1,130 @@
+"""The read-then-act policy ("reader" arch): its keypoint reader finds the scene's objects where
+the camera draws them, its head acts from the readings, and the loop keeps a frozen reader as it
+was while the head trains."""
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+import pytest
+
+import configs as experiments
+from envs.tabletop import constants as C
+from envs.tabletop.env import sample_layout
+from envs.tabletop.render import pixel_centres, render
+from train import loop
+from vlp_jax.models import policy
+
+
+def reader_config(kind="goal"):
+    c = experiments.network("tiny", {"goal": "goal_policy", "inverse": "inverse"}[kind])
+    c.arch, c.reader_extent = "reader", tuple(C.IMAGE_EXTENT)
+    if kind == "goal":
+        c.state_keys = ("effector_translation", "effector_target", "goal_steps")
+        c.state_dim, c.goal_steps = 5, True
+    return c
+
+
+def rendered(rng, n):
+    """n rendered boards uint8 [n, 24, 40, 3] and the truth the reader is trained on [n, 9, 2]
+    (the 8 blocks, then the pusher)."""
+    poses, pusher = jax.vmap(sample_layout)(jax.random.split(rng, n))
+    images = render(poses, pusher, height=24, width=40, supersample=2)
+    truth = np.concatenate([np.asarray(poses)[:, :, :2], np.asarray(pusher)[:, None]], axis=1)
+    return np.asarray(images), truth.astype(np.float32)
+
+
+def test_the_readers_pixel_grid_is_the_cameras():
+    np.testing.assert_allclose(
+        policy.reader_grid(24, 40, C.IMAGE_EXTENT), pixel_centres(24, 40, 1), atol=1e-6
+    )
+    with pytest.raises(ValueError, match="reader_extent must be"):
+        policy.reader_grid(24, 40, (0.1, 0.2))
+
+
+def test_the_reader_learns_where_the_blocks_and_the_pusher_are(adam_on_one_batch):
+    config = reader_config()
+    reader = policy.Reader(9, 16, tuple(C.IMAGE_EXTENT))
+    params = reader.init(jax.random.key(0), jnp.zeros((1, 24, 40, 3)))["params"]
+    train_images, train_truth = rendered(jax.random.key(1), 256)
+    test_images, test_truth = rendered(jax.random.key(2), 128)
+    images, truth = jnp.asarray(train_images / 255.0, jnp.float32), jnp.asarray(train_truth)
+
+    def loss(p, rng):
+        i = jax.random.randint(rng, (32,), 0, 256)
+        batch = {"image": images[i], "target": truth[i]}
+        return policy.reader_loss(p, config, batch)
+
+    params, first, last = adam_on_one_batch(loss, params, 400)
+    pred = np.asarray(policy.read({"reader": params}, config, test_images / 255.0))
+    error = np.linalg.norm(pred - test_truth, axis=-1)  # [128, 9] metres
+    # The trivial reader: every object at its mean training position.
+    baseline = np.linalg.norm(train_truth.mean(0) - test_truth, axis=-1)
+    assert last["position_error_m"] < 0.5 * first["position_error_m"]
+    assert error[:, :8].mean() < 0.35 * baseline[:, :8].mean(), (error.mean(0), baseline.mean(0))
+    assert error[:, 8].mean() < 0.6 * baseline[:, 8].mean(), (error.mean(0), baseline.mean(0))
+
+
+def test_the_head_acts_from_readings_as_act_does_from_images(adam_on_one_batch):
+    config = reader_config()
+    rng = np.random.default_rng(0)
+    images, _ = rendered(jax.random.key(3), 4)
+    goals, _ = rendered(jax.random.key(4), 4)
+    image, goal = jnp.asarray(images / 255.0, jnp.float32), jnp.asarray(goals / 255.0, jnp.float32)
+    params = policy.init(config, jax.random.key(0))
+    points = jnp.stack([policy.read(params, config, image), policy.read(params, config, goal)], 1)
+    state = {"effector_translation": rng.uniform(0.2, 0.5, (4, 2)).astype(np.float32),
+             "effector_target": rng.uniform(0.2, 0.5, (4, 2)).astype(np.float32),
+             "goal_steps": np.array([5, 4, 2, 1], np.float32)}
+    batch = {"points": points, "action": jnp.asarray([[0.03, -0.02], [-0.04, 0.01],
+                                                      [0.0, 0.03], [0.02, 0.02]]), **state}
+    params, first, last = adam_on_one_batch(
+        lambda p, r: policy.head_loss(p, config, batch, r), params, 150
+    )
+    assert last["loss"] < 0.05 * first["loss"]
+    u = policy.act(params, config, image, goal, policy.stack_state(config, state))
+    assert u.shape == (4, 2)
+    np.testing.assert_allclose(u, batch["action"], atol=0.01)
+    # The steps left to the goal frame are an input: other steps, another action.
+    later = dict(state, goal_steps=np.array([1, 1, 5, 5], np.float32))
+    assert not np.allclose(u, policy.act(params, config, image, goal,
+                                         policy.stack_state(config, later)))
+
+
+def test_bad_reader_settings_are_refused_in_one_line():
+    images = jnp.zeros((1, 24, 40, 3))
+    bad = reader_config()
+    bad.state_keys = ("goal_steps", "effector_translation", "effector_target")
+    with pytest.raises(ValueError, match="'goal_steps' as the last of state_keys"):
+        policy.init(bad, jax.random.key(0))
+    bad = reader_config()
+    bad.reader_extent = (0.3, 0.3, 0.1, -0.1)
+    with pytest.raises(ValueError, match="two distinct values per axis"):
+        policy.init(bad, jax.random.key(0))
+    bad = reader_config("inverse")
+    bad.goal_steps, bad.state_keys, bad.state_dim = True, ("goal_steps",), 1
+    with pytest.raises(ValueError, match="goal_steps is for the goal kind"):
+        policy.act(None, bad, images, images, jnp.zeros((1, 1)))
+    config = reader_config()
+    config.reader_targets = ("block_poses",)
+    with pytest.raises(ValueError, match="hold 8 objects but the reader has reader_points=9"):
+        policy.reader_targets(config, {"block_poses": np.zeros((2, 8, 3))})
+
+
+def test_a_frozen_subtree_keeps_its_values_while_the_rest_trains():
+    cfg = ml_collections.ConfigDict(dict(lr=1e-2, warmup_steps=0, num_steps=10, grad_clip=1.0,
+                                         weight_decay=0.1, frozen=("reader",)))
+    tx, _ = loop.make_optimizer(cfg)
+    params = {"reader": {"w": jnp.ones(3)}, "head": {"w": jnp.ones(3)}}
+    state = tx.init(params)
+    grads = {"reader": {"w": jnp.ones(3)}, "head": {"w": jnp.ones(3)}}
+    for _ in range(3):
+        updates, state = tx.update(grads, state, params)
+        params = optax.apply_updates(params, updates)
+    np.testing.assert_array_equal(params["reader"]["w"], jnp.ones(3))  # no step, no decay
+    assert (params["head"]["w"] < 1.0).all()
+    cfg.frozen = ("nothing",)
+    tx, _ = loop.make_optimizer(cfg)
+    with pytest.raises(ValueError, match=r"config.frozen names \['nothing'\]"):
+        tx.init(params)

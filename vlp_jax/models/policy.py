@@ -264,9 +264,11 @@ class Reader(nn.Module):
     """Keypoint reader: f32 images [M, H, W, C] in [0, 1] -> positions [M, points, 2] (metres,
     in the frame of `extent`). Each keypoint is the expectation of its heatmap's softmax over
     the pixel centres' board coordinates (translation-equivariant, a fraction of a pixel), plus
-    an offset that each keypoint reads off the features under its own heatmap: what a block
-    looks like says where its centre is (a moon's drawn crescent lies a centimetre off its
-    centre, on the side its yaw points away from; heatmaps alone read the crescent)."""
+    an offset that each keypoint reads off what lies under its own heatmap (the features it
+    pools, its spread and a 7x7-pixel glimpse of the image around it): what a block looks like
+    says where its centre is. A moon's drawn crescent lies 0.8-0.95 cm behind its centre along
+    its yaw; heatmaps alone, and offsets from the pooled features alone, read the crescent
+    (README, "Executors")."""
 
     points: int
     width: int
@@ -285,16 +287,22 @@ class Reader(nn.Module):
         attention = jax.nn.softmax(heat, axis=1)  # [M, P, K]
         centroid = jnp.einsum("mpk,pc->mkc", attention, grid)  # [M, K, 2]
         pixel = jnp.abs(grid[w + 1] - grid[0])  # [2] one pixel's size (x, y), metres
-        # What lies under each heatmap: the features it pools and its spread (second moments,
-        # in pixels), which together say how the object under it is turned.
+        # What lies under each heatmap: the features it pools, its spread (second moments, in
+        # pixels) and a glimpse of the image itself around the heatmap's centroid, which
+        # together say how the object there is turned.
         local = jnp.einsum("mpk,mpc->mkc", attention, x.reshape(m, h * w, self.width))
         d = (grid[None, :, None, :] - centroid[:, None]) / pixel  # [M, P, K, 2]
         moments = jnp.stack([jnp.einsum("mpk,mpk->mk", attention, d[..., i] * d[..., j])
                              for i, j in ((0, 0), (0, 1), (1, 1))], -1)  # [M, K, 3]
-        features = jnp.concatenate([local, moments], -1)  # [M, K, width + 3]
+        x_top, x_bottom, y_left, y_right = (float(v) for v in self.extent)
+        centre = jax.lax.stop_gradient(centroid)
+        rows = (centre[..., 0] - x_top) / (x_bottom - x_top) * h - 0.5  # [M, K] pixel index
+        cols = (centre[..., 1] - y_left) / (y_right - y_left) * w - 0.5
+        patch = glimpse(images, rows, cols, GLIMPSE)  # [M, K, G, G, C]
+        features = jnp.concatenate([local, moments, patch.reshape(m, self.points, -1)], -1)
         # A small MLP per keypoint; its output layer starts at zero, so training starts at the
         # plain soft-argmax.
-        f, hidden = features.shape[-1], 32
+        f, hidden = features.shape[-1], 64
         w1 = self.param("offset_hidden", nn.initializers.lecun_normal(batch_axis=(0,)),
                         (self.points, f, hidden))
         b1 = self.param("offset_hidden_bias", nn.initializers.zeros, (self.points, hidden))
@@ -303,6 +311,26 @@ class Reader(nn.Module):
         a = nn.gelu(jnp.einsum("mkf,kfh->mkh", features, w1) + b1)
         offset = jnp.einsum("mkh,khd->mkd", a, w2) + b2  # [M, K, 2] pixels
         return centroid + offset * pixel
+
+
+GLIMPSE = 7  # pixels on a side of the patch each keypoint looks at around its centroid
+
+
+def glimpse(images, rows, cols, size: int):
+    """Bilinear patches [M, K, size, size, C] of images [M, H, W, C] centred on (rows, cols)
+    [M, K] (pixel indices, fractional; edge pixels repeat outside the image)."""
+    offsets = jnp.arange(size, dtype=jnp.float32) - (size - 1) / 2
+    r = rows[..., None, None] + offsets[:, None]  # [M, K, S, 1]
+    c = cols[..., None, None] + offsets[None, :]  # [M, K, 1, S]
+    r, c = jnp.broadcast_arrays(r, c)  # [M, K, S, S]
+
+    def one(image, r, c):  # [H, W, C], [K, S, S] -> [K, S, S, C]
+        return jnp.stack([
+            jax.scipy.ndimage.map_coordinates(image[..., i], [r, c], order=1, mode="nearest")
+            for i in range(image.shape[-1])
+        ], axis=-1)
+
+    return jax.vmap(one)(images, r, c)
 
 
 def reader_grid(height: int, width: int, extent) -> np.ndarray:

@@ -1,0 +1,197 @@
+"""What a goal policy could do with perfect perception: the tabletop's state-oracle executor.
+
+    python -m eval.state_oracle --data data/cpu --out results/executor_cpu/state_oracle.json
+
+`oracle_plan` asks a goal policy to follow the expert's own frames from images. This asks how far
+the same plan takes a policy that reads the truth: an MLP (3 x 512, GELU) trained on the dataset's
+true states -- the 8 blocks' (x, y) and the pusher's position and setpoint now, the blocks and the
+pusher in the goal frame h steps ahead, their difference and h / spacing -- to the expert's action,
+then run exactly as `oracle_plan` runs (the expert rolled out from the world at every replan, its
+state every `spacing` steps as the plan frames, `frames` of them, then replan), on the held-out
+boards. It also prints the expert's own completion when the block positions it reads carry
+Gaussian noise (`--noise`, metres per axis): how precisely a policy must see the blocks.
+
+A read-then-act goal policy ("reader" arch) that matches this row has nothing left to learn but
+perception. Prints a table; writes the JSON (command, seed, hardware) with --out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from envs.tabletop import constants as C
+from envs.tabletop import tasks as T
+from envs.tabletop.env import BatchEnv
+from eval.closed_loop import Chunk, LoopConfig, run_episodes
+from vlp_jax import data, errors, hardware
+from vlp_jax.files import save_json
+
+RESET_SEED = 2**30  # the evaluation's held-out boards
+_CENTRE = np.asarray(C.BOARD_CENTER, np.float32)
+_HALF = np.array([(C.X_MAX - C.X_MIN) / 2, (C.Y_MAX - C.Y_MIN) / 2], np.float32)
+
+
+def features(blocks, pusher, setpoint, goal_blocks, goal_pusher, steps, spacing) -> np.ndarray:
+    """The MLP's input f32 [B, 55] from blocks [B, 8, 2], pusher / setpoint [B, 2], the goal
+    frame's blocks and pusher and the steps left to it [B] (metres, board units inside)."""
+    unit = lambda xy: (np.asarray(xy, np.float32) - _CENTRE) / _HALF
+    n = len(steps)
+    now = np.concatenate([unit(blocks).reshape(n, -1), unit(pusher)], -1)
+    goal = np.concatenate([unit(goal_blocks).reshape(n, -1), unit(goal_pusher)], -1)
+    return np.concatenate(
+        [now, unit(setpoint), goal, goal - now, np.asarray(steps, np.float32)[:, None] / spacing],
+        -1,
+    ).astype(np.float32)
+
+
+class MLP(nn.Module):
+    @nn.compact
+    def __call__(self, x):
+        for _ in range(3):
+            x = nn.gelu(nn.Dense(512)(x))
+        return nn.Dense(2)(x)
+
+
+def train_mlp(ds: data.FlatDataset, steps: int, spacing: int, seed: int, batch: int = 512):
+    """(params, apply) of the MLP, Adam with cosine decay, on goals 1..spacing steps ahead."""
+    blocks = ds.state["block_poses"][..., :2]
+    pusher, setpoint = ds.state["effector_translation"], ds.state["effector_target"]
+    rng = np.random.default_rng(seed)
+
+    def sample(n):
+        t = rng.integers(0, ds.num_steps, n)
+        t = t[ds.episode_end[t] > t]
+        h = 1 + rng.integers(0, np.minimum(ds.episode_end[t] - t, spacing))
+        g = t + h
+        x = features(blocks[t], pusher[t], setpoint[t], blocks[g], pusher[g], h, spacing)
+        return x, ds.action[t] / C.ACTION_LIMIT
+
+    model = MLP()
+    params = model.init(jax.random.PRNGKey(seed), sample(8)[0])
+    tx = optax.adam(optax.cosine_decay_schedule(1e-3, steps, 0.02))
+    opt = tx.init(params)
+
+    @jax.jit
+    def update(p, o, x, y):
+        loss, g = jax.value_and_grad(lambda p: jnp.mean((model.apply(p, x) - y) ** 2))(p)
+        u, o = tx.update(g, o, p)
+        return optax.apply_updates(p, u), o, loss
+
+    for _ in range(steps):
+        params, opt, _ = update(params, opt, *sample(batch))
+    apply = jax.jit(model.apply)
+    return params, lambda x: np.asarray(apply(params, x)) * C.ACTION_LIMIT
+
+
+def oracle_replanner(act, frames: int, spacing: int):
+    """The state-oracle's Replanner: the expert's rollout from the world as it is, its state
+    every `spacing` steps as the plan, the MLP toward each for `spacing` steps."""
+
+    def replan(env, obs, rng) -> Chunk:
+        seed = int(jax.random.randint(rng, (), 0, 2**31 - 1))
+        saved, expert, goals = env._state, env.expert(jax.random.PRNGKey(seed)), []
+        try:
+            for t in range(frames * spacing):
+                env._state = env._step(env._state, jnp.asarray(expert.act(env._state.obs)))
+                if (t + 1) % spacing == 0:
+                    o = env._state.obs
+                    goals.append((np.asarray(o["block_poses"])[..., :2],
+                                  np.asarray(o["effector_translation"])))
+        finally:
+            env._state = saved
+
+        def step(i, o):
+            blocks, pusher = goals[i // spacing]
+            left = np.full(env.num_envs, spacing - i % spacing)
+            return act(features(np.asarray(o["block_poses"])[..., :2],
+                                o["effector_translation"], o["effector_target"], blocks, pusher,
+                                left, spacing))
+
+        return Chunk(frames * spacing, step)
+
+    return replan
+
+
+def noisy_expert(noise: float, chunk: int, seed: int):
+    """The expert reading block positions with Gaussian noise of `noise` m per axis, each step."""
+    rng = np.random.default_rng(seed)
+
+    def replan(env, obs, key) -> Chunk:
+        expert = env.expert(key)
+
+        def step(i, o):
+            poses = np.array(o["block_poses"])
+            poses[..., :2] += noise * rng.standard_normal(poses[..., :2].shape)
+            return expert.act({**o, "block_poses": poses.astype(np.float32)})
+
+        return Chunk(chunk, step)
+
+    return replan
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(prog="python -m eval.state_oracle",
+                                description=__doc__.split("\n")[0])
+    p.add_argument("--data", required=True, help="tabletop dataset (its train split)")
+    p.add_argument("--steps", type=int, default=20000, help="MLP training steps (batch 512)")
+    p.add_argument("--episodes", type=int, default=20, help="held-out boards per task")
+    p.add_argument("--frames", type=int, default=4, help="plan frames executed per replan")
+    p.add_argument("--spacing", type=int, default=5, help="control steps per plan frame")
+    p.add_argument("--max-steps", type=int, default=600)
+    p.add_argument("--noise", type=float, nargs="*", default=[0.005, 0.01],
+                   help="noise std (m per axis) of the noisy-expert rows")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", help="JSON to write (default: print only)")
+    args = p.parse_args(argv)
+    for name in ("steps", "episodes", "frames", "spacing", "max_steps"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if any(not 0 <= s < 0.1 for s in args.noise):
+        raise ValueError(f"--noise values must be in [0, 0.1) m, got {args.noise}")
+    start = time.time()
+    ds = data.load_flat(args.data, data.TRAIN_SPLIT, progress=False)
+    if "block_poses" not in ds.state:
+        raise ValueError(f"{args.data} is not a tabletop dataset (no block_poses)")
+    _, act = train_mlp(ds, args.steps, args.spacing, args.seed)
+    train_s = time.time() - start
+    loop = LoopConfig(max_steps=args.max_steps, frames_per_plan=args.frames,
+                      calls_per_frame=args.spacing)
+    rows = {"state oracle (MLP on true states)": oracle_replanner(act, args.frames, args.spacing)}
+    rows |= {f"expert, blocks read with {100 * s:g} cm noise": noisy_expert(
+        s, args.frames * args.spacing, args.seed) for s in args.noise}
+    out = {"rows": {}, "_meta": {
+        "command": "python -m eval.state_oracle " + " ".join(sys.argv[1:] if argv is None
+                                                              else argv),
+        "reset_seed": RESET_SEED, "seed": args.seed, "mlp_steps": args.steps,
+        "mlp_train_s": round(train_s, 1), "max_steps": args.max_steps,
+        "hardware": hardware.describe(),
+    }}
+    for name, replan in rows.items():
+        cells = {}
+        for task in T.TASKS:
+            env = BatchEnv(task, args.episodes, "cpu", (24, 40), held_out_goals=True)
+            t0 = time.time()
+            ep = run_episodes(env, RESET_SEED, replan, loop, jax.random.PRNGKey(args.seed))
+            cells[task] = {"reward": float(ep.reward.mean()), "success": float(ep.success.mean()),
+                           "n": args.episodes, "mean_steps": float(ep.steps.mean()),
+                           "wall_s": round(time.time() - t0, 1)}
+        out["rows"][name] = cells
+        print(f"| {name} | " + " | ".join(
+            f"{c['reward']:.1f} / {100 * c['success']:.0f}%" for c in cells.values()) + " |",
+            flush=True)
+    if args.out:
+        save_json(args.out, out)
+        print(f"wrote {args.out}")
+    return out
+
+
+if __name__ == "__main__":
+    errors.run_main(main)

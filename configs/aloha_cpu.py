@@ -59,7 +59,9 @@ def get_config():
             vlm=entry("vlm", dict(channels=6, goal_len=24), eval=held_out),
             # The steps the shipped bundle's policies trained for; the inverse model regresses
             # the mean action between frames (the tabletop's 5-action chunk is not tried here).
-            goal_policy=entry("goal_policy", policy, batch_size=32, eval=held_out,
+            # The goal policy keeps the keypoint network (the tabletop's reads blocks and a
+            # pusher off a top-down board): the inverse model's loop and network, one action.
+            goal_policy=entry("inverse", policy | dict(chunk=1), batch_size=32, eval=held_out,
                               num_steps=2000),
             inverse=entry("inverse", policy | dict(chunk=1), batch_size=32, eval=held_out,
                           num_steps=2000),

@@ -216,6 +216,11 @@ fill() {  # MODEL SECONDS BATCH ARGS...: probe, then train MODEL to fill SECONDS
   rm -rf "$probe"
   small="--config.eval.num_examples=64"  # the probe's one evaluation, kept short
   case $model in video|unipi) small="$small --config.eval.num_clips=4";; esac
+  # A read-then-act policy trains its reader first (model.reader_steps): the probe times the head.
+  if $PY -c "import sys; from train import configs; sys.exit(configs.get_config('$model', \
+      '$CPU_CONFIG').model.get('arch') != 'reader')" 2>/dev/null; then
+    small="$small --config.model.reader_steps=2"
+  fi
   $RUN -m train --model "$model" --config "$CPU_CONFIG" --workdir "$probe" --data "$DATA" "$@" $small \
     --config.num_steps="$CPU_PROBE_STEPS" --config.log_every=10 --config.eval_every=100000 \
     --config.ckpt_every=100000 > "$OUT/probe_$model.log" 2>&1 || true

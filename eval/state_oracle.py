@@ -28,19 +28,17 @@ import numpy as np
 import optax
 
 from envs.tabletop import constants as C
-from envs.tabletop import tasks as T
-from envs.tabletop.env import BatchEnv
-from eval.closed_loop import Chunk, LoopConfig, run_episodes
+from eval import waypoints
+from eval.closed_loop import Chunk, LoopConfig
 from vlp_jax import data, errors, hardware
-from vlp_jax.files import save_json
 
-RESET_SEED = 2**30  # the evaluation's held-out boards
+RESET_SEED = waypoints.RESET_SEED  # the evaluation's held-out boards
 _CENTRE = np.asarray(C.BOARD_CENTER, np.float32)
 _HALF = np.array([(C.X_MAX - C.X_MIN) / 2, (C.Y_MAX - C.Y_MIN) / 2], np.float32)
 
 
 def features(blocks, pusher, setpoint, goal_blocks, goal_pusher, steps, spacing) -> np.ndarray:
-    """The MLP's input f32 [B, 55] from blocks [B, 8, 2], pusher / setpoint [B, 2], the goal
+    """The MLP's input f32 [B, 57] from blocks [B, 8, 2], pusher / setpoint [B, 2], the goal
     frame's blocks and pusher and the steps left to it [B] (metres, board units inside)."""
     unit = lambda xy: (np.asarray(xy, np.float32) - _CENTRE) / _HALF
     n = len(steps)
@@ -174,24 +172,7 @@ def main(argv=None) -> dict:
         "mlp_train_s": round(train_s, 1), "max_steps": args.max_steps,
         "hardware": hardware.describe(),
     }}
-    for name, replan in rows.items():
-        cells = {}
-        for task in T.TASKS:
-            env = BatchEnv(task, args.episodes, "cpu", (24, 40), held_out_goals=True)
-            t0 = time.time()
-            ep = run_episodes(env, RESET_SEED, replan, loop, jax.random.PRNGKey(args.seed))
-            cells[task] = {"reward": float(ep.reward.mean()), "success": float(ep.success.mean()),
-                           "n": args.episodes, "mean_steps": float(ep.steps.mean()),
-                           "wall_s": round(time.time() - t0, 1)}
-        out["rows"][name] = cells
-        print(f"| {name} | " + " | ".join(
-            f"{c['reward']:.1f} / {100 * c['success']:.0f}%" for c in cells.values()) + " |",
-            flush=True)
-    if args.out:
-        save_json(args.out, out)
-        print(f"wrote {args.out}")
-    return out
-
+    return waypoints.run_rows(rows, args.episodes, loop, args.seed, out, args.out)
 
 if __name__ == "__main__":
     errors.run_main(main)

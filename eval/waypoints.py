@@ -109,26 +109,35 @@ def main(argv=None) -> dict:
         "reset_seed": RESET_SEED, "seed": args.seed, "replan_every": chunk,
         "max_steps": args.max_steps, "cap_m": args.cap, "hardware": device_description(),
     }}
-    envs = {task: BatchEnv(task, args.episodes, "cpu", (24, 40), held_out_goals=True)
+    rows = {name: replanner(mode, spacing, chunk, args.cap)
+            for name, (mode, spacing) in rows.items()}
+    return run_rows(rows, args.episodes, loop, args.seed, out, args.out)
+
+
+def run_rows(rows: dict, episodes: int, loop: LoopConfig, seed: int, out: dict,
+             path: str | None = None) -> dict:
+    """Runs each {name: Replanner} of `rows` on `episodes` held-out boards per task; fills
+    out["rows"][name][task] (reward, success, n, mean_steps, wall_s), prints the table's rows and
+    writes `out` as JSON to `path` (if given). Returns `out`."""
+    envs = {task: BatchEnv(task, episodes, "cpu", (24, 40), held_out_goals=True)
             for task in T.TASKS}
-    for name, (mode, spacing) in rows.items():
+    out.setdefault("rows", {})
+    for name, replan in rows.items():
         cells = {}
         for task, env in envs.items():
             start = time.time()
-            ep = run_episodes(env, RESET_SEED, replanner(mode, spacing, chunk, args.cap), loop,
-                              jax.random.PRNGKey(args.seed))
+            ep = run_episodes(env, RESET_SEED, replan, loop, jax.random.PRNGKey(seed))
             cells[task] = {"reward": float(ep.reward.mean()), "success": float(ep.success.mean()),
-                           "n": args.episodes, "mean_steps": float(ep.steps.mean()),
+                           "n": episodes, "mean_steps": float(ep.steps.mean()),
                            "wall_s": round(time.time() - start, 1)}
         out["rows"][name] = cells
         print(f"| {name} | " + " | ".join(
             f"{c['reward']:.1f} / {100 * c['success']:.0f}%" for c in cells.values()) + " |",
             flush=True)
-    if args.out:
-        save_json(args.out, out)
-        print(f"wrote {args.out}")
+    if path:
+        save_json(path, out)
+        print(f"wrote {path}")
     return out
-
 
 if __name__ == "__main__":
     errors.run_main(main)

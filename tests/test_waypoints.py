@@ -51,12 +51,12 @@ def test_the_state_oracle_trains_on_true_states_and_runs_the_plan_loop(tmp_path)
     x = state_oracle.features(b[t], ds.state["effector_translation"][t],
                               ds.state["effector_target"][t], b[t + 5],
                               ds.state["effector_translation"][t + 5], np.full(len(t), 5), 5)
-    assert x.shape == (len(t), 55)
+    assert x.shape == (len(t), 57)
     err = np.abs(act(x) - ds.action[t]).mean()
     assert err < 0.7 * np.abs(ds.action[t]).mean(), err
     out = tmp_path / "o.json"
     res = state_oracle.main(["--data", path, "--steps", "20", "--episodes", "2", "--max-steps",
-                             "40", "--noise", "0", "--out", str(out)])
+                             "100", "--noise", "0", "--out", str(out)])
     assert json.loads(out.read_text())["rows"] == res["rows"]
     env = BatchEnv("make_line", 2, "cpu", (24, 40), held_out_goals=True)
     start, _ = env.score(env.reset(state_oracle.RESET_SEED))

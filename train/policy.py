@@ -19,6 +19,7 @@ absolute action error in metres.
 
 from __future__ import annotations
 
+import functools
 import os
 
 import jax
@@ -256,8 +257,7 @@ def train_reader(config, train, val, workdir: str, num_eval: int = 1024):
                 "position_error_first_m": float(err[:, :-1].mean()),
                 "position_error_last_m": float(err[:, -1].mean())}
 
-    reader = policy.Reader(policy.option(m, "reader_points"), policy.option(m, "reader_width"),
-                           policy.option(m, "reader_extent"))
+    reader = policy.reader_module(m)
     loop.train_and_evaluate(
         rconfig, workdir,
         init_fn=lambda rng: reader.init(rng, jax.numpy.zeros((1, h, w, channels)))["params"],
@@ -271,16 +271,19 @@ def train_reader(config, train, val, workdir: str, num_eval: int = 1024):
 
 def read_frames(model_config, reader_params, images, size: int = 1024) -> np.ndarray:
     """The reader's positions f32 [N, points, 2] (metres) of uint8 frames [N, H, W, C]."""
-    fn = _reader_apply(model_config)
+    fn = _reader_apply(policy.option(model_config, "reader_points"),
+                       policy.option(model_config, "reader_width"),
+                       policy.option(model_config, "reader_extent"))
     out = [np.asarray(fn(reader_params, images[s : s + size]))
            for s in range(0, len(images), size)]
     return np.concatenate(out).astype(np.float32)
 
 
-def _reader_apply(model_config):
-    reader = policy.Reader(policy.option(model_config, "reader_points"),
-                           policy.option(model_config, "reader_width"),
-                           policy.option(model_config, "reader_extent"))
+@functools.cache
+def _reader_apply(points: int, width: int, extent: tuple):
+    """One jitted reader per size: the held-out evaluation and the readings of every training
+    frame share its compilation."""
+    reader = policy.Reader(points, width, extent)
     return jax.jit(lambda p, x: reader.apply({"params": p}, common.to_float_images(x)))
 
 

@@ -221,13 +221,11 @@ class Policy(nn.Module):
         aux_pred = nn.Dense(aux_dim(c), name="aux_out")(a)  # [B, aux_dim]
         return (action, aux_pred) if aux else action
 
-
     def _read_then_act(self, images, condition, state, train, points=None):
         """`points`: the reader's readings of (image, goal) [B, 2, K, 2] when the caller has them
         (training the head on a frozen reader); else the reader reads both images."""
         c = self.config
-        reader = Reader(option(c, "reader_points"), option(c, "reader_width"),
-                        option(c, "reader_extent"), name="reader")
+        reader = reader_module(c, name="reader")
         centre, half = board_frame(c)
         if points is None:
             if c.kind == "language":
@@ -355,11 +353,15 @@ def board_frame(config) -> tuple[np.ndarray, np.ndarray]:
     return centre, half
 
 
+def reader_module(config, name: str | None = None) -> Reader:
+    """The "reader" arch's keypoint reader, as `config` sizes it."""
+    return Reader(option(config, "reader_points"), option(config, "reader_width"),
+                  option(config, "reader_extent"), name=name)
+
+
 def read(params, config, images) -> jax.Array:
     """The reader's positions [M, points, 2] (metres) of images f32 [M, H, W, C] ("reader")."""
-    reader = Reader(option(config, "reader_points"), option(config, "reader_width"),
-                    option(config, "reader_extent"))
-    return reader.apply({"params": params["reader"]}, images)
+    return reader_module(config).apply({"params": params["reader"]}, images)
 
 
 def reader_targets(config, states: dict) -> np.ndarray:
@@ -629,9 +631,7 @@ def reader_loss(reader_params, config, batch, rng=None, train: bool = True):
     del rng, train
     layers.check_keys(batch, ("image", "target"), "batch for a policy's reader")
     centre, half = board_frame(config)
-    reader = Reader(option(config, "reader_points"), option(config, "reader_width"),
-                    option(config, "reader_extent"))
-    pred = reader.apply({"params": reader_params}, batch["image"])  # [B, K, 2]
+    pred = reader_module(config).apply({"params": reader_params}, batch["image"])  # [B, K, 2]
     mse = jnp.mean(((pred - batch["target"]) / half) ** 2)
     error = jnp.mean(jnp.linalg.norm(pred - batch["target"], axis=-1))
     return mse, {"position_mse": mse, "position_error_m": error}

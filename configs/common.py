@@ -19,6 +19,10 @@ from vlp_jax import registry
 # The tabletop camera's image extent (x top, x bottom, y left, y right; metres): the pixel grid
 # of a "reader" policy's keypoints.
 TABLETOP_IMAGE_EXTENT = tuple(float(v) for v in _tabletop.IMAGE_EXTENT)
+# The rotational symmetry of each of a tabletop reader's points (the 8 blocks, then the pusher):
+# a cube looks the same every quarter turn, a moon only after a whole one, the pusher has no
+# heading. The reader's heading target is (cos n*yaw, sin n*yaw).
+TABLETOP_READER_YAW_ORDERS = tuple(4 if s == "cube" else 1 for _, s in _tabletop.BLOCKS) + (0,)
 
 # Loop keys of `train.loop` every model shares.
 LOOP = dict(weight_decay=1e-4, grad_clip=1.0, keep_checkpoints=2, seed=0)

@@ -466,8 +466,18 @@ def execution_table(runner: Runner, methods, tasks) -> dict:
         "Execution: reward / completion",
         "Execution",
         "Reward 0-100 at the end (mean +- 1.96 s.e.); completion = success share (Wilson "
-        "interval).",
+        "interval). " + OMITTED_NOTE,
     )
+
+
+# The paper's Table 2 rows this table does not have, and why.
+OMITTED_NOTE = (
+    "Omitted: RT-2 (the paper's vision-language-action baseline, a 55B web-pretrained model "
+    "fine-tuned on robot actions): no model of that kind can be pretrained here; the "
+    "language-conditioned policies it stands for are the lava_bc row (instruction to action) "
+    "and the text_planner row (the VLM's text plan executed by a language policy, the "
+    "paper's PaLM-E row)."
+)
 
 
 def sweep_table(runner: Runner, stem: str, title: str, points) -> dict:

@@ -34,6 +34,7 @@ import sys
 import time
 
 import jax
+import ml_collections
 import numpy as np
 
 from envs.tabletop import constants as C
@@ -100,10 +101,14 @@ def _image_scores(clips, truth, prefix: str) -> dict:
             f"{prefix}ssim": float(np.mean(metrics.ssim(a, b)))}
 
 
-def measure_step(workdir, name, step, val, batch, probe, seed: int) -> dict:
-    """The four measures of checkpoint `step` on the held-out clips."""
+def measure_step(workdir, name, step, val, batch, probe, seed: int, sampler=None) -> dict:
+    """The four measures of checkpoint `step` on the held-out clips (`sampler`: config values
+    that replace the model's own, e.g. sample_steps, guidance, residual_threshold)."""
     trained = bundle_module.load_model(workdir, name, step=step)
     config = trained.config
+    if sampler:
+        config = ml_collections.ConfigDict(config.to_dict())
+        config.update(dict(sampler))
     tokens = trained.tokenizer.encode(batch["text"], config.text.max_len)
     sample = _sampler(config)
     out = []

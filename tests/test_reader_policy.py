@@ -10,6 +10,7 @@ import optax
 import pytest
 
 import configs as experiments
+from configs import common
 from envs.tabletop import constants as C
 from envs.tabletop.env import sample_layout
 from envs.tabletop.render import pixel_centres, render
@@ -64,6 +65,45 @@ def test_the_reader_learns_where_the_blocks_and_the_pusher_are(adam_on_one_batch
     assert last["position_error_m"] < 0.5 * first["position_error_m"]
     assert error[:, :8].mean() < 0.35 * baseline[:, :8].mean(), (error.mean(0), baseline.mean(0))
     assert error[:, 8].mean() < 0.6 * baseline[:, 8].mean(), (error.mean(0), baseline.mean(0))
+
+
+def test_the_reader_learns_how_the_blocks_are_turned(adam_on_one_batch):
+    config = reader_config()
+    config.reader_yaw, config.reader_yaw_orders = 1.0, common.TABLETOP_READER_YAW_ORDERS
+    poses, pusher = jax.vmap(sample_layout)(jax.random.split(jax.random.key(5), 256))
+    images = jnp.asarray(render(poses, pusher, height=24, width=40, supersample=2) / 255.0,
+                         jnp.float32)
+    states = {"block_poses": np.asarray(poses), "effector_translation": np.asarray(pusher)}
+    heading, mask = policy.reader_headings(config, states)
+    # A cube's target turns four times as fast as its yaw, a moon's as fast; the pusher has none.
+    yaw = np.asarray(poses)[:, :, 2]
+    np.testing.assert_allclose(heading[:, 1], np.stack([np.cos(yaw[:, 1]), np.sin(yaw[:, 1])], -1),
+                               atol=1e-5)
+    np.testing.assert_allclose(heading[:, 0, 0], np.cos(4 * yaw[:, 0]), atol=1e-5)
+    np.testing.assert_array_equal(mask, [1] * 8 + [0])
+    truth = jnp.asarray(policy.reader_targets(config, states))
+    heading_j = jnp.asarray(heading)
+    reader = policy.reader_module(config)
+    params = reader.init(jax.random.key(0), jnp.zeros((1, 24, 40, 3)))["params"]
+    assert "heading_kernel" in params
+
+    def loss(p, rng):
+        i = jax.random.randint(rng, (32,), 0, 256)
+        return policy.reader_loss(p, config, {
+            "image": images[i], "target": truth[i], "heading": heading_j[i],
+            "heading_mask": jnp.broadcast_to(mask, (32, 9))})
+
+    params, first, last = adam_on_one_batch(loss, params, 300)
+    # It starts predicting no heading at all, which scores 0.5; it reads some off the pixels.
+    assert first["heading_mse"] == pytest.approx(0.5, abs=1e-3)
+    assert last["heading_mse"] < 0.8 * first["heading_mse"], (first, last)
+    bad = reader_config()
+    bad.reader_yaw, bad.reader_yaw_orders = 0.1, (1, 4)
+    with pytest.raises(ValueError, match="one int >= 0 per point"):
+        policy.init(bad, jax.random.key(0))
+    bad.reader_yaw = -1.0
+    with pytest.raises(ValueError, match="reader_yaw must be a finite number >= 0"):
+        policy.init(bad, jax.random.key(0))
 
 
 def test_the_head_acts_from_readings_as_act_does_from_images(adam_on_one_batch):

@@ -178,9 +178,9 @@ def test_a_read_then_act_goal_policy_trains_its_reader_first_and_keeps_it_frozen
     """arch="reader": the reader's own run in workdir/reader (held-out position errors), then
     the head on its readings with the reader frozen: the trained policy carries exactly the
     reader's params, reads the steps left to its goal frame, and runs in the closed loop."""
+    from envs.tabletop import constants
     from eval.closed_loop import LoopConfig, video_chunk
     from eval.models import load_models
-    from envs.tabletop import constants
 
     workdir = str(tmp_path / "w")
     config = tiny("goal_policy", dataset)
@@ -198,7 +198,7 @@ def test_a_read_then_act_goal_policy_trains_its_reader_first_and_keeps_it_frozen
     reader = checkpoint.restore_params(checkpoint.checkpoint_dir(reader_dir),
                                        items=("ema_params",)).state["ema_params"]
     model = bundle.load_model(workdir, "goal_policy")
-    for a, b in zip(jax.tree.leaves(reader), jax.tree.leaves(model.params["reader"])):
+    for a, b in zip(jax.tree.leaves(reader), jax.tree.leaves(model.params["reader"]), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     models = load_models(workdir)
     rng = np.random.default_rng(0)

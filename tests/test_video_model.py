@@ -314,3 +314,24 @@ def test_channels_must_be_whole_views(bad):
     config.channels = bad
     with pytest.raises(ValueError, match="channels must be 3 per view"):
         layers.channels(config)
+
+
+def test_residuals_below_the_threshold_leave_the_first_frame_exactly():
+    """`residual_threshold`: a sampled pixel whose residual is small on every channel of its view
+    is the first frame's, bit for bit; a large one passes unchanged; each view decides alone."""
+    config = _small_dit_config()
+    first = jax.random.uniform(jax.random.key(0), (2, 24, 40, 3))
+    x0 = jnp.zeros((2, 3, 24, 40, 3)).at[:, :, :4].set(0.1).at[:, :, 10:12].set(-0.9)
+    plain = video._from_model_space(config, x0, first)
+    config.residual_threshold = 0.5
+    cut = video._from_model_space(config, x0, first)
+    kept = jnp.broadcast_to(first[:, None, :4], (2, 3, 4, 40, 3))
+    np.testing.assert_array_equal(cut[:, :, :4], kept)
+    np.testing.assert_array_equal(cut[:, :, 10:12], plain[:, :, 10:12])
+    assert not np.allclose(plain[:, :, :4], cut[:, :, :4])
+    twelve = jnp.concatenate([x0, jnp.zeros_like(x0) + 0.9, x0, x0], -1)  # four views
+    config.channels = 12
+    firsts = jnp.tile(first, (1, 1, 1, 4))
+    out = video._from_model_space(config, twelve, firsts)
+    np.testing.assert_array_equal(out[:, :, :4, :, :3], cut[:, :, :4])  # view 1 cut alone
+    assert not np.allclose(out[:, :, :4, :, 3:6], firsts[:, None, :4, :, 3:6])

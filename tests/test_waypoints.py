@@ -34,10 +34,10 @@ def test_the_state_oracle_trains_on_true_states_and_runs_the_plan_loop(tmp_path)
     """eval.state_oracle: the MLP on true states learns the expert's action (its error well under
     the zero action's after a short run) and runs the oracle_plan loop; the noisy-expert row with
     zero noise is the expert."""
+    import configs as experiments
+    from envs import generate
     from eval import state_oracle
     from vlp_jax import data
-    from envs import generate
-    import configs as experiments
 
     c = experiments.load("tiny").data
     c.train_episodes, c.validation_episodes, c.batch_size, c.max_steps = 4, 1, 4, 600

@@ -216,7 +216,13 @@ def reader_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDic
         out.ema_decay, out.eval_every = 0.99, steps
         out.ckpt_every = max(1, steps // 4)
         out.frozen = ()
+        for key in _HEAD_ONLY:  # the head's, not the reader's: no reason to retrain a reader
+            if key in out.model:
+                del out.model[key]
     return out
+
+
+_HEAD_ONLY = ("reader_relative",)  # policy keys the reader's run does not depend on
 
 
 def train_reader(config, train, val, workdir: str, num_eval: int = 1024):
@@ -231,10 +237,15 @@ def train_reader(config, train, val, workdir: str, num_eval: int = 1024):
     channels = layers.channels(m)
     h, w = m.image_size
 
+    headings = bool(policy.option(m, "reader_yaw"))
+
     def frames(ds, idx):
-        image = ds.image[idx]
-        target = policy.reader_targets(m, {k: ds.state[k][idx] for k in ds.state})
-        return {"image": image, "target": target}
+        state = {k: ds.state[k][idx] for k in ds.state}
+        out = {"image": ds.image[idx], "target": policy.reader_targets(m, state)}
+        if headings:
+            out["heading"], mask = policy.reader_headings(m, state)
+            out["heading_mask"] = np.broadcast_to(mask, out["heading"].shape[:2]).copy()
+        return out
 
     def batch_fn(rng, batch_size):
         return frames(train, rng.integers(0, train.num_steps, batch_size))
@@ -244,7 +255,7 @@ def train_reader(config, train, val, workdir: str, num_eval: int = 1024):
         k_std, k_noise = jax.random.split(rng)
         std = _READER_NOISE * jax.random.uniform(k_std, (image.shape[0], 1, 1, 1))
         image = image + std * jax.random.normal(k_noise, image.shape)
-        return policy.reader_loss(params, m, {"image": image, "target": batch["target"]})
+        return policy.reader_loss(params, m, {**batch, "image": image})
 
     held = frames(val, np.random.default_rng((config.seed, 3)).integers(0, val.num_steps,
                                                                       num_eval))
@@ -273,17 +284,18 @@ def read_frames(model_config, reader_params, images, size: int = 1024) -> np.nda
     """The reader's positions f32 [N, points, 2] (metres) of uint8 frames [N, H, W, C]."""
     fn = _reader_apply(policy.option(model_config, "reader_points"),
                        policy.option(model_config, "reader_width"),
-                       policy.option(model_config, "reader_extent"))
+                       policy.option(model_config, "reader_extent"),
+                       bool(policy.option(model_config, "reader_yaw")))
     out = [np.asarray(fn(reader_params, images[s : s + size]))
            for s in range(0, len(images), size)]
     return np.concatenate(out).astype(np.float32)
 
 
 @functools.cache
-def _reader_apply(points: int, width: int, extent: tuple):
+def _reader_apply(points: int, width: int, extent: tuple, headings: bool):
     """One jitted reader per size: the held-out evaluation and the readings of every training
     frame share its compilation."""
-    reader = policy.Reader(points, width, extent)
+    reader = policy.Reader(points, width, extent, headings)
     return jax.jit(lambda p, x: reader.apply({"params": p}, common.to_float_images(x)))
 
 

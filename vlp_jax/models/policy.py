@@ -93,11 +93,23 @@ OPTIONAL_KEYS = layers.OPTIONAL_KEYS | {
     "reader_steps": 4000,
     "reader_batch": 64,
     "reader_lr": 1e-3,
+    # An auxiliary target for the reader: each object's heading, read off the same features as
+    # its offset, weighted `reader_yaw` beside the position loss (0: none). `reader_yaw_orders`
+    # gives each point's rotational symmetry n (the target is (cos n*yaw, sin n*yaw) of the
+    # third value of its `reader_targets` array; 0: no heading, e.g. the pusher). A moon's drawn
+    # centre lies behind its true one along its yaw: knowing the yaw, the offset can undo it.
+    "reader_yaw": 0.0,
+    "reader_yaw_orders": (),
     # The goal kind: the policy also reads how many control steps are left before it should
     # be at the goal frame (the state key "goal_steps"; the closed loop and the sampler give it),
     # divided by `goal_steps_scale` (the plan's frame spacing).
     "goal_steps": False,
     "goal_steps_scale": 5,
+    # The "reader" head also reads every reading relative to the effector (the first state
+    # pair): where each block and the goal's pusher lie from the pusher, now and in the goal
+    # frame, and the effector's setpoint from it (its velocity). An MLP can form differences
+    # itself, but only approximately; an expert pushes by exactly these offsets.
+    "reader_relative": False,
 }
 ARCHS = ("keypoints", "conv_pool", "reader")
 GOAL_STEPS = "goal_steps"  # the state key of the steps left to the goal frame
@@ -106,7 +118,8 @@ GOAL_STEPS = "goal_steps"  # the state key of the steps left to the goal frame
 def option(config, key: str):
     """config[key], or what omitting it means (OPTIONAL_KEYS)."""
     value = config.get(key, OPTIONAL_KEYS[key])
-    tuples = ("state_keys", "aux_keys", "aux_mean", "aux_std", "reader_extent", "reader_targets")
+    tuples = ("state_keys", "aux_keys", "aux_mean", "aux_std", "reader_extent", "reader_targets",
+              "reader_yaw_orders")
     return tuple(value) if key in tuples else value
 
 
@@ -248,6 +261,10 @@ class Policy(nn.Module):
             body = state[:, : state_dim(c) - goal_steps_dim(c)]
             pairs = body.reshape(b, -1, 2)
             features.append(((pairs - centre) / half).reshape(b, -1))  # positions, board units
+            if option(c, "reader_relative"):
+                effector = (pairs[:, :1] - centre) / half  # [B, 1, 2]
+                features.append((points - effector[:, None]).reshape(b, -1))
+                features.append((((pairs[:, 1:] - centre) / half) - effector).reshape(b, -1))
             if goal_steps_dim(c):
                 features.append(state[:, -1:] / option(c, "goal_steps_scale"))
         hidden = jnp.concatenate(features, axis=-1)
@@ -271,9 +288,13 @@ class Reader(nn.Module):
     points: int
     width: int
     extent: tuple
+    headings: bool = False  # also read each object's heading (`reader_yaw`)
 
     @nn.compact
-    def __call__(self, images):
+    def __call__(self, images, with_headings: bool = False):
+        """Positions [M, points, 2]; with `with_headings` also the headings [M, points, 2]
+        ((cos, sin) of each point's symmetry order times its yaw; a reader built with
+        `headings`)."""
         m, h, w, _ = images.shape
         x = images * 2.0 - 1.0
         # 16 channels: 32 made each step 4x slower on a 2-core CPU (XLA's small convs) for
@@ -308,7 +329,15 @@ class Reader(nn.Module):
         b2 = self.param("offset_bias", nn.initializers.zeros, (self.points, 2))
         a = nn.gelu(jnp.einsum("mkf,kfh->mkh", features, w1) + b1)
         offset = jnp.einsum("mkh,khd->mkd", a, w2) + b2  # [M, K, 2] pixels
-        return centroid + offset * pixel
+        positions = centroid + offset * pixel
+        if not self.headings:
+            if with_headings:
+                raise ValueError("this reader was built without headings (reader_yaw = 0)")
+            return positions
+        w3 = self.param("heading_kernel", nn.initializers.zeros, (self.points, hidden, 2))
+        b3 = self.param("heading_bias", nn.initializers.zeros, (self.points, 2))
+        heading = jnp.einsum("mkh,khd->mkd", a, w3) + b3
+        return (positions, heading) if with_headings else positions
 
 
 GLIMPSE = 7  # pixels on a side of the patch each keypoint looks at around its centroid
@@ -356,7 +385,7 @@ def board_frame(config) -> tuple[np.ndarray, np.ndarray]:
 def reader_module(config, name: str | None = None) -> Reader:
     """The "reader" arch's keypoint reader, as `config` sizes it."""
     return Reader(option(config, "reader_points"), option(config, "reader_width"),
-                  option(config, "reader_extent"), name=name)
+                  option(config, "reader_extent"), bool(option(config, "reader_yaw")), name=name)
 
 
 def read(params, config, images) -> jax.Array:
@@ -379,6 +408,21 @@ def reader_targets(config, states: dict) -> np.ndarray:
             f"objects but the reader has reader_points={option(config, 'reader_points')}"
         )
     return out
+
+
+def reader_headings(config, states: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The reader's heading targets f32 [B, points, 2] ((cos n*yaw, sin n*yaw), n the point's
+    `reader_yaw_orders`; yaw the third value of its `reader_targets` array, 0 where it has none)
+    and the mask f32 [points] of the points that have one (n > 0)."""
+    orders = np.asarray(option(config, "reader_yaw_orders"), np.float32)
+    yaws = []
+    for key in option(config, "reader_targets"):
+        value = np.asarray(states[key], np.float32)
+        value = value.reshape(value.shape[0], -1, value.shape[-1])
+        yaws.append(value[..., 2] if value.shape[-1] > 2 else np.zeros(value.shape[:2], np.float32))
+    yaw = np.concatenate(yaws, axis=1) * orders  # [B, K]
+    return np.stack([np.cos(yaw), np.sin(yaw)], -1).astype(np.float32), (orders > 0).astype(
+        np.float32)
 
 
 def goal_steps_dim(config) -> int:
@@ -495,6 +539,16 @@ def check_reader(config) -> None:
         value = option(config, key)
         if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
             raise ValueError(f"config.{key} must be an int >= 1, got {value!r}")
+    weight, orders = option(config, "reader_yaw"), option(config, "reader_yaw_orders")
+    if not isinstance(weight, (int, float)) or isinstance(weight, bool) or not 0 <= weight < float(
+            "inf"):
+        raise ValueError(f"config.reader_yaw must be a finite number >= 0, got {weight!r}")
+    if weight and (len(orders) != option(config, "reader_points")
+                   or any(not isinstance(n, (int, np.integer)) or n < 0 for n in orders)):
+        raise ValueError(
+            f"reader_yaw needs reader_yaw_orders: one int >= 0 per point "
+            f"({option(config, 'reader_points')}), got {orders!r}"
+        )
     lr = option(config, "reader_lr")
     if not isinstance(lr, (int, float)) or isinstance(lr, bool) or not 0 < lr < float("inf"):
         raise ValueError(f"config.reader_lr must be a finite number > 0, got {lr!r}")
@@ -506,6 +560,9 @@ def check_reader(config) -> None:
             raise ValueError(
                 f"goal_steps needs {GOAL_STEPS!r} as the last of state_keys, got {list(keys)}"
             )
+    if option(config, "reader_relative") and state_dim(config) - goal_steps_dim(config) < 2:
+        raise ValueError("reader_relative reads the readings from the effector: state_keys must "
+                         "start with its (x, y) position")
     if (state_dim(config) - goal_steps_dim(config)) % 2:
         raise ValueError(
             f"the reader arch reads its state as (x, y) positions in metres: state_dim "
@@ -626,15 +683,27 @@ def act_chunk(params, config, image, goal_image_or_tokens, state=None) -> jax.Ar
 def reader_loss(reader_params, config, batch, rng=None, train: bool = True):
     """The reader's training loss ("reader" arch): mean squared position error in board units.
 
-    batch: image f32 [B, H, W, C] in [0, 1], target f32 [B, points, 2] metres (`reader_targets`).
+    batch: image f32 [B, H, W, C] in [0, 1], target f32 [B, points, 2] metres (`reader_targets`);
+    with `reader_yaw` also heading f32 [B, points, 2] and heading_mask f32 [B, points]
+    (`reader_headings`), whose masked MSE joins the loss with that weight.
     Returns (scalar, metrics with the mean position error in metres)."""
     del rng, train
-    layers.check_keys(batch, ("image", "target"), "batch for a policy's reader")
+    weight = float(option(config, "reader_yaw"))
+    keys = ("image", "target", *(("heading", "heading_mask") if weight else ()))
+    layers.check_keys(batch, keys, "batch for a policy's reader")
     centre, half = board_frame(config)
-    pred = reader_module(config).apply({"params": reader_params}, batch["image"])  # [B, K, 2]
+    out = reader_module(config).apply({"params": reader_params}, batch["image"],
+                                      with_headings=bool(weight))
+    pred = out[0] if weight else out  # [B, K, 2]
     mse = jnp.mean(((pred - batch["target"]) / half) ** 2)
     error = jnp.mean(jnp.linalg.norm(pred - batch["target"], axis=-1))
-    return mse, {"position_mse": mse, "position_error_m": error}
+    metrics = {"position_mse": mse, "position_error_m": error}
+    if not weight:
+        return mse, metrics
+    mask = batch["heading_mask"][..., None]  # [B, K, 1]
+    heading_mse = jnp.sum(mask * (out[1] - batch["heading"]) ** 2) / (
+        2 * jnp.maximum(jnp.sum(mask), 1.0))
+    return mse + weight * heading_mse, metrics | {"heading_mse": heading_mse}
 
 
 def head_loss(params, config, batch, rng, train: bool = True):

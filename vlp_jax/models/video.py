@@ -26,7 +26,12 @@ from vlp_jax.flops import compiled_flops
 from vlp_jax.models import layers, video_stage
 from vlp_jax.models.layers import check_batch, check_clips, check_images, check_keys, check_tokens
 
-OPTIONAL_KEYS = layers.OPTIONAL_KEYS  # keys a config may omit, and what omitting them means
+# Keys a config may omit, and what omitting them means. `residual_threshold` (residual clips
+# only): a sampled pixel whose residual from the first frame is below it on all three channels
+# of its view ([-1, 1] units; a block moving onto the board's grey is a residual of about 1) is
+# the first frame's pixel: what the model leaves alone stays exactly put instead of drifting
+# into speckle.
+OPTIONAL_KEYS = layers.OPTIONAL_KEYS | {"residual_threshold": 0.0}
 
 
 def required_keys(config: ml_collections.ConfigDict) -> set[str]:
@@ -88,8 +93,14 @@ def _to_model_space(config, clip, first):
 
 
 def _from_model_space(config, x0, first):
-    """Inverse of `_to_model_space`, clipped to [0, 1]."""
+    """Inverse of `_to_model_space`, clipped to [0, 1] (residuals below `residual_threshold`
+    dropped)."""
     if config.residual:
+        threshold = float(config.get("residual_threshold", OPTIONAL_KEYS["residual_threshold"]))
+        if threshold > 0:
+            views = x0.reshape(*x0.shape[:-1], -1, 3)  # [N, S, H, W, V, 3]: each view alone
+            moved = jnp.max(jnp.abs(views), axis=-1, keepdims=True) >= threshold
+            x0 = jnp.where(moved, views, 0.0).reshape(x0.shape)
         x0 = x0 + (first.astype(jnp.float32) * 2.0 - 1.0)[:, None]
     return jnp.clip((x0 + 1.0) * 0.5, 0.0, 1.0)
 

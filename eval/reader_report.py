@@ -14,6 +14,10 @@ positions of its `reader_targets` (the 8 blocks, then the pusher) and reports, p
 and for the pusher the error split by what it is near: on a block (its centre within 5 cm of a
 block's: touching it) or clear, and within 2 cm of the image's edge or not. The state oracle
 (`eval.state_oracle`) says a policy needs about 0.5 cm to follow the expert's frames.
+
+With `--closed-loop N` it reads the frames the goal policy meets in its own closed loop too
+(`oracle_plan` on N held-out boards per task: what the world looks like when the policy, not
+the expert, pushes), every fifth call's observation, beside the dataset's.
 """
 
 from __future__ import annotations
@@ -33,19 +37,30 @@ from vlp_jax.models import policy
 NEAR = 0.05  # metres between the pusher's centre and a block's below which it is on the block
 
 
+def check_reader_policy(part) -> None:
+    arch = policy.option(part.config, "arch")
+    if arch != "reader":
+        raise ValueError(f"the goal policy is a {arch!r} network, not a read-then-act one: it "
+                         f"has no reader to report on")
+
+
 def measure(part, ds: data.FlatDataset, frames: int, seed: int) -> dict:
     """The report's numbers (module doc) for the reader of `part` on `frames` frames of `ds`."""
-    from train.policy import read_frames
-
-    config = part.config
-    if policy.option(config, "arch") != "reader":
-        raise ValueError(f"the goal policy is a {policy.option(config, 'arch')!r} network, "
-                         f"not a read-then-act one: it has no reader to report on")
+    check_reader_policy(part)
     idx = np.sort(np.random.default_rng((seed, 11)).choice(
         ds.num_steps, size=min(frames, ds.num_steps), replace=False))
-    state = {k: v[idx] for k, v in ds.state.items()}
+    return measure_arrays(part, ds.image[idx], {k: v[idx] for k, v in ds.state.items()})
+
+
+def measure_arrays(part, images, state: dict) -> dict:
+    """`measure` on frames uint8 [N, H, W, 3] and their true state arrays."""
+    from train.policy import read_frames
+
+    check_reader_policy(part)
+    config = part.config
+    idx = np.arange(len(images))
     truth = policy.reader_targets(config, state)  # [N, K, 2]
-    pred = read_frames(config, part.params["reader"], ds.image[idx])
+    pred = read_frames(config, part.params["reader"], images)
     err = pred - truth
     dist = np.linalg.norm(err, axis=-1)  # [N, K]
     poses = np.asarray(state["block_poses"], np.float64)  # [N, 8, 3]
@@ -89,6 +104,52 @@ def measure(part, ds: data.FlatDataset, frames: int, seed: int) -> dict:
     return out
 
 
+class _Recorder:
+    """A goal policy that also keeps every observation it is asked to act on (its image and the
+    world's true block poses and pusher), every `every`-th call."""
+
+    def __init__(self, part, every: int):
+        self.part, self.every, self.calls = part, every, 0
+        self.images, self.states = [], []
+
+    def act_images(self, images, goals, obs=None):
+        if self.calls % self.every == 0:
+            self.images.append(np.asarray(images))
+            self.states.append({k: np.asarray(obs[k])
+                                for k in ("block_poses", "effector_translation")})
+        self.calls += 1
+        return self.part.act_images(images, goals, obs)
+
+
+def closed_loop(models, episodes: int, max_steps: int, seed: int, every: int = 5) -> dict:
+    """The reader on the frames of its own closed loop: `oracle_plan` (the expert's frames, the
+    goal policy executing them) on `episodes` held-out boards per task; {task: measure(...)}
+    of the observations it acted on (every `every`-th call)."""
+    import dataclasses
+
+    import jax
+
+    from envs.tabletop import tasks as T
+    from envs.tabletop.env import BatchEnv
+    from eval import methods, waypoints
+    from eval.closed_loop import LoopConfig, run_episodes
+    from plan.config import PlanConfig
+
+    out = {}
+    for task in T.TASKS:
+        recorder = _Recorder(models.goal_policy, every)
+        run = dataclasses.replace(models, goal_policy=recorder)
+        loop = LoopConfig(max_steps=max_steps, frames_per_plan=4, calls_per_frame=5)
+        replan = methods.replanner("oracle_plan", run, loop, PlanConfig())
+        env = BatchEnv(task, episodes, "cpu", (24, 40), held_out_goals=True)
+        run_episodes(env, waypoints.RESET_SEED, replan, loop, jax.random.PRNGKey(seed))
+        images = np.concatenate(recorder.images)
+        states = {k: np.concatenate([s[k] for s in recorder.states])
+                  for k in recorder.states[0]}
+        out[task] = measure_arrays(models.goal_policy, images, states)
+    return out
+
+
 def table(report: dict) -> str:
     lines = ["| object | error (cm) | p90 (cm) | bias x, y (cm) | along yaw (cm) "
              "| across yaw (cm) |", "| --- | --- | --- | --- | --- | --- |"]
@@ -109,11 +170,18 @@ def main(argv=None) -> dict:
     p.add_argument("--workdir", required=True, help="bundle or workdir with the goal policy")
     p.add_argument("--data", required=True, help="dataset whose validation split is read")
     p.add_argument("--frames", type=int, default=4096, help="held-out frames to read")
+    p.add_argument("--closed-loop", type=int, default=0, metavar="EPISODES",
+                   help="also read the frames of the goal policy's own closed loop (oracle_plan "
+                        "on EPISODES held-out boards per task)")
+    p.add_argument("--max-steps", type=int, default=600, help="closed-loop step budget")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", help="JSON to write (default: print only)")
     args = p.parse_args(argv)
-    if args.frames < 1:
-        raise ValueError(f"--frames must be >= 1, got {args.frames}")
+    for name in ("frames", "max_steps"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.closed_loop < 0:
+        raise ValueError(f"--closed-loop must be >= 0, got {args.closed_loop}")
     if not os.path.isdir(args.workdir):
         raise FileNotFoundError(f"no workdir at {args.workdir}")
     models = load_models(args.workdir)
@@ -122,6 +190,11 @@ def main(argv=None) -> dict:
     ds = data.load_flat(args.data, "validation", progress=False)
     report = measure(models.goal_policy, ds, args.frames, args.seed)
     print(table(report))
+    if args.closed_loop:
+        report["closed_loop"] = closed_loop(models, args.closed_loop, args.max_steps, args.seed)
+        for task, r in report["closed_loop"].items():
+            print(f"\nthe goal policy's own frames, oracle_plan, {task} "
+                  f"({r['frames']} frames):\n{table(r)}")
     from train.common import device_description
 
     report["_meta"] = {

@@ -28,7 +28,7 @@ import numpy as np
 import optax
 
 from envs.tabletop import constants as C
-from eval import waypoints
+from eval import follow, waypoints
 from eval.closed_loop import Chunk, LoopConfig
 from vlp_jax import data, errors, hardware
 
@@ -89,9 +89,32 @@ def train_mlp(ds: data.FlatDataset, steps: int, spacing: int, seed: int, batch: 
     return params, lambda x: np.asarray(apply(params, x)) * C.ACTION_LIMIT
 
 
-def oracle_replanner(act, frames: int, spacing: int):
+def follow_rows(act, ds: data.FlatDataset, spacing: int, seed: int, pairs: int = 2048) -> dict:
+    """`eval.follow`'s gain and direction agreement of the MLP on held-out expert pairs 1,
+    `spacing` and 2 * `spacing` steps apart (true states in, the expert's action at t out)."""
+    blocks = ds.state["block_poses"][..., :2]
+    pusher, setpoint = ds.state["effector_translation"], ds.state["effector_target"]
+    rows = {}
+    for h in (1, spacing, 2 * spacing):
+        t = data.sample_inverse(ds, np.random.default_rng((seed, h)), pairs, h)["index"]
+        x = features(blocks[t], pusher[t], setpoint[t], blocks[t + h], pusher[t + h],
+                     np.full(len(t), h), spacing)
+        rows[f"state-oracle MLP, goal {h} steps ahead"] = follow.compare(act(x), ds.action[t])
+    return rows
+
+
+def oracle_replanner(act, frames: int, spacing: int, blocks_noise: float = 0.0,
+                     goal_pusher_noise: float = 0.0, seed: int = 0):
     """The state-oracle's Replanner: the expert's rollout from the world as it is, its state
-    every `spacing` steps as the plan, the MLP toward each for `spacing` steps."""
+    every `spacing` steps as the plan, the MLP toward each for `spacing` steps. With noise (m
+    per axis), the MLP reads the blocks (now and in the goal frame) and the goal frame's pusher
+    as a reader would, with fresh Gaussian errors at every step (the pusher now and its setpoint
+    stay exact: the policy reads them from proprioception)."""
+    noise_rng = np.random.default_rng(seed)
+
+    def noisy(xy, std):
+        xy = np.asarray(xy, np.float32)
+        return xy + std * noise_rng.standard_normal(xy.shape).astype(np.float32) if std else xy
 
     def replan(env, obs, rng) -> Chunk:
         seed = int(jax.random.randint(rng, (), 0, 2**31 - 1))
@@ -109,8 +132,9 @@ def oracle_replanner(act, frames: int, spacing: int):
         def step(i, o):
             blocks, pusher = goals[i // spacing]
             left = np.full(env.num_envs, spacing - i % spacing)
-            return act(features(np.asarray(o["block_poses"])[..., :2],
-                                o["effector_translation"], o["effector_target"], blocks, pusher,
+            return act(features(noisy(np.asarray(o["block_poses"])[..., :2], blocks_noise),
+                                o["effector_translation"], o["effector_target"],
+                                noisy(blocks, blocks_noise), noisy(pusher, goal_pusher_noise),
                                 left, spacing))
 
         return Chunk(frames * spacing, step)
@@ -146,6 +170,10 @@ def main(argv=None) -> dict:
     p.add_argument("--max-steps", type=int, default=600)
     p.add_argument("--noise", type=float, nargs="*", default=[0.005, 0.01],
                    help="noise std (m per axis) of the noisy-expert rows")
+    p.add_argument("--reading-noise", type=float, nargs=2, action="append", default=[],
+                   metavar=("BLOCKS", "GOAL_PUSHER"),
+                   help="an extra state-oracle row whose MLP reads the blocks and the goal "
+                        "frame's pusher with this noise (m per axis); repeatable")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", help="JSON to write (default: print only)")
     args = p.parse_args(argv)
@@ -154,15 +182,25 @@ def main(argv=None) -> dict:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if any(not 0 <= s < 0.1 for s in args.noise):
         raise ValueError(f"--noise values must be in [0, 0.1) m, got {args.noise}")
+    if any(not 0 <= s < 0.1 for pair in args.reading_noise for s in pair):
+        raise ValueError(f"--reading-noise values must be in [0, 0.1) m, got {args.reading_noise}")
     start = time.time()
     ds = data.load_flat(args.data, data.TRAIN_SPLIT, progress=False)
     if "block_poses" not in ds.state:
         raise ValueError(f"{args.data} is not a tabletop dataset (no block_poses)")
     _, act = train_mlp(ds, args.steps, args.spacing, args.seed)
     train_s = time.time() - start
+    val = data.load_flat(args.data, data.EVAL_SPLIT, progress=False)
+    following = follow_rows(act, val, args.spacing, args.seed)
+    print(follow.table(following))
     loop = LoopConfig(max_steps=args.max_steps, frames_per_plan=args.frames,
                       calls_per_frame=args.spacing)
     rows = {"state oracle (MLP on true states)": oracle_replanner(act, args.frames, args.spacing)}
+    rows |= {
+        f"state oracle reading the blocks with {100 * b:g} cm and the goal's pusher with "
+        f"{100 * g:g} cm noise": oracle_replanner(act, args.frames, args.spacing, b, g, args.seed)
+        for b, g in args.reading_noise
+    }
     rows |= {f"expert, blocks read with {100 * s:g} cm noise": noisy_expert(
         s, args.frames * args.spacing, args.seed) for s in args.noise}
     out = {"rows": {}, "_meta": {
@@ -171,7 +209,7 @@ def main(argv=None) -> dict:
         "reset_seed": RESET_SEED, "seed": args.seed, "mlp_steps": args.steps,
         "mlp_train_s": round(train_s, 1), "max_steps": args.max_steps,
         "hardware": hardware.describe(),
-    }}
+    }, "follow": following}
     return waypoints.run_rows(rows, args.episodes, loop, args.seed, out, args.out)
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ import dataclasses
 import json
 import math
 import os
+import shutil
 
 import jax
 import numpy as np
@@ -213,6 +214,30 @@ def test_a_read_then_act_goal_policy_trains_its_reader_first_and_keeps_it_frozen
     np.testing.assert_allclose(
         first, models.goal_policy.act_images(video[:, 0], video[:, 1], with_steps), rtol=1e-6
     )
+    # Its reader's report: every object's error, the pusher's split by where it is.
+    from eval import reader_report
+    from vlp_jax import data as data_module
+
+    report = reader_report.measure(
+        models.goal_policy, data_module.load_flat(dataset, "validation", progress=False), 64, 0)
+    assert len(report["objects"]) == 9 and report["frames"] <= 64
+    assert all(np.isfinite(r["error_cm"]) for r in report["objects"].values())
+    split = report["pusher_by_place"]
+    assert split["on a block"]["frames"] + split["clear"]["frames"] == report["frames"]
+    # A new head (the head's keys changed: its horizon, its effector-relative readings) in a
+    # workdir that holds the reader's run trains on that reader instead of retraining it.
+    other = str(tmp_path / "other")
+    shutil.copytree(reader_dir, os.path.join(other, "goal_policy", policy_train.READER_DIR))
+    config.data.max_horizon = 2
+    config.model.reader_relative = True
+    policy_train.train_and_evaluate(config, os.path.join(other, "goal_policy"))
+    head = bundle.load_model(other, "goal_policy")
+    for a, b in zip(jax.tree.leaves(reader), jax.tree.leaves(head.params["reader"]), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # A reader key is not the head's: changing it is refused rather than mixed.
+    config.model.reader_width = 8
+    with pytest.raises(checkpoint.ConfigMismatchError, match="model.reader_width"):
+        policy_train.train_and_evaluate(config, os.path.join(other, "goal_policy"))
 
 
 @pytest.mark.slow

@@ -54,3 +54,18 @@ def test_chart_draws_one_panel_per_measure_with_a_baseline(tmp_path):
     assert img.size[0] == 760 and img.size[1] > 2 * 220  # two panels: the measures with a baseline
     colors = {c for _, c in img.getcolors(maxcolors=1 << 16)}
     assert len(colors) > 2  # lines drawn, not a blank canvas
+
+
+def test_ablation_rows_parse_and_bad_rows_are_refused_in_one_line():
+    from eval import video_ablations as VA
+
+    assert VA.parse_row("as trained:") == ("as trained", {})
+    assert VA.parse_row("g4:guidance=4,residual_threshold=0.5") == (
+        "g4", {"guidance": 4.0, "residual_threshold": 0.5})
+    assert VA.parse_row("steps:sample_steps=16") == ("steps", {"sample_steps": 16})
+    assert all(VA.parse_row(r) for r in VA.DEFAULT_ROWS)
+    for bad, message in (("no colon", "NAME:KEY=VALUE"), ("x:lr=1", "KEY one of"),
+                         ("x:guidance=big", "guidance must be a float"),
+                         ("x:sample_steps=0", "must be positive")):
+        with pytest.raises(ValueError, match=message):
+            VA.parse_row(bad)

@@ -56,11 +56,20 @@ def test_the_state_oracle_trains_on_true_states_and_runs_the_plan_loop(tmp_path)
     assert err < 0.7 * np.abs(ds.action[t]).mean(), err
     out = tmp_path / "o.json"
     res = state_oracle.main(["--data", path, "--steps", "20", "--episodes", "2", "--max-steps",
-                             "100", "--noise", "0", "--out", str(out)])
+                             "100", "--noise", "0", "--reading-noise", "0", "0",
+                             "--out", str(out)])
     assert json.loads(out.read_text())["rows"] == res["rows"]
     env = BatchEnv("make_line", 2, "cpu", (24, 40), held_out_goals=True)
     start, _ = env.score(env.reset(state_oracle.RESET_SEED))
     cell = res["rows"]["expert, blocks read with 0 cm noise"]["make_line"]
     assert cell["n"] == 2 and cell["reward"] > float(np.mean(start)) + 5.0, (cell, start)
-    assert set(res["rows"]) == {"state oracle (MLP on true states)",
+    exact = "state oracle reading the blocks with 0 cm and the goal's pusher with 0 cm noise"
+    assert set(res["rows"]) == {"state oracle (MLP on true states)", exact,
                                 "expert, blocks read with 0 cm noise"}
+    # Reading with zero noise is reading the truth: the same episodes, step for step.
+    same = lambda row: {t: (c["reward"], c["success"], c["mean_steps"])  # noqa: E731
+                        for t, c in res["rows"][row].items()}
+    assert same(exact) == same("state oracle (MLP on true states)")
+    # The MLP's gain and direction on held-out expert pairs, as eval.follow measures a policy.
+    assert len(res["follow"]) == 3
+    assert all(np.isfinite(r["gain"]) and 0 <= r["agreement"] <= 1 for r in res["follow"].values())

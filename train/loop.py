@@ -74,6 +74,10 @@ REQUIRED_KEYS = (
 # Keys that change only logging and saving cadence; a run may resume with different values.
 # Every other key (model, optimiser, schedule length, seed, batch size) must match on resume.
 BOOKKEEPING_KEYS = ("log_every", "eval_every", "ckpt_every", "keep_checkpoints")
+# A config's own list of dotted keys its run does not depend on, beside the bookkeeping (a
+# read-then-act policy's reader run carries the whole policy config; the head's keys may change
+# without retraining the reader).
+RESUME_IGNORE = "resume_ignore"
 LOCK_FILE = ".lock"
 FINAL_METRICS = "final_metrics.json"
 
@@ -289,8 +293,10 @@ def _restore_latest_good(
     while (step := checkpoint.latest_step(ckpt_dir)) is not None:
         try:
             saved = checkpoint.restore_params(ckpt_dir, step=step, items=())
+            ignore = BOOKKEEPING_KEYS + (RESUME_IGNORE,) + tuple(
+                config_dict.get(RESUME_IGNORE, ()))
             checkpoint.check_config_matches(
-                saved.config, config_dict, ignore=BOOKKEEPING_KEYS, where=ckpt_dir
+                saved.config, config_dict, ignore=ignore, where=ckpt_dir
             )
             restored = checkpoint.restore(ckpt_dir, _state_items(target), step=step)
             state = _state_from_items(restored.state)

@@ -216,13 +216,16 @@ def reader_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDic
         out.ema_decay, out.eval_every = 0.99, steps
         out.ckpt_every = max(1, steps // 4)
         out.frozen = ()
-        for key in _HEAD_ONLY:  # the head's, not the reader's: no reason to retrain a reader
-            if key in out.model:
-                del out.model[key]
+        out[loop.RESUME_IGNORE] = HEAD_ONLY  # a new head keeps the reader it has
     return out
 
 
-_HEAD_ONLY = ("reader_relative",)  # policy keys the reader's run does not depend on
+# The policy keys only its head reads: changing them trains a new head on the reader it has.
+HEAD_ONLY = (
+    "data.max_horizon", "data.text", "eval", "model.width", "model.mlp_ratio", "model.dropout",
+    "model.state_keys", "model.state_dim", "model.goal_steps", "model.goal_steps_scale",
+    "model.action_scale", "model.action_dim", "model.chunk", "model.reader_relative",
+)
 
 
 def train_reader(config, train, val, workdir: str, num_eval: int = 1024):

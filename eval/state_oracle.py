@@ -104,12 +104,15 @@ def follow_rows(act, ds: data.FlatDataset, spacing: int, seed: int, pairs: int =
 
 
 def oracle_replanner(act, frames: int, spacing: int, blocks_noise: float = 0.0,
-                     goal_pusher_noise: float = 0.0, seed: int = 0):
+                     goal_pusher_noise: float = 0.0, seed: int = 0, read=None):
     """The state-oracle's Replanner: the expert's rollout from the world as it is, its state
     every `spacing` steps as the plan, the MLP toward each for `spacing` steps. With noise (m
     per axis), the MLP reads the blocks (now and in the goal frame) and the goal frame's pusher
     as a reader would, with fresh Gaussian errors at every step (the pusher now and its setpoint
-    stay exact: the policy reads them from proprioception)."""
+    stay exact: the policy reads them from proprioception). With `read` (images uint8
+    [N, H, W, 3] -> positions [N, 9, 2]: the 8 blocks, then the pusher; a goal policy's reader)
+    it reads the blocks now, and the goal frame's blocks and pusher, off the rendered frames
+    instead: the reader's own errors, systematic ones included, in place of noise."""
     noise_rng = np.random.default_rng(seed)
 
     def noisy(xy, std):
@@ -124,15 +127,21 @@ def oracle_replanner(act, frames: int, spacing: int, blocks_noise: float = 0.0,
                 env._state = env._step(env._state, jnp.asarray(expert.act(env._state.obs)))
                 if (t + 1) % spacing == 0:
                     o = env._state.obs
-                    goals.append((np.asarray(o["block_poses"])[..., :2],
-                                  np.asarray(o["effector_translation"])))
+                    if read is None:
+                        goals.append((np.asarray(o["block_poses"])[..., :2],
+                                      np.asarray(o["effector_translation"])))
+                    else:
+                        points = read(np.asarray(o["image"]))
+                        goals.append((points[:, :C.NUM_BLOCKS], points[:, C.NUM_BLOCKS]))
         finally:
             env._state = saved
 
         def step(i, o):
             blocks, pusher = goals[i // spacing]
             left = np.full(env.num_envs, spacing - i % spacing)
-            return act(features(noisy(np.asarray(o["block_poses"])[..., :2], blocks_noise),
+            now = (np.asarray(o["block_poses"])[..., :2] if read is None
+                   else read(np.asarray(o["image"]))[:, :C.NUM_BLOCKS])
+            return act(features(noisy(now, blocks_noise),
                                 o["effector_translation"], o["effector_target"],
                                 noisy(blocks, blocks_noise), noisy(pusher, goal_pusher_noise),
                                 left, spacing))
@@ -174,6 +183,9 @@ def main(argv=None) -> dict:
                    metavar=("BLOCKS", "GOAL_PUSHER"),
                    help="an extra state-oracle row whose MLP reads the blocks and the goal "
                         "frame's pusher with this noise (m per axis); repeatable")
+    p.add_argument("--reader", metavar="WORKDIR",
+                   help="an extra state-oracle row whose MLP reads the blocks and the goal "
+                        "frame's pusher through the reader of WORKDIR's goal policy")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", help="JSON to write (default: print only)")
     args = p.parse_args(argv)
@@ -201,6 +213,16 @@ def main(argv=None) -> dict:
         f"{100 * g:g} cm noise": oracle_replanner(act, args.frames, args.spacing, b, g, args.seed)
         for b, g in args.reading_noise
     }
+    if args.reader:
+        from eval.models import load_models
+        from train.policy import read_frames
+
+        part = load_models(args.reader).goal_policy
+        if part is None or part.config.get("arch") != "reader":
+            raise ValueError(f"{args.reader} holds no read-then-act goal policy")
+        read = lambda images: read_frames(part.config, part.params["reader"], images)  # noqa
+        rows[f"state oracle reading through the reader of {args.reader}"] = oracle_replanner(
+            act, args.frames, args.spacing, seed=args.seed, read=read)
     rows |= {f"expert, blocks read with {100 * s:g} cm noise": noisy_expert(
         s, args.frames * args.spacing, args.seed) for s in args.noise}
     out = {"rows": {}, "_meta": {

@@ -68,12 +68,15 @@ def table(report: dict) -> str:
     lines = [
         f"# Video recipe ablations: {report['workdir']} ({report['model']})",
         "",
-        f"Command: `{report['command']}`; {report['clips']} held-out clips of `{report['data']}`"
+        "Commands: " + "; ".join(f"`{c}`" for c in dict.fromkeys(
+            r.get("command", report["command"]) for r in report["rows"])) + ". "
+        f"{report['clips']} held-out clips of `{report['data']}`"
         f" (seed {report['seed']}), blocks read by the shipped judge `{report['judge']}` "
         f"(its error on the true last frames: {cm(b['judge_error_on_true_frames_m'])} cm); "
-        f"hardware: {report['device']}. Every row trained the same run: its steps, clips seen "
-        f"(steps x batch {report['batch_size']}) and wall time are the checkpoint's. Lower is "
-        f"better for the errors, higher for PSNR and SSIM; bold: beats copying the first frame.",
+        f"hardware: {report['device']}. A sampler row costs no training: its steps and clips "
+        f"seen (steps x batch {report['batch_size']}) are the checkpoint's, and 'measure' is "
+        f"the time to sample and read its clips. Lower is better for the errors, higher for "
+        f"PSNR and SSIM; bold: beats copying the first frame.",
         "",
         "| row | step | clips seen | sampler | all blocks (cm) | named block (cm) | PSNR (dB) "
         "| SSIM | measure (s) |",
@@ -141,9 +144,10 @@ def main(argv=None) -> dict:
         if (old.get("workdir"), old.get("clips"), old.get("seed"), old.get("judge_digest")) == (
                 args.workdir, args.clips, args.seed, probe.digest()):
             report = old
+    command = "python -m eval.video_ablations " + " ".join(
+        argv if argv is not None else sys.argv[1:])
     report.update({
-        "command": "python -m eval.video_ablations " + " ".join(
-            argv if argv is not None else sys.argv[1:]),
+        "command": command,
         "workdir": args.workdir, "model": args.model, "data": data_path, "clips": args.clips,
         "seed": args.seed, "judge": args.judge, "judge_digest": probe.digest(),
         "device": common.device_description(), "batch_size": int(saved["batch_size"]),
@@ -158,7 +162,8 @@ def main(argv=None) -> dict:
             scores = VC.measure_step(args.workdir, args.model, step, val, batch, probe,
                                      args.seed, sampler=sampler)
             row = {"name": name, "step": step, "clips_seen": step * report["batch_size"],
-                   "sampler": sampler, **scores, "measure_s": round(time.time() - t0, 1)}
+                   "sampler": sampler, **scores, "measure_s": round(time.time() - t0, 1),
+                   "command": command}
             report["rows"].append(row)
             save_json(json_path, report)
             with open(args.out + ".md", "w") as f:

@@ -1,9 +1,9 @@
-"""cpu_head_relative: the `cpu` goal policy's head also reading every reading relative to the
+"""variant_head_relative_cpu: the `cpu` goal policy's head also reading every reading relative to the
 effector (issue 20).
 
     mkdir -p workdirs/head_rel/goal_policy
     cp -r <the shipped run's workdir>/goal_policy/reader workdirs/head_rel/goal_policy/
-    python -m train --model goal_policy --config configs/cpu_head_relative.py \\
+    python -m train --model goal_policy --config configs/variant_head_relative_cpu.py \\
         --workdir workdirs/head_rel --data data/cpu
 
 The reader's run is reused (`train.policy.HEAD_ONLY` keys do not retrain it); only the head
@@ -17,6 +17,6 @@ from configs import cpu
 
 def get_config():
     c = cpu.get_config()
-    c.name = "cpu_head_relative"
+    c.name = "variant_head_relative_cpu"
     c.models.goal_policy.model.reader_relative = True
     return c

@@ -1,5 +1,5 @@
-"""variant_head_relative_cpu: the `cpu` goal policy's head also reading every reading relative to the
-effector (issue 20).
+"""variant_head_relative_cpu: the `cpu` goal policy's head also reading every reading relative
+to the effector (issue 20).
 
     mkdir -p workdirs/head_rel/goal_policy
     cp -r <the shipped run's workdir>/goal_policy/reader workdirs/head_rel/goal_policy/

@@ -1,4 +1,5 @@
-"""variant_reader_yaw_cpu: the `cpu` goal policy whose reader also learns each block's heading (issue 20).
+"""variant_reader_yaw_cpu: the `cpu` goal policy whose reader also learns each block's heading
+(issue 20).
 
     python -m train --model goal_policy --config configs/variant_reader_yaw_cpu.py \\
         --workdir workdirs/gp_yaw --data data/cpu

@@ -46,7 +46,6 @@ def check_reader_policy(part) -> None:
 
 def measure(part, ds: data.FlatDataset, frames: int, seed: int) -> dict:
     """The report's numbers (module doc) for the reader of `part` on `frames` frames of `ds`."""
-    check_reader_policy(part)
     idx = np.sort(np.random.default_rng((seed, 11)).choice(
         ds.num_steps, size=min(frames, ds.num_steps), replace=False))
     return measure_arrays(part, ds.image[idx], {k: v[idx] for k, v in ds.state.items()})
@@ -58,7 +57,6 @@ def measure_arrays(part, images, state: dict) -> dict:
 
     check_reader_policy(part)
     config = part.config
-    idx = np.arange(len(images))
     truth = policy.reader_targets(config, state)  # [N, K, 2]
     pred = read_frames(config, part.params["reader"], images)
     err = pred - truth
@@ -68,7 +66,7 @@ def measure_arrays(part, images, state: dict) -> dict:
     heading = np.stack([np.cos(yaw), np.sin(yaw)], -1)  # [N, 8, 2]
     along = np.sum(err[:, : C.NUM_BLOCKS] * heading, -1)
     across = np.sum(err[:, : C.NUM_BLOCKS] * heading[..., ::-1] * [-1, 1], -1)
-    names = [f"{c} {s}" for c, s in C.BLOCKS] + ["pusher"]
+    names = [*C.BLOCK_NAMES, "pusher"]
     objects = {}
     for k, name in enumerate(names[: truth.shape[1]]):
         row = {"error_cm": 100 * float(dist[:, k].mean()),
@@ -78,7 +76,7 @@ def measure_arrays(part, images, state: dict) -> dict:
             row |= {"along_yaw_cm": 100 * float(along[:, k].mean()),
                     "across_yaw_cm": 100 * float(across[:, k].mean())}
         objects[name] = row
-    out = {"frames": int(len(idx)), "objects": objects}
+    out = {"frames": len(images), "objects": objects}
     if truth.shape[1] > C.NUM_BLOCKS:  # the pusher, split by what is near it
         pusher = truth[:, C.NUM_BLOCKS]
         near = np.min(np.linalg.norm(poses[..., :2] - pusher[:, None], axis=-1), axis=1) < NEAR

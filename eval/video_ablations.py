@@ -26,6 +26,7 @@ import time
 from eval import judge
 from eval import video_curve as VC
 from train import common
+from vlp_jax import bundle as bundle_module
 from vlp_jax import checkpoint, checks, data, errors
 from vlp_jax.files import save_json
 
@@ -132,8 +133,6 @@ def main(argv=None) -> dict:
     data_path = args.data or saved["data"]["path"]
     probe = judge.StateProbe.load(args.judge)
     val = data.load_flat(data_path, data.EVAL_SPLIT, progress=False)
-    from vlp_jax import bundle as bundle_module
-
     first = bundle_module.load_model(args.workdir, args.model, step=wanted[0])
     batch = VC.held_out_clips(val, first.config, saved["data"], args.clips, args.seed)
     json_path = args.out + ".json"

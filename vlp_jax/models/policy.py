@@ -397,11 +397,7 @@ def reader_targets(config, states: dict) -> np.ndarray:
     """The reader's targets f32 [B, points, 2]: the first two values of every object of the
     `reader_targets` state arrays (e.g. block_poses [B, 8, 3] -> 8 points, the pusher [B, 2] ->
     1), in order."""
-    parts = []
-    for key in option(config, "reader_targets"):
-        value = np.asarray(states[key], np.float32)
-        parts.append(value.reshape(value.shape[0], -1, value.shape[-1])[..., :2])
-    out = np.concatenate(parts, axis=1)
+    out = np.concatenate([value[..., :2] for value in _reader_objects(config, states)], axis=1)
     if out.shape[1] != option(config, "reader_points"):
         raise ValueError(
             f"reader_targets {list(option(config, 'reader_targets'))} hold {out.shape[1]} "
@@ -410,17 +406,24 @@ def reader_targets(config, states: dict) -> np.ndarray:
     return out
 
 
+def _reader_objects(config, states: dict) -> list[np.ndarray]:
+    """Each `reader_targets` state array as f32 [B, objects, values per object]."""
+    out = []
+    for key in option(config, "reader_targets"):
+        value = np.asarray(states[key], np.float32)
+        out.append(value.reshape(value.shape[0], -1, value.shape[-1]))
+    return out
+
+
 def reader_headings(config, states: dict) -> tuple[np.ndarray, np.ndarray]:
     """The reader's heading targets f32 [B, points, 2] ((cos n*yaw, sin n*yaw), n the point's
     `reader_yaw_orders`; yaw the third value of its `reader_targets` array, 0 where it has none)
     and the mask f32 [points] of the points that have one (n > 0)."""
     orders = np.asarray(option(config, "reader_yaw_orders"), np.float32)
-    yaws = []
-    for key in option(config, "reader_targets"):
-        value = np.asarray(states[key], np.float32)
-        value = value.reshape(value.shape[0], -1, value.shape[-1])
-        yaws.append(value[..., 2] if value.shape[-1] > 2 else np.zeros(value.shape[:2], np.float32))
-    yaw = np.concatenate(yaws, axis=1) * orders  # [B, K]
+    yaw = np.concatenate([
+        value[..., 2] if value.shape[-1] > 2 else np.zeros(value.shape[:2], np.float32)
+        for value in _reader_objects(config, states)
+    ], axis=1) * orders  # [B, K]
     return np.stack([np.cos(yaw), np.sin(yaw)], -1).astype(np.float32), (orders > 0).astype(
         np.float32)
 

@@ -37,17 +37,22 @@ _CENTRE = np.asarray(C.BOARD_CENTER, np.float32)
 _HALF = np.array([(C.X_MAX - C.X_MIN) / 2, (C.Y_MAX - C.Y_MIN) / 2], np.float32)
 
 
-def features(blocks, pusher, setpoint, goal_blocks, goal_pusher, steps, spacing) -> np.ndarray:
+def features(blocks, pusher, setpoint, goal_blocks, goal_pusher, steps, spacing,
+             next_goal=None) -> np.ndarray:
     """The MLP's input f32 [B, 57] from blocks [B, 8, 2], pusher / setpoint [B, 2], the goal
-    frame's blocks and pusher and the steps left to it [B] (metres, board units inside)."""
+    frame's blocks and pusher and the steps left to it [B] (metres, board units inside); with
+    `next_goal` (the next plan frame's blocks and pusher), f32 [B, 93]: also that frame and its
+    difference from the goal frame."""
     unit = lambda xy: (np.asarray(xy, np.float32) - _CENTRE) / _HALF
     n = len(steps)
     now = np.concatenate([unit(blocks).reshape(n, -1), unit(pusher)], -1)
     goal = np.concatenate([unit(goal_blocks).reshape(n, -1), unit(goal_pusher)], -1)
-    return np.concatenate(
-        [now, unit(setpoint), goal, goal - now, np.asarray(steps, np.float32)[:, None] / spacing],
-        -1,
-    ).astype(np.float32)
+    left = np.asarray(steps, np.float32)[:, None] / spacing
+    parts = [now, unit(setpoint), goal, goal - now, left]
+    if next_goal is not None:
+        nxt = np.concatenate([unit(next_goal[0]).reshape(n, -1), unit(next_goal[1])], -1)
+        parts += [nxt, nxt - goal]
+    return np.concatenate(parts, -1).astype(np.float32)
 
 
 class MLP(nn.Module):
@@ -58,8 +63,10 @@ class MLP(nn.Module):
         return nn.Dense(2)(x)
 
 
-def train_mlp(ds: data.FlatDataset, steps: int, spacing: int, seed: int, batch: int = 512):
-    """(params, apply) of the MLP, Adam with cosine decay, on goals 1..spacing steps ahead."""
+def train_mlp(ds: data.FlatDataset, steps: int, spacing: int, seed: int, batch: int = 512,
+              next_frame: bool = False):
+    """(params, apply) of the MLP, Adam with cosine decay, on goals 1..spacing steps ahead (and
+    with `next_frame`, the frame `spacing` steps after the goal, clipped to the episode)."""
     blocks = ds.state["block_poses"][..., :2]
     pusher, setpoint = ds.state["effector_translation"], ds.state["effector_target"]
     rng = np.random.default_rng(seed)
@@ -69,7 +76,11 @@ def train_mlp(ds: data.FlatDataset, steps: int, spacing: int, seed: int, batch: 
         t = t[ds.episode_end[t] > t]
         h = 1 + rng.integers(0, np.minimum(ds.episode_end[t] - t, spacing))
         g = t + h
-        x = features(blocks[t], pusher[t], setpoint[t], blocks[g], pusher[g], h, spacing)
+        nxt = None
+        if next_frame:
+            g2 = np.minimum(g + spacing, ds.episode_end[t])
+            nxt = (blocks[g2], pusher[g2])
+        x = features(blocks[t], pusher[t], setpoint[t], blocks[g], pusher[g], h, spacing, nxt)
         return x, ds.action[t] / C.ACTION_LIMIT
 
     model = MLP()
@@ -89,7 +100,8 @@ def train_mlp(ds: data.FlatDataset, steps: int, spacing: int, seed: int, batch: 
     return params, lambda x: np.asarray(apply(params, x)) * C.ACTION_LIMIT
 
 
-def follow_rows(act, ds: data.FlatDataset, spacing: int, seed: int, pairs: int = 2048) -> dict:
+def follow_rows(act, ds: data.FlatDataset, spacing: int, seed: int, pairs: int = 2048,
+                next_frame: bool = False) -> dict:
     """`eval.follow`'s gain and direction agreement of the MLP on held-out expert pairs 1,
     `spacing` and 2 * `spacing` steps apart (true states in, the expert's action at t out)."""
     blocks = ds.state["block_poses"][..., :2]
@@ -97,14 +109,16 @@ def follow_rows(act, ds: data.FlatDataset, spacing: int, seed: int, pairs: int =
     rows = {}
     for h in (1, spacing, 2 * spacing):
         t = data.sample_inverse(ds, np.random.default_rng((seed, h)), pairs, h)["index"]
+        g2 = np.minimum(t + h + spacing, ds.episode_end[t])
         x = features(blocks[t], pusher[t], setpoint[t], blocks[t + h], pusher[t + h],
-                     np.full(len(t), h), spacing)
+                     np.full(len(t), h), spacing, (blocks[g2], pusher[g2]) if next_frame else None)
         rows[f"state-oracle MLP, goal {h} steps ahead"] = follow.compare(act(x), ds.action[t])
     return rows
 
 
 def oracle_replanner(act, frames: int, spacing: int, blocks_noise: float = 0.0,
-                     goal_pusher_noise: float = 0.0, seed: int = 0, read=None):
+                     goal_pusher_noise: float = 0.0, seed: int = 0, read=None,
+                     next_frame: bool = False):
     """The state-oracle's Replanner: the expert's rollout from the world as it is, its state
     every `spacing` steps as the plan, the MLP toward each for `spacing` steps. With noise (m
     per axis), the MLP reads the blocks (now and in the goal frame) and the goal frame's pusher
@@ -112,7 +126,9 @@ def oracle_replanner(act, frames: int, spacing: int, blocks_noise: float = 0.0,
     stay exact: the policy reads them from proprioception). With `read` (images uint8
     [N, H, W, 3] -> positions [N, 9, 2]: the 8 blocks, then the pusher; a goal policy's reader)
     it reads the blocks now, and the goal frame's blocks and pusher, off the rendered frames
-    instead: the reader's own errors, systematic ones included, in place of noise."""
+    instead: the reader's own errors, systematic ones included, in place of noise. With
+    `next_frame` the MLP also sees the plan frame after its goal (the expert is rolled out one
+    frame further, as a plan of more than `frames` frames gives it)."""
     noise_rng = np.random.default_rng(seed)
 
     def noisy(xy, std):
@@ -123,7 +139,7 @@ def oracle_replanner(act, frames: int, spacing: int, blocks_noise: float = 0.0,
         seed = int(jax.random.randint(rng, (), 0, 2**31 - 1))
         saved, expert, goals = env._state, env.expert(jax.random.PRNGKey(seed)), []
         try:
-            for t in range(frames * spacing):
+            for t in range((frames + next_frame) * spacing):
                 env._state = env._step(env._state, jnp.asarray(expert.act(env._state.obs)))
                 if (t + 1) % spacing == 0:
                     o = env._state.obs
@@ -141,10 +157,14 @@ def oracle_replanner(act, frames: int, spacing: int, blocks_noise: float = 0.0,
             left = np.full(env.num_envs, spacing - i % spacing)
             now = (np.asarray(o["block_poses"])[..., :2] if read is None
                    else read(np.asarray(o["image"]))[:, :C.NUM_BLOCKS])
+            nxt = None
+            if next_frame:
+                nb, npush = goals[i // spacing + 1]
+                nxt = (noisy(nb, blocks_noise), noisy(npush, goal_pusher_noise))
             return act(features(noisy(now, blocks_noise),
                                 o["effector_translation"], o["effector_target"],
                                 noisy(blocks, blocks_noise), noisy(pusher, goal_pusher_noise),
-                                left, spacing))
+                                left, spacing, nxt))
 
         return Chunk(frames * spacing, step)
 
@@ -186,6 +206,8 @@ def main(argv=None) -> dict:
     p.add_argument("--reader", metavar="WORKDIR",
                    help="an extra state-oracle row whose MLP reads the blocks and the goal "
                         "frame's pusher through the reader of WORKDIR's goal policy")
+    p.add_argument("--next-frame", action="store_true",
+                   help="the MLP also sees the plan frame after its goal frame")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", help="JSON to write (default: print only)")
     args = p.parse_args(argv)
@@ -200,17 +222,20 @@ def main(argv=None) -> dict:
     ds = data.load_flat(args.data, data.TRAIN_SPLIT, progress=False)
     if "block_poses" not in ds.state:
         raise ValueError(f"{args.data} is not a tabletop dataset (no block_poses)")
-    _, act = train_mlp(ds, args.steps, args.spacing, args.seed)
+    nf = args.next_frame
+    _, act = train_mlp(ds, args.steps, args.spacing, args.seed, next_frame=nf)
     train_s = time.time() - start
     val = data.load_flat(args.data, data.EVAL_SPLIT, progress=False)
-    following = follow_rows(act, val, args.spacing, args.seed)
+    following = follow_rows(act, val, args.spacing, args.seed, next_frame=nf)
     print(follow.table(following))
     loop = LoopConfig(max_steps=args.max_steps, frames_per_plan=args.frames,
                       calls_per_frame=args.spacing)
-    rows = {"state oracle (MLP on true states)": oracle_replanner(act, args.frames, args.spacing)}
+    name = "state oracle (MLP on true states" + (", next frame too)" if nf else ")")
+    rows = {name: oracle_replanner(act, args.frames, args.spacing, next_frame=nf)}
     rows |= {
         f"state oracle reading the blocks with {100 * b:g} cm and the goal's pusher with "
-        f"{100 * g:g} cm noise": oracle_replanner(act, args.frames, args.spacing, b, g, args.seed)
+        f"{100 * g:g} cm noise": oracle_replanner(act, args.frames, args.spacing, b, g, args.seed,
+                                                  next_frame=nf)
         for b, g in args.reading_noise
     }
     if args.reader:
@@ -222,14 +247,14 @@ def main(argv=None) -> dict:
             raise ValueError(f"{args.reader} holds no read-then-act goal policy")
         read = lambda images: read_frames(part.config, part.params["reader"], images)  # noqa
         rows[f"state oracle reading through the reader of {args.reader}"] = oracle_replanner(
-            act, args.frames, args.spacing, seed=args.seed, read=read)
+            act, args.frames, args.spacing, seed=args.seed, read=read, next_frame=nf)
     rows |= {f"expert, blocks read with {100 * s:g} cm noise": noisy_expert(
         s, args.frames * args.spacing, args.seed) for s in args.noise}
     out = {"rows": {}, "_meta": {
         "command": "python -m eval.state_oracle " + " ".join(sys.argv[1:] if argv is None
                                                               else argv),
         "reset_seed": RESET_SEED, "seed": args.seed, "mlp_steps": args.steps,
-        "mlp_train_s": round(train_s, 1), "max_steps": args.max_steps,
+        "mlp_train_s": round(train_s, 1), "max_steps": args.max_steps, "next_frame": nf,
         "hardware": hardware.describe(),
     }, "follow": following}
     return waypoints.run_rows(rows, args.episodes, loop, args.seed, out, args.out)

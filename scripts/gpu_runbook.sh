@@ -19,6 +19,9 @@
 #   cpu2     the same for UniPi
 #   cpu3     the execution, extraction and video-accuracy tables at the `cpu` search budget and
 #            the paper's episode counts (50 per task per method) on a carried bundle (CPU_BUNDLE)
+#   video_ablate  issue 23's recipe ablation at equal wall time: `cpu` data (as cpu1), then the
+#            video model under each of VIDEO_VARIANTS ("name:overrides;..."), all sharing the card
+#            for ABL_TRAIN_S each, then eval.video_curve on each run (OUT/curve_<name>.json)
 #   collect  (here, not on the device) rejoin the bundle pieces and copy the JSONs to results/gpu
 #
 # Each stage writes what it measures under OUT as soon as it is measured (JSON stamped with card,
@@ -211,7 +214,7 @@ CPU_TABLE_ARGS=${CPU_TABLE_ARGS:-"--episodes 50 --num-envs 50 --gifs 0
   --tables execution extraction video_accuracy"}
 
 fill() {  # MODEL SECONDS BATCH ARGS...: probe, then train MODEL to fill SECONDS
-  local model=$1 seconds=$2 batch=$3 t0 steps probe=$SCRATCH/probe/$1 small; shift 3
+  local model=$1 seconds=$2 batch=$3 t0 steps probe=$SCRATCH/probe/${TAG:-}$1 small; shift 3
   t0=$(date +%s)
   rm -rf "$probe"
   small="--config.eval.num_examples=64"  # the probe's one evaluation, kept short
@@ -223,7 +226,7 @@ fill() {  # MODEL SECONDS BATCH ARGS...: probe, then train MODEL to fill SECONDS
   fi
   $RUN -m train --model "$model" --config "$CPU_CONFIG" --workdir "$probe" --data "$DATA" "$@" $small \
     --config.num_steps="$CPU_PROBE_STEPS" --config.log_every=10 --config.eval_every=100000 \
-    --config.ckpt_every=100000 > "$OUT/probe_$model.log" 2>&1 || true
+    --config.ckpt_every=100000 > "$OUT/probe_${TAG:-}$model.log" 2>&1 || true
   steps=$($PY scripts/gpu_steps.py "$probe/$model" $((seconds - ($(date +%s) - t0) - 30)) "$batch" \
     --min "$CPU_MIN_STEPS")
   log "train $model: $steps steps of $batch (probe $(($(date +%s) - t0)) s)"
@@ -233,7 +236,7 @@ fill() {  # MODEL SECONDS BATCH ARGS...: probe, then train MODEL to fill SECONDS
     every=$(( (steps + CPU_CURVE_POINTS - 1) / CPU_CURVE_POINTS ));; esac
   timeout $((seconds + 120)) $RUN -m train --model "$model" --config "$CPU_CONFIG" --workdir "$WORK" \
     --data "$DATA" "$@" --config.num_steps="$steps" --config.ckpt_every="$every" \
-    --config.keep_checkpoints=1000 --config.eval_every="$steps" > "$OUT/train_$model.log" 2>&1
+    --config.keep_checkpoints=1000 --config.eval_every="$steps" > "$OUT/train_${TAG:-}$model.log" 2>&1
   log "end $model: rc $?, $(($(date +%s) - t0)) s"
 }
 
@@ -300,6 +303,46 @@ cpu_stage() {  # TAG GROUP1 -- GROUP2 -- GROUP3: data, three groups side by side
     tail -c 6000000 "$SCRATCH/train_logs.log" > "$OUT/train_logs_$tag.log"
 }
 
+VIDEO_VARIANTS=${VIDEO_VARIANTS:-"base:--config.model.guidance=1.0;snr5:--config.model.guidance=1.0 \
+--config.model.min_snr_gamma=5.0;patch2:--config.model.guidance=1.0 --config.model.dit.patch=(2,2);\
+patch2_snr5:--config.model.guidance=1.0 --config.model.dit.patch=(2,2) --config.model.min_snr_gamma=5.0"}
+ABL_TRAIN_S=${ABL_TRAIN_S:-330}
+ABL_CURVE_POINTS=${ABL_CURVE_POINTS:-6}
+
+video_ablate() {  # the video model under each of VIDEO_VARIANTS, side by side on the card
+  local pids=() v name args frac
+  SIZE=$CPU_CONFIG; DATA=$SCRATCH/data/$CPU_CONFIG
+  export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$SCRATCH/jax_cache} \
+    JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=${JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS:-0}
+  if [ ! -f "$DATA/COMPLETE.json" ]; then
+    step gen_cpu "" "$LIMIT" $RUN -m envs.generate --config "$CPU_CONFIG" --backend cpu --storage flat \
+      --out "$DATA" --overwrite $CPU_GEN_ARGS
+  fi
+  IFS=';' read -ra variants <<< "$VIDEO_VARIANTS"
+  frac=$(awk "BEGIN {print 0.9 / ${#variants[@]}}")
+  for v in "${variants[@]}"; do
+    name=${v%%:*}; args=${v#*:}
+    (
+      WORK=$SCRATCH/work/abl_$name; TAG=${name}_; rm -rf "$WORK"
+      CPU_CURVE_POINTS=$ABL_CURVE_POINTS
+      # shellcheck disable=SC2086
+      XLA_PYTHON_CLIENT_MEM_FRACTION=$frac fill video "$ABL_TRAIN_S" "$CPU_VIDEO_BATCH" \
+        --config.batch_size="$CPU_VIDEO_BATCH" $CPU_VIDEO_ARGS $args
+      mv "$OUT/probe_${TAG}video.log" "$SCRATCH/probe_$name.log" 2>/dev/null
+      mv "$OUT/train_${TAG}video.log" "$SCRATCH/train_$name.log" 2>/dev/null
+      XLA_PYTHON_CLIENT_MEM_FRACTION=$frac step "curve_$name" "$OUT/curve_$name.json" 200 \
+        $RUN -m eval.video_curve --workdir "$WORK" --model video --out "$SCRATCH/curve_$name" \
+        $CPU_CURVE_ARGS
+      cp "$SCRATCH/curve_$name.json" "$OUT/curve_$name.json" 2>/dev/null &&
+        stamp "$OUT/curve_$name.json" "curve_$name" "train --model video --config $CPU_CONFIG $args"
+    ) &
+    pids+=($!)
+    sleep 2
+  done
+  wait "${pids[@]}"
+  cat "$SCRATCH"/probe_*.log "$SCRATCH"/train_*.log 2>/dev/null | tail -c 6000000 > "$OUT/train_logs_abl.log"
+}
+
 case $STAGE in
   smoke)
     versions; persistence
@@ -333,6 +376,8 @@ print('imports ok')"
   cpu1)
     versions; persistence
     cpu_stage 1 ${CPU1_GROUPS:-video -- goal_policy inverse vlm -- lang_policy lang_policy_short} ;;
+  video_ablate)
+    versions; persistence; video_ablate ;;
   cpu2)
     versions; persistence
     cpu_stage 2 unipi -- -- ;;

@@ -44,7 +44,7 @@ GEN_C=${GEN_C:-1}                # also time the generation on the C engine
 EXPERT_BACKEND=${EXPERT_BACKEND:-mjx}
 TABLE_BACKEND=${TABLE_BACKEND:-mjx}
 SMOKE_MODELS=${SMOKE_MODELS:-"video vlm goal_policy"}  # physics of the training set (the tests: cpu, MJX compiles slowly there)
-COMMIT=$(git rev-parse --short HEAD 2>/dev/null || cat .whl1/COMMIT 2>/dev/null || echo unknown)
+COMMIT=$(cat .whl1/COMMIT 2>/dev/null || git rev-parse --short HEAD 2>/dev/null || echo unknown)  # the device copy's git may lag
 T0=$(date +%s)
 mkdir -p "$OUT" "$SCRATCH"
 OUT=$(cd "$OUT" && pwd)

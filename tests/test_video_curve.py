@@ -1,5 +1,6 @@
 """eval.video_curve's pieces: the named block, the extrapolation to the baseline, the chart."""
 
+import json
 import math
 
 import pytest
@@ -69,3 +70,34 @@ def test_ablation_rows_parse_and_bad_rows_are_refused_in_one_line():
                          ("x:sample_steps=0", "must be positive")):
         with pytest.raises(ValueError, match=message):
             VA.parse_row(bad)
+
+
+def _curve(points, copy_block=0.023, **extra):
+    return {
+        "points": [dict(step=s, clips_seen=256 * s, block_error_m=b, named_block_error_m=0.09,
+                        psnr=26.0, ssim=0.8) for s, b in points],
+        "baselines": dict(copy_block_error_m=copy_block, copy_named_block_error_m=0.09,
+                          copy_psnr=30.7, copy_ssim=0.87, judge_error_on_true_frames_m=0.009),
+        "run": {"command": "train --model video --config cpu --config.model.guidance=1.0"},
+        **extra,
+    }
+
+
+def test_curve_table_names_the_best_point_and_the_last_when_the_run_got_worse(tmp_path):
+    from eval import curve_table
+
+    worse = _curve([(100, 0.04), (200, 0.026), (300, 0.035)], episodes=1000, sharing="2 runs")
+    better = _curve([(100, 0.04), (200, 0.03)])
+    rows = curve_table.rows({"worse": worse, "better": better})
+    assert [r[4] for r in rows] == ["best", "last", "best"]  # no "last" row when best is last
+    assert rows[0][5].startswith("51k") and rows[0][6] == "2.60" and rows[1][6] == "3.50"
+    assert rows[0][1] == "--config.model.guidance=1.0" and rows[0][2] == "1000"
+    for path, c in (("worse.json", worse), ("better.json", better)):
+        (tmp_path / path).write_text(json.dumps(c))
+    out = tmp_path / "t.md"
+    text = curve_table.main([str(tmp_path / "worse.json"), str(tmp_path / "better.json"),
+                             "--out", str(out)])
+    assert "copy the first frame: block error 2.30 cm" in text and "- worse: 2 runs" in text
+    assert out.read_text().startswith("Command: `python -m eval.curve_table")
+    with pytest.raises(ValueError, match="no measured points"):
+        curve_table.rows({"empty": _curve([])})

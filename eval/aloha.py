@@ -47,7 +47,13 @@ from eval import tables as TB
 from eval.closed_loop import LoopConfig, execution_loop, run_episodes
 from eval.methods import ORACLE_METHODS, VIDEO_METHODS, check_method, replanner
 from eval.models import EvalModels, load_models, random_models
-from eval.runner import EVAL_SEED_BASE, add_model_args, default_workdir, run_cell
+from eval.runner import (
+    EVAL_SEED_BASE,
+    add_model_args,
+    board_settings,
+    default_workdir,
+    run_cell,
+)
 from plan import config as plan_config
 from plan.config import PlanConfig, describe, setting
 from vlp_jax import checks, errors, files, hardware, viz
@@ -153,6 +159,7 @@ class Runner:
             "image_shape": list(self.env.image_shape),
             "supersample": self.env.supersample,
             "loop": dataclasses.asdict(self.loop),
+            "boards": board_settings(AT.GOAL_TEMPLATES),
         }
         self.gifs: list[str] = []
 

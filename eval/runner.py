@@ -22,11 +22,24 @@ from eval import tables as TB
 # 1_000_003 + batch (`envs.generate`), below this for every seed under 500, so no evaluation
 # board is a training board.
 EVAL_SEED_BASE = 2**30
+SEED_STRIDE = 1_000_003  # reset seeds between two --seed values
 
 
 def reset_seed(seed: int, batch: int) -> int:
     """The reset seed of batch `batch` of an evaluation run with --seed `seed`."""
-    return EVAL_SEED_BASE + seed * 1_000_003 + batch
+    return EVAL_SEED_BASE + seed * SEED_STRIDE + batch
+
+
+def board_settings(goal_texts) -> dict:
+    """What fixes an episode's board and goal beyond (seed, episode), for its stored key: the
+    reset seeds' base and stride and a digest of the goal phrasings the worlds draw from, so a
+    change to either runs the episodes again rather than reading stale ones back."""
+    import hashlib
+    import json
+
+    text = json.dumps(list(goal_texts), sort_keys=True).encode()
+    return {"seed_base": EVAL_SEED_BASE, "seed_stride": SEED_STRIDE,
+            "phrasings": hashlib.sha256(text).hexdigest()[:16]}
 
 
 def run_cell(

@@ -58,7 +58,7 @@ from eval.methods import (
     replanner,
 )
 from eval.models import EvalModels, load_models, random_models
-from eval.runner import add_model_args, default_workdir, run_cell
+from eval.runner import add_model_args, board_settings, default_workdir, run_cell
 from plan import config as plan_config
 from plan.config import PlanConfig, describe, differences, setting
 from vlp_jax import checks, errors, files, hardware, viz
@@ -302,6 +302,8 @@ class Runner:
             "models_digest": self.models_digest,
             "backend": self.args.backend,
             "num_envs": self.args.num_envs,
+            "boards": board_settings(sorted(
+                (t, *T.HELD_OUT_GOAL_TEMPLATES[t]) for t in T.HELD_OUT_GOAL_TEMPLATES)),
         }
         if kind == "execution":
             s["loop"] = dataclasses.asdict(loop)

@@ -308,6 +308,41 @@ def test_stored_episodes_are_keyed_by_the_models_params_not_only_the_path(models
     assert settings[0]["models"] == settings[2]["models"]  # the same workdir path
 
 
+def test_stored_episodes_are_keyed_by_the_boards_seed_base_and_goal_phrasings(
+        models, tmp_path, monkeypatch):
+    import importlib.util
+
+    from eval import runner
+    from eval.tabletop import Runner, parse_args
+
+    args = parse_args(["--workdir", "workdirs/tiny", "--out", str(tmp_path)])
+    key = lambda: Runner(args, models).settings("execution", "vlp", LoopConfig(), PLAN)  # noqa
+    before = key()
+    assert before["boards"]["seed_base"] == runner.EVAL_SEED_BASE
+    monkeypatch.setattr(runner, "EVAL_SEED_BASE", runner.EVAL_SEED_BASE + 1)
+    assert key() != before
+    monkeypatch.undo()
+    phrasings = dict(T.HELD_OUT_GOAL_TEMPLATES, make_line=("line the blocks up", "a line"))
+    monkeypatch.setattr(T, "HELD_OUT_GOAL_TEMPLATES", phrasings)
+    assert key() != before
+    monkeypatch.undo()
+    assert key() == before
+    # Stores written before the key carried the boards take them on, once, and then match.
+    spec = importlib.util.spec_from_file_location(
+        "add_board_keys", os.path.join(os.path.dirname(__file__), "..", "scripts",
+                                       "add_board_keys.py"))
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    old = {k: v for k, v in before.items() if k != "boards"}
+    path = tmp_path / "episodes.jsonl"
+    path.write_text(json.dumps({"reward": 100.0, "success": True, "key": TB.episode_key(
+        "execution", "vlp", "make_line", 0, 0, old)}) + "\n")
+    assert tool.main([str(path), "--scene", "tabletop"]) == 1
+    assert TB.ResultStore(str(path)).has(TB.episode_key("execution", "vlp", "make_line", 0, 0,
+                                                        before))
+    assert tool.main([str(path), "--scene", "tabletop"]) == 0
+
+
 def test_cli_errors_are_one_line(tmp_path, capsys):
     from vlp_jax import errors
 

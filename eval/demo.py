@@ -1,4 +1,4 @@
-"""The main job: VLP plans and acts with a trained bundle, one fresh board per task.
+"""The main job: VLP plans and acts with a trained bundle, one held-out board per task.
 
     python -m eval.demo --bundle bundles/cpu --out results/demo      # what `make demo` runs
 
@@ -10,6 +10,10 @@ with the execution horizon, until it succeeds or `max_steps` pass. Per task it w
 `vlp_<task>.gif` (the video plan with its sub-plan captioned, beside the executed episode, side by
 side at every step) and `vlp_<task>_tree.png` (the first search tree), and prints a table.
 `summary.json` holds the table, the settings, the bundle and the hardware.
+
+The boards are the evaluation's (reset seeds `eval.runner.reset_seed(seed, i)`, which no dataset
+uses) and the goals are phrased with the held-out templates, as in the tables; by default each
+plan executes its first clip (the video model's S frames) before the board is replanned.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from envs.tabletop import tasks as T
 from envs.tabletop.env import BatchEnv
 from eval.closed_loop import LoopConfig, video_chunk
 from eval.models import EvalModels, load_models
+from eval.runner import reset_seed
 from plan import viz as plan_viz
 from plan.config import PlanConfig, add_plan_flags, plan_from_flags
 from plan.search import Plan, plan
@@ -67,10 +72,11 @@ def run_demo(
     models.need("bundle", "goal_policy")
     loop.validate()
     envs = [
-        BatchEnv(task, 1, backend="cpu", image_shape=models.bundle.image_shape)
+        BatchEnv(task, 1, backend="cpu", image_shape=models.bundle.image_shape,
+                 held_out_goals=True)
         for task in task_names
     ]
-    obs = [env.reset(seed + i) for i, env in enumerate(envs)]
+    obs = [env.reset(reset_seed(seed, i)) for i, env in enumerate(envs)]
     runs = [
         BoardRun(env.task, env.goals[0], [o["image"][0]], [], [])
         for env, o in zip(envs, obs, strict=True)
@@ -148,7 +154,8 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default="workdirs/results/demo")
     parser.add_argument("--tasks", default=",".join(T.TASKS), help="comma-separated task names")
     parser.add_argument(
-        "--seed", type=checks.seed, default=0, help="board seed (task i uses seed + i)"
+        "--seed", type=checks.seed, default=0,
+        help="board seed: task i gets the evaluation's board eval.runner.reset_seed(seed, i)"
     )
     parser.add_argument("--plan-seed", type=checks.seed, default=0, help="planner rng seed")
     # The first plan's search: the experiment's `plan` section, the flags win.
@@ -157,7 +164,8 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--replan-horizon", type=checks.positive_int, default=2, help="horizon of replans"
     )
-    parser.add_argument("--frames-per-plan", type=checks.positive_int, default=8)
+    parser.add_argument("--frames-per-plan", type=checks.positive_int, default=None,
+                        help="plan frames executed before a replan (default: the first clip's)")
     parser.add_argument(
         "--calls-per-frame",
         type=checks.positive_int,
@@ -186,7 +194,7 @@ def main(argv=None) -> int:
     replan_config = dataclasses.replace(first, horizon=args.replan_horizon, keep_tree_clips=False)
     loop = LoopConfig(
         max_steps=args.max_steps,
-        frames_per_plan=args.frames_per_plan,
+        frames_per_plan=args.frames_per_plan or models.bundle.clip_len,
         calls_per_frame=args.calls_per_frame or stride,
     ).validate()
     load_seconds = time.perf_counter() - start
@@ -236,6 +244,7 @@ def main(argv=None) -> int:
         "replan": dataclasses.asdict(replan_config),
         "loop": dataclasses.asdict(loop),
         "board_seed": args.seed,
+        "board_reset_seeds": [reset_seed(args.seed, i) for i in range(len(runs))],
         "plan_seed": args.plan_seed,
         "first_plan_seconds": plan_seconds,
         "total_seconds": total,

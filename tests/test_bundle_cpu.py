@@ -9,7 +9,8 @@ import shutil
 
 import pytest
 
-from eval import demo
+from envs.tabletop import tasks as T
+from eval import demo, runner
 from vlp_jax import bundle as bundle_module
 from vlp_jax import registry
 from vlp_jax.checkpoint import CheckpointNotFoundError
@@ -58,3 +59,6 @@ def test_demo_plans_and_acts_at_a_tiny_budget(tmp_path, capsys):
     assert 1 <= row["execution_steps"] <= 8
     assert row["plans"] >= 1
     assert "make_line" in capsys.readouterr().out
+    # The evaluation's held-out boards and phrasings, never a dataset's.
+    assert summary["board_reset_seeds"] == [runner.reset_seed(0, 0)] >= [runner.EVAL_SEED_BASE]
+    assert row["goal"] in T.HELD_OUT_GOAL_TEMPLATES["make_line"]

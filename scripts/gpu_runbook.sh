@@ -21,7 +21,8 @@
 #            the paper's episode counts (50 per task per method) on a carried bundle (CPU_BUNDLE)
 #   video_ablate  issue 23's recipe ablation at equal wall time: `cpu` data (as cpu1), then the
 #            video model under each of VIDEO_VARIANTS ("name:overrides;..."), all sharing the card
-#            for ABL_TRAIN_S each, then eval.video_curve on each run (OUT/curve_<name>.json)
+#            for ABL_TRAIN_S each, then eval.video_curve on each run (OUT/curve_<name>.json);
+#            set SCRATCH afresh for new data (a persisted /tmp keeps the last data set)
 #   collect  (here, not on the device) rejoin the bundle pieces and copy the JSONs to results/gpu
 #
 # Each stage writes what it measures under OUT as soon as it is measured (JSON stamped with card,
@@ -303,9 +304,12 @@ cpu_stage() {  # TAG GROUP1 -- GROUP2 -- GROUP3: data, three groups side by side
     tail -c 6000000 "$SCRATCH/train_logs.log" > "$OUT/train_logs_$tag.log"
 }
 
-VIDEO_VARIANTS=${VIDEO_VARIANTS:-"base:--config.model.guidance=1.0;snr5:--config.model.guidance=1.0 \
---config.model.min_snr_gamma=5.0;patch2:--config.model.guidance=1.0 --config.model.dit.patch=(2,2);\
-patch2_snr5:--config.model.guidance=1.0 --config.model.dit.patch=(2,2) --config.model.min_snr_gamma=5.0"}
+# name:args; the args may name another config file (`--config FILE`, the last --config wins).
+# The first round (2026-12-20: guidance 1 as shipped, min-SNR 5, 2x2 patches, on 1000 and 5000
+# episodes) is results/gpu/video_ablate.md; this default is the next one, the moving-pixel weight.
+VIDEO_VARIANTS=${VIDEO_VARIANTS:-"base:--config.model.guidance=1.0;\
+moving9:--config configs/variant_video_moving_cpu.py;\
+moving3:--config configs/variant_video_moving_cpu.py --config.model.moving_weight=3.0"}
 ABL_TRAIN_S=${ABL_TRAIN_S:-330}
 ABL_CURVE_POINTS=${ABL_CURVE_POINTS:-6}
 

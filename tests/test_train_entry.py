@@ -366,7 +366,7 @@ def test_a_saved_config_loads_with_or_without_its_channels(tmp_path):
         if registry.get(m).family == "policy":  # the first policies: images only, conv_pool
             assert optional["arch"] == "conv_pool" and optional["state_keys"] == (), m
         elif m in ("video", "unipi"):  # residual models sample without a threshold unless told
-            assert optional == {"channels": 3, "residual_threshold": 0.0}, m
+            assert optional == {"channels": 3, "residual_threshold": 0.0, "moving_weight": 0.0}, m
         else:
             assert optional == {"channels": 3}, m
 

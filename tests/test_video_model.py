@@ -316,6 +316,27 @@ def test_channels_must_be_whole_views(bad):
         layers.channels(config)
 
 
+def test_the_moving_pixel_weight_weighs_only_pixels_that_change():
+    """`moving_weight`: 0 (or a clip where nothing moves) is the plain loss; a clip where a
+    patch moves weighs that patch's errors 1 + w, so the loss grows."""
+    config = _small_dit_config()
+    params = video.init(config, jax.random.key(0))
+    first = jax.random.uniform(jax.random.key(1), (2, 24, 40, 3))
+    still = jnp.broadcast_to(first[:, None], (2, config.frames, 24, 40, 3))
+    moved = still.at[:, :, 4:8, 4:8].set(1.0 - still[:, :, 4:8, 4:8])
+    text = jnp.zeros((2, config.text.max_len), jnp.int32)
+    rng = jax.random.key(2)
+    value = lambda c, clip: float(video.loss(  # noqa: E731
+        params, c, {"first_frame": first, "clip": clip, "text": text}, rng, train=False)[0])
+    plain_still, plain_moved = value(config, still), value(config, moved)
+    config.moving_weight = 9.0
+    assert value(config, still) == pytest.approx(plain_still, rel=1e-6)
+    assert value(config, moved) > 1.02 * plain_moved
+    config.moving_weight = -1.0
+    with pytest.raises(ValueError, match="moving_weight must be >= 0"):
+        value(config, moved)
+
+
 def test_residuals_below_the_threshold_leave_the_first_frame_exactly():
     """`residual_threshold`: a sampled pixel whose residual is small on every channel of its view
     is the first frame's, bit for bit; a large one passes unchanged; each view decides alone."""

@@ -100,16 +100,20 @@ def v_loss(
     min_snr_gamma: float | None = None,
     logsnr_min: float = LOGSNR_MIN,
     logsnr_max: float = LOGSNR_MAX,
+    weight=None,
 ):
     """Training loss: (weighted) mean squared error of the v prediction.
 
-    v_pred, x0, noise [B, ...]; t [B]. Returns (scalar loss, per-example unweighted v-MSE [B]).
+    v_pred, x0, noise [B, ...]; t [B]; `weight` (broadcastable to x0, or None) weighs each
+    element's squared error in the loss. Returns (scalar loss, per-example unweighted v-MSE [B]).
     """
     logsnr = logsnr_cosine(t, logsnr_min, logsnr_max)
     v_target = v_from_x0_eps(x0, noise, logsnr)
     axes = tuple(range(1, x0.ndim))
-    mse = jnp.mean(jnp.square(v_pred.astype(jnp.float32) - v_target), axis=axes)  # [B]
-    return jnp.mean(v_loss_weight(logsnr, min_snr_gamma) * mse), mse
+    sq = jnp.square(v_pred.astype(jnp.float32) - v_target)
+    mse = jnp.mean(sq, axis=axes)  # [B]
+    fit = mse if weight is None else jnp.mean(sq * weight, axis=axes)
+    return jnp.mean(v_loss_weight(logsnr, min_snr_gamma) * fit), mse
 
 
 def guided_v(denoise_fn: DenoiseFn, x_t, t, guidance):

@@ -30,8 +30,11 @@ from vlp_jax.models.layers import check_batch, check_clips, check_images, check_
 # only): a sampled pixel whose residual from the first frame is below it on all three channels
 # of its view ([-1, 1] units; a block moving onto the board's grey is a residual of about 1) is
 # the first frame's pixel: what the model leaves alone stays exactly put instead of drifting
-# into speckle.
-OPTIONAL_KEYS = layers.OPTIONAL_KEYS | {"residual_threshold": 0.0}
+# into speckle. `moving_weight` w: in the loss, a pixel that changes from the first frame (by more
+# than MOVING_RESIDUAL on some channel, in [-1, 1] units) weighs 1 + w, the rest 1: the pusher
+# and the pushed block are ~2% of a clip's pixels, so with w = 0 the loss is mostly the board.
+OPTIONAL_KEYS = layers.OPTIONAL_KEYS | {"residual_threshold": 0.0, "moving_weight": 0.0}
+MOVING_RESIDUAL = 0.1
 
 
 def required_keys(config: ml_collections.ConfigDict) -> set[str]:
@@ -63,7 +66,16 @@ def loss(params, config, batch, rng, train: bool = True):
     check_batch(first_frame=first, clip=clip, text=text)
     x0 = _to_model_space(config, clip, first)  # [B, S, H, W, C]
     cond = jnp.broadcast_to((first.astype(jnp.float32) * 2.0 - 1.0)[:, None], x0.shape)
-    return video_stage.loss(params, config, x0, cond, text, rng, train)
+    weight = None
+    moving_weight = float(config.get("moving_weight", OPTIONAL_KEYS["moving_weight"]))
+    if moving_weight < 0:
+        raise ValueError(f"config.moving_weight must be >= 0, got {moving_weight}")
+    if moving_weight > 0:
+        change = jnp.abs(clip.astype(jnp.float32) - first.astype(jnp.float32)[:, None]) * 2.0
+        views = change.reshape(change.shape[:-1] + (c // 3, 3)).max(-1)  # [B, S, H, W, V]
+        moving = jnp.repeat(views > MOVING_RESIDUAL, 3, axis=-1)  # each view decides alone
+        weight = 1.0 + moving_weight * moving
+    return video_stage.loss(params, config, x0, cond, text, rng, train, weight)
 
 
 def sample(params, config, rng, first_frames, text_tokens, num_steps: int, guidance: float):

@@ -148,10 +148,10 @@ def init(config: ml_collections.ConfigDict, rng: jax.Array) -> dict:
     return {"text_encoder": text_params, "denoiser": net_params}
 
 
-def loss(params, config, x0, cond_frames, text, rng, train: bool):
+def loss(params, config, x0, cond_frames, text, rng, train: bool, weight=None):
     """v-prediction loss -> (scalar, metrics dict) of x0 and cond_frames [B, S, H, W, C] in
     [-1, 1] with text int32 [B, L]; with train=True the text is dropped with probability
-    config.cond_drop."""
+    config.cond_drop. `weight` (broadcastable to x0) weighs each element's squared error."""
     text_enc, unet = networks(config)
     k_t, k_noise, k_drop, k_dropout = jax.random.split(rng, 4)
     b = x0.shape[0]
@@ -168,7 +168,7 @@ def loss(params, config, x0, cond_frames, text, rng, train: bool):
     )
     v = unet.apply({"params": params["denoiser"]}, x_t, cond_frames, t, emb, mask, cond_mask)
     value, mse = diffusion.v_loss(
-        v, x0, noise, t, config.min_snr_gamma, config.logsnr_min, config.logsnr_max
+        v, x0, noise, t, config.min_snr_gamma, config.logsnr_min, config.logsnr_max, weight
     )
     return value, {"loss": value, "v_mse": mse.mean(), "cond_rate": cond_mask.mean()}
 

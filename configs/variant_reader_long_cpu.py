@@ -9,13 +9,11 @@
 as shipped. Results: README, "Executors"; results/executor_cpu/variants/.
 """
 
-from configs import common, cpu
+from configs import variant_reader_yaw_cpu
 
 
 def get_config():
-    c = cpu.get_config()
+    c = variant_reader_yaw_cpu.get_config()
     c.name = "variant_reader_long_cpu"
-    m = c.models.goal_policy.model
-    m.reader_steps = 30000
-    m.reader_yaw, m.reader_yaw_orders = 0.01, common.TABLETOP_READER_YAW_ORDERS
+    c.models.goal_policy.model.reader_steps = 30000
     return c

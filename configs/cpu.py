@@ -31,13 +31,15 @@ def get_config():
     )
     held_out = dict(num_examples=1024, batch_size=256)
     # The goal policy reads, then acts (vlp_jax.models.policy, "reader"): a keypoint reader of
-    # the 8 blocks and the pusher (8000 steps on the dataset's frames), then an MLP on its
+    # the 8 blocks and the pusher and their headings (30000 steps on the dataset's frames: 0.27 cm
+    # held-out, the 8000-step reader 0.57), then an MLP on its
     # readings of the observation and the goal frame, the effector and the steps left to the
     # goal frame (the MLP's steps cost milliseconds, so it takes many).
     reader_net = policy_net | dict(
         arch="reader", width=128, reader_extent=common.TABLETOP_IMAGE_EXTENT,
         state_keys=("effector_translation", "effector_target", "goal_steps"), state_dim=5,
-        goal_steps=True, goal_steps_scale=5, reader_steps=8000, reader_batch=64,
+        goal_steps=True, goal_steps_scale=5, reader_steps=30000, reader_batch=64,
+        reader_yaw=0.01, reader_yaw_orders=common.TABLETOP_READER_YAW_ORDERS,
     )
     # The goal policy and inverse dynamics: their convs find the pusher late, so they train longer.
     low_level = dict(num_steps=1200, batch_size=64, lr=1e-3, warmup_steps=50, ema_decay=0.99,

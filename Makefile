@@ -8,6 +8,9 @@ LOCK   := requirements.lock
 # train-report and plan targets.
 CONFIG ?= tiny
 WORKDIR ?= workdirs/$(CONFIG)
+# The `cpu` goal policy ships in float32 (README, "Executors": in bfloat16 it follows the expert's
+# frames 60 / 80 / 90% of the time instead of 85 / 95 / 90%).
+BUNDLE_FLOAT32 ?= $(if $(filter cpu,$(CONFIG)),--float32 goal_policy,)
 # The goal `make plan` plans for (empty: the experiment's scene's, envs.Scene.default_goal).
 GOAL ?=
 
@@ -78,7 +81,7 @@ train: $(STAMP)
 
 # The shipped bundle: `make train CONFIG=cpu && make bundle CONFIG=cpu` (EMA params, bfloat16).
 bundle: $(STAMP)
-	$(PY) -m train.export --workdir $(WORKDIR) --out bundles/$(CONFIG) --dtype bfloat16
+	$(PY) -m train.export --workdir $(WORKDIR) --out bundles/$(CONFIG) --dtype bfloat16 $(BUNDLE_FLOAT32)
 
 train-report: $(STAMP)
 	$(PY) -m eval.train_report --workdir $(WORKDIR) --out results/train_$(CONFIG).json

@@ -112,6 +112,21 @@ def test_export_reruns_replace_the_bundle_whole(tmp_path):
     assert not [p for p in os.listdir(tmp_path) if ".incomplete-" in p or ".old-" in p]
 
 
+def test_export_keeps_the_named_models_in_float32(tmp_path):
+    from train import export
+
+    work, out = tmp_path / "work", tmp_path / "bundle"
+    for name in ("video", "goal_policy"):
+        save_toy(checkpoint.checkpoint_dir(work / name))
+    export.export(str(work), str(out), keep_float32=("goal_policy",))
+    dtypes = {name: checkpoint.restore_params(checkpoint.checkpoint_dir(out / name),
+                                              items=("ema_params",)).state["ema_params"]["w"].dtype
+              for name in ("video", "goal_policy")}
+    assert str(dtypes["video"]) == "bfloat16" and str(dtypes["goal_policy"]) == "float32"
+    with pytest.raises(ValueError, match="unknown models \\['goal'\\]"):
+        export.export(str(work), str(out), keep_float32=("goal",))
+
+
 def test_export_refuses_what_is_not_a_bundle_and_keeps_it(tmp_path):
     from train import export
 

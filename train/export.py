@@ -27,14 +27,18 @@ from vlp_jax.bundle import INFERENCE_PARAMS
 from vlp_jax.registry import MODEL_NAMES
 
 
-def export(workdir: str, out: str, dtype: str = "bfloat16") -> list[str]:
+def export(workdir: str, out: str, dtype: str = "bfloat16", keep_float32=()) -> list[str]:
     """Writes every trained model of `workdir` as the bundle `out` (replacing a bundle there);
-    returns the exported model names.
+    returns the exported model names. The models named in `keep_float32` keep float32 params
+    (the `cpu` goal policy: its reader's sub-centimetre readings lose to bfloat16).
 
     Raises FileNotFoundError when `workdir` does not exist or holds no trained model,
     FileExistsError when `out` holds something other than a bundle, ValueError when one of the
     two lies inside the other, and `LockedError` while another export writes `out`."""
     cast = jnp.dtype(dtype)
+    unknown = sorted(set(keep_float32) - set(MODEL_NAMES))
+    if unknown:
+        raise ValueError(f"--float32: unknown models {unknown}; known: {', '.join(MODEL_NAMES)}")
     workdir, out = os.path.abspath(workdir), os.path.abspath(out)
     if not os.path.isdir(workdir):
         raise FileNotFoundError(f"no training workdir at {workdir}: train the models first")
@@ -52,8 +56,9 @@ def export(workdir: str, out: str, dtype: str = "bfloat16") -> list[str]:
             restored = checkpoint.restore_params(
                 checkpoint.checkpoint_dir(os.path.join(workdir, name)), items=(INFERENCE_PARAMS,)
             )
+            to = jnp.dtype("float32") if name in keep_float32 else cast
             params = jax.tree.map(
-                lambda x: x.astype(cast) if jnp.issubdtype(x.dtype, jnp.floating) else x,
+                lambda x, to=to: x.astype(to) if jnp.issubdtype(x.dtype, jnp.floating) else x,
                 restored.state[INFERENCE_PARAMS],
             )
             manager = checkpoint.make_manager(
@@ -109,8 +114,10 @@ def main(argv=None):
     parser.add_argument("--workdir", required=True)
     parser.add_argument("--out", required=True)
     parser.add_argument("--dtype", default="bfloat16", choices=("bfloat16", "float16", "float32"))
+    parser.add_argument("--float32", nargs="*", default=[], metavar="MODEL",
+                        help="models kept in float32 whatever --dtype says")
     args = parser.parse_args(argv)
-    names = export(args.workdir, args.out, args.dtype)
+    names = export(args.workdir, args.out, args.dtype, tuple(args.float32))
     print(f"exported {', '.join(names)} to {args.out}")
 
 

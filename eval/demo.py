@@ -162,7 +162,8 @@ def main(argv=None) -> int:
     experiments.add_argument(parser, default="cpu", help_extra=" of its `plan` section")
     add_plan_flags(parser, fields=DEMO_FLAGS)
     parser.add_argument(
-        "--replan-horizon", type=checks.positive_int, default=2, help="horizon of replans"
+        "--replan-horizon", type=checks.positive_int, default=1,
+        help="horizon of replans (1: a replan every first clip costs a quarter of the first plan)"
     )
     parser.add_argument("--frames-per-plan", type=checks.positive_int, default=None,
                         help="plan frames executed before a replan (default: the first clip's)")

@@ -127,6 +127,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
+def boards() -> dict:
+    """The board settings of the kitchen's stored-episode keys (`eval.runner.board_settings`)."""
+    return board_settings(AT.GOAL_TEMPLATES)
+
+
 class Runner:
     """Runs (or reads back) every episode of the table through the resumable store."""
 
@@ -159,7 +164,7 @@ class Runner:
             "image_shape": list(self.env.image_shape),
             "supersample": self.env.supersample,
             "loop": dataclasses.asdict(self.loop),
-            "boards": board_settings(AT.GOAL_TEMPLATES),
+            "boards": boards(),
         }
         self.gifs: list[str] = []
 

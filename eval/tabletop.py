@@ -231,6 +231,12 @@ def _apply_budget(args, overrides) -> None:
     args.execution = TB.budget_items(budget, "execution") + list(args.execution or [])
 
 
+def boards() -> dict:
+    """The board settings of the tabletop's stored-episode keys (`eval.runner.board_settings`):
+    the evaluation draws its goals from the held-out phrasings."""
+    return board_settings(sorted((t, *v) for t, v in T.HELD_OUT_GOAL_TEMPLATES.items()))
+
+
 class Runner:
     """Runs (or reads back) every episode a table needs, through the resumable store.
 
@@ -302,8 +308,7 @@ class Runner:
             "models_digest": self.models_digest,
             "backend": self.args.backend,
             "num_envs": self.args.num_envs,
-            "boards": board_settings(sorted(
-                (t, *T.HELD_OUT_GOAL_TEMPLATES[t]) for t in T.HELD_OUT_GOAL_TEMPLATES)),
+            "boards": boards(),
         }
         if kind == "execution":
             s["loop"] = dataclasses.asdict(loop)

@@ -18,16 +18,15 @@ from vlp_jax import errors, files
 
 
 def scene_boards(scene: str) -> dict:
-    from eval.runner import board_settings
-
+    """The board settings the scene's evaluation puts in its keys (its `boards()`)."""
     if scene == "tabletop":
-        from envs.tabletop import tasks as T
+        from eval import tabletop
 
-        return board_settings(sorted((t, *v) for t, v in T.HELD_OUT_GOAL_TEMPLATES.items()))
+        return tabletop.boards()
     if scene == "aloha":
-        from envs.aloha import tasks as AT
+        from eval import aloha
 
-        return board_settings(AT.GOAL_TEMPLATES)
+        return aloha.boards()
     raise ValueError(f"unknown scene {scene!r}; known: tabletop, aloha")
 
 

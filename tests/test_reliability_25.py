@@ -69,10 +69,25 @@ def test_a_checkpoint_without_digests_still_loads(tmp_path):
     extras_file = os.path.join(ckpt, "3", "extras", "metadata")
     extras = json.load(open(extras_file))
     assert set(extras[checkpoint.DIGESTS_KEY]) == {"ema_params"}
-    del extras[checkpoint.DIGESTS_KEY]
+    assert set(extras[checkpoint.JSON_DIGESTS_KEY]) == {"config", "extras"}
+    del extras[checkpoint.DIGESTS_KEY], extras[checkpoint.JSON_DIGESTS_KEY]
     json.dump(extras, open(extras_file, "w"))
     restored = checkpoint.restore_params(ckpt, items=("ema_params",))
     assert restored.step == 3 and restored.extras == {"tokenizer": {}}
+
+
+@pytest.mark.parametrize("item, edit", [
+    ("config", lambda c: {**c, "model_name": "toz"}),  # one letter: still valid JSON
+    ("extras", lambda e: {**e, "tokenizer": {"words": ["push"]}}),
+])
+def test_a_changed_config_or_extras_is_a_corrupt_checkpoint(tmp_path, item, edit):
+    ckpt = str(tmp_path / "checkpoints")
+    save_toy(ckpt)
+    item_file = os.path.join(ckpt, "3", item, "metadata")
+    json.dump(edit(json.load(open(item_file))), open(item_file, "w"))
+    with pytest.raises(checkpoint.CorruptCheckpointError,
+                       match=rf"3 is corrupt: its {item} \(.*3/{item}\) differs from the sha256"):
+        checkpoint.restore_params(ckpt, items=())
 
 
 def test_the_shipped_bundles_carry_digests_that_match():

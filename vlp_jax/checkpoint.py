@@ -11,8 +11,12 @@ Every array is digested when saved: the extras record a sha256 per array (`DIGES
 -> array path -> hex digest of its dtype, shape and bytes), and a restore recomputes the digests
 of what it read and raises `CorruptCheckpointError` naming the item and array that differ, so
 bytes damaged after the save (Orbax stores arrays without a checksum) are an error, not a model
-that computes garbage. A checkpoint written before digests existed has none and reads as
-before. Callers never see the key: `Restored.extras` holds only what they saved.
+that computes garbage. The two JSON items are digested too (`JSON_DIGESTS_KEY`: "config" and
+"extras" -> sha256 of their canonical JSON, the extras' without the digests), since a changed
+digit of a config or a letter of a tokenizer's vocabulary still parses and would load as another
+model. A checkpoint written before digests existed has none and reads as before (the shipped
+bundles have the arrays' but not the JSON items'). Callers never see the keys: `Restored.extras`
+holds only what they saved.
 
 Saves are asynchronous; call `wait(manager)` before reading what was written. A save that fails
 (a full disk) is one `SaveError` naming the directory, raised by `wait` or the next `save`; the
@@ -29,6 +33,7 @@ GPU.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import logging
 import numbers
@@ -48,6 +53,7 @@ CONFIG_ITEM = "config"
 EXTRAS_ITEM = "extras"
 _JSON_ITEMS = (CONFIG_ITEM, EXTRAS_ITEM)
 DIGESTS_KEY = "array_digests"  # of the extras: item name -> array path -> sha256 hex
+JSON_DIGESTS_KEY = "json_digests"  # of the extras: "config" / "extras" -> sha256 hex
 INFERENCE_ITEMS = ("params", "ema_params")
 CHECKPOINT_SUBDIR = "checkpoints"
 SET_ASIDE_SUFFIX = "-set-aside"
@@ -116,6 +122,21 @@ def _verify_digests(where: str, name: str, tree: PyTree, recorded: Mapping | Non
             f"checkpoint at {where} is corrupt: {len(bad)} array(s) of {os.path.join(where, name)} "
             f"differ from the sha256 recorded when it was saved (first: {name}{bad[0]}); the "
             f"files were damaged after the save"
+        )
+
+
+def _json_digest(value: Mapping) -> str:
+    """sha256 hex of `value`'s canonical JSON (sorted keys, no spaces)."""
+    text = json.dumps(value, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _verify_json(where: str, name: str, value: Mapping, recorded: str | None) -> None:
+    """Raises CorruptCheckpointError when JSON item `name` differs from its recorded digest."""
+    if recorded is not None and recorded != _json_digest(value):
+        raise CorruptCheckpointError(
+            f"checkpoint at {where} is corrupt: its {name} ({os.path.join(where, name)}) differs "
+            f"from the sha256 recorded when it was saved; the files were damaged after the save"
         )
 
 
@@ -222,12 +243,16 @@ def save(
                 f"got {type(tree).__name__}"
             )
     extras = _as_json(extras or {}, "extras")
-    if DIGESTS_KEY in extras:
-        raise ValueError(f"extras key {DIGESTS_KEY!r} is reserved for the arrays' digests")
+    config = _as_json(config, "config")
+    reserved = sorted({DIGESTS_KEY, JSON_DIGESTS_KEY} & set(extras))
+    if reserved:
+        raise ValueError(f"extras keys {reserved} are reserved for the digests")
+    json_digests = {CONFIG_ITEM: _json_digest(config), EXTRAS_ITEM: _json_digest(extras)}
     digests = {name: tree_digests(tree) for name, tree in state.items()}
     extras[DIGESTS_KEY] = {name: d for name, d in digests.items() if d is not None}
+    extras[JSON_DIGESTS_KEY] = json_digests
     args = {name: ocp.args.PyTreeSave(tree) for name, tree in state.items()}
-    args[CONFIG_ITEM] = ocp.args.JsonSave(_as_json(config, "config"))
+    args[CONFIG_ITEM] = ocp.args.JsonSave(config)
     args[EXTRAS_ITEM] = ocp.args.JsonSave(extras)
     try:
         manager.save(int(step), args=ocp.args.Composite(**args), force=True)
@@ -357,7 +382,10 @@ def _restore(
         )
     extras = dict(restored[EXTRAS_ITEM])
     digests = extras.pop(DIGESTS_KEY, None) or {}
+    json_digests = extras.pop(JSON_DIGESTS_KEY, None) or {}
     where = os.path.join(path, str(step))
+    _verify_json(where, CONFIG_ITEM, restored[CONFIG_ITEM], json_digests.get(CONFIG_ITEM))
+    _verify_json(where, EXTRAS_ITEM, extras, json_digests.get(EXTRAS_ITEM))
     state = {name: restored[name] for name in targets}
     for name, tree in state.items():
         _verify_digests(where, name, tree, digests.get(name))

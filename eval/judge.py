@@ -36,6 +36,8 @@ import hashlib
 import json
 import os
 import time
+import zipfile
+import zlib
 
 import flax.linen as nn
 import jax
@@ -169,9 +171,15 @@ class StateProbe:
     def load(cls, path: str) -> StateProbe:
         if not os.path.exists(path):
             raise FileNotFoundError(f"no judge at {path}; train one with python -m eval.judge")
-        with np.load(path) as data:
-            meta = json.loads(str(data["__meta__"]))
-            flat = {k: jnp.asarray(data[k]) for k in data.files if k != "__meta__"}
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                meta = json.loads(str(data["__meta__"]))
+                flat = {k: jnp.asarray(data[k]) for k in data.files if k != "__meta__"}
+        except (OSError, KeyError, ValueError, EOFError, zlib.error, zipfile.BadZipFile) as e:
+            raise ValueError(
+                f"the judge at {path} is corrupt or unreadable ({type(e).__name__}: {e}); "
+                f"retrain it with python -m eval.judge"
+            ) from e
         version = meta.get("format", 1)
         if version != _FORMAT:
             what = "has no validity head" if version == 1 else "is an older architecture"

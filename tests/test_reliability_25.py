@@ -456,6 +456,19 @@ def test_a_stored_episode_without_its_reward_runs_again(tmp_path, capsys):
     assert summary["reward"] == 75.0 and tables.ResultStore(path).has(key(1))
 
 
+@pytest.mark.parametrize("where", ["middle", "end"])
+def test_a_damaged_judge_is_one_value_error(tmp_path, where):
+    from eval.judge import StateProbe
+
+    raw = bytearray(open(os.path.join(ROOT, "results", "judge.npz"), "rb").read())
+    at = len(raw) // 2 if where == "middle" else len(raw) - 40  # an array; the zip's directory
+    raw[at:at + 16] = bytes(255 - b for b in raw[at:at + 16])
+    (tmp_path / "judge.npz").write_bytes(raw)
+    with pytest.raises(ValueError, match=r"judge.npz is corrupt or unreadable \(BadZipFile: .*\); "
+                                         r"retrain it with python -m eval.judge"):
+        StateProbe.load(str(tmp_path / "judge.npz"))
+
+
 # 6. A full disk while writing a dataset is one line naming the dataset.
 
 def test_a_full_disk_writing_a_flat_dataset_names_the_dataset(tmp_path, monkeypatch):

@@ -29,7 +29,7 @@ import sys
 import numpy as np
 
 from eval.models import load_models
-from vlp_jax import data, errors
+from vlp_jax import checks, data, errors
 from vlp_jax.files import save_json
 
 MOVING = 1e-3  # |expert motion| below which a pair has no direction to agree with
@@ -131,7 +131,7 @@ def main(argv=None) -> dict:
     p.add_argument("--workdir", required=True, help="bundle or training workdir with the policies")
     p.add_argument("--data", required=True, help="dataset whose validation split holds the pairs")
     p.add_argument("--pairs", type=int, default=2048, help="pairs per row")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=checks.seed, default=0)
     p.add_argument("--out", help="JSON to write (default: print only)")
     args = p.parse_args(argv)
     if args.pairs < 1:

@@ -30,7 +30,7 @@ import numpy as np
 
 from envs.tabletop import constants as C
 from eval.models import load_models
-from vlp_jax import data, errors
+from vlp_jax import checks, data, errors
 from vlp_jax.files import save_json
 from vlp_jax.models import policy
 
@@ -172,7 +172,7 @@ def main(argv=None) -> dict:
                    help="also read the frames of the goal policy's own closed loop (oracle_plan "
                         "on EPISODES held-out boards per task)")
     p.add_argument("--max-steps", type=int, default=600, help="closed-loop step budget")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=checks.seed, default=0)
     p.add_argument("--out", help="JSON to write (default: print only)")
     args = p.parse_args(argv)
     for name in ("frames", "max_steps"):

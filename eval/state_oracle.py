@@ -30,7 +30,7 @@ import optax
 from envs.tabletop import constants as C
 from eval import follow, waypoints
 from eval.closed_loop import Chunk, LoopConfig
-from vlp_jax import data, errors, hardware
+from vlp_jax import checks, data, errors, hardware
 
 RESET_SEED = waypoints.RESET_SEED  # the evaluation's held-out boards
 _CENTRE = np.asarray(C.BOARD_CENTER, np.float32)
@@ -208,7 +208,7 @@ def main(argv=None) -> dict:
                         "frame's pusher through the reader of WORKDIR's goal policy")
     p.add_argument("--next-frame", action="store_true",
                    help="the MLP also sees the plan frame after its goal frame")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=checks.seed, default=0)
     p.add_argument("--out", help="JSON to write (default: print only)")
     args = p.parse_args(argv)
     for name in ("steps", "episodes", "frames", "spacing", "max_steps"):

@@ -31,7 +31,7 @@ from envs.tabletop import expert as E
 from envs.tabletop import tasks as T
 from envs.tabletop.env import BatchEnv
 from eval.closed_loop import Chunk, LoopConfig, run_episodes
-from vlp_jax import errors
+from vlp_jax import checks, errors
 from vlp_jax.files import save_json
 
 RESET_SEED = 2**30  # the evaluation's held-out boards
@@ -87,7 +87,7 @@ def main(argv=None) -> dict:
     p.add_argument("--stride", type=int, default=5, help="control steps per plan frame")
     p.add_argument("--max-steps", type=int, default=600)
     p.add_argument("--cap", type=float, default=0.04, help="per-axis setpoint step (m)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=checks.seed, default=0)
     p.add_argument("--out", help="JSON to write (default: print only)")
     args = p.parse_args(argv)
     for name in ("episodes", "frames", "stride", "max_steps"):

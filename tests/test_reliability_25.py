@@ -4,6 +4,7 @@ exit 0. Each test is one case of the issue, on tiny files in a temporary directo
 import glob
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -272,6 +273,38 @@ def test_the_evaluation_defaults_away_from_the_shipped_tables():
     assert parse_args(["--random-models"]).out == "workdirs/results"
     code, out, _ = cli("eval", "--help")
     assert code == 0 and "never the shipped results/" in " ".join(out.split())
+
+
+@pytest.mark.parametrize("module, argv, message", [
+    ("eval.waypoints", ["--seed", str(2**40)], r"--seed: seed must be in \[0, 4294967295\]"),
+    ("eval.follow", ["--workdir", "w", "--data", "d", "--seed", "-1"], "--seed: seed must be in"),
+    ("eval.reader_report", ["--workdir", "w", "--data", "d", "--seed", "1.5"],
+     "--seed: expected an int, got '1.5'"),
+    ("eval.state_oracle", ["--data", "d", "--seed", str(2**32)], "--seed: seed must be in"),
+    ("envs.aloha.measure_expert", ["--episodes", "0"], "--episodes: must be >= 1, got 0"),
+    ("envs.aloha.measure_expert", ["--attempts", "-1"], "--attempts: must be >= 1, got -1"),
+    ("envs.aloha.views", ["--moments", "0"], "--moments: must be >= 1, got 0"),
+    ("envs.aloha.views", ["--episode", "-1"], "--episode: must be >= 0, got -1"),
+])
+def test_research_commands_refuse_bad_numbers_at_the_door(module, argv, message, capsys):
+    import importlib
+
+    with pytest.raises(SystemExit) as exit_info:
+        importlib.import_module(module).main(argv)
+    assert exit_info.value.code == 2 and re.search(message, capsys.readouterr().err)
+
+
+def test_the_last_seed_of_a_kitchen_expert_measurement_must_be_a_seed():
+    from envs.aloha import measure_expert
+
+    with pytest.raises(ValueError, match=r"--seed \+ --episodes - 1 \(the last seed\) must be in"):
+        measure_expert.main(["--seed", str(2**32 - 2), "--episodes", "3"])
+
+
+def test_the_kitchen_views_figure_defaults_away_from_the_shipped_one():
+    from envs.aloha import views
+
+    assert views.parse_args([]).out == "workdirs/results/aloha_views.png"
 
 
 @pytest.mark.parametrize("override, message", [

@@ -28,6 +28,7 @@ import numpy as np
 from envs.aloha import env as A
 from envs.aloha import tasks as T
 from envs.aloha.expert import run_episode, sample_reachable_layout
+from vlp_jax import checks, errors
 from vlp_jax.files import save_json
 from vlp_jax.stats import wilson
 
@@ -97,12 +98,14 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--episodes", type=int, default=100)
-    parser.add_argument("--seed", type=int, default=0, help="seed of the first episode")
-    parser.add_argument("--attempts", type=int, default=3, help="tries per sub-step")
+    parser.add_argument("--episodes", type=checks.positive_int, default=100)
+    parser.add_argument("--seed", type=checks.seed, default=0, help="seed of the first episode")
+    parser.add_argument("--attempts", type=checks.positive_int, default=3,
+                        help="tries per sub-step")
     parser.add_argument("--hardware", default=f"{platform.machine()} CPU")
     parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
+    checks.check_seed(args.seed + args.episodes - 1, "--seed + --episodes - 1 (the last seed)")
     record = measure(args.episodes, args.seed, args.attempts)
     record = dict(
         command=shlex.join(
@@ -130,4 +133,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    errors.run_main(main)

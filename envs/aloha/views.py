@@ -2,6 +2,8 @@
 
     python -m envs.aloha.views --data data/aloha_tiny --out results/aloha_views.png
 
+The default --out is under workdirs/results/, never over the shipped figure in results/.
+
 Rows are moments (evenly spaced dataset steps, first and last included), columns the views (top,
 front, left wrist, right wrist), each view upscaled.
 """
@@ -9,12 +11,13 @@ front, left wrist, right wrist), each view upscaled.
 from __future__ import annotations
 
 import argparse
+import os
 
 import numpy as np
 from PIL import Image, ImageDraw
 
 from envs.aloha import constants as C
-from vlp_jax import data, errors
+from vlp_jax import checks, data, errors
 
 
 def figure(episode: dict, moments: int = 5, scale: int = 4) -> Image.Image:
@@ -36,16 +39,23 @@ def figure(episode: dict, moments: int = 5, scale: int = 4) -> Image.Image:
     return out
 
 
-def main(argv=None):
+def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", default="data/aloha_tiny", help="a kitchen dataset")
-    parser.add_argument("--episode", type=int, default=0)
-    parser.add_argument("--moments", type=int, default=5)
-    parser.add_argument("--out", default="results/aloha_views.png")
-    args = parser.parse_args(argv)
+    parser.add_argument("--episode", type=checks.nonnegative_int, default=0)
+    parser.add_argument("--moments", type=checks.positive_int, default=5)
+    parser.add_argument("--out", default="workdirs/results/aloha_views.png")
+    return parser.parse_args(argv)
+
+
+def main(argv=None):
+    args = parse_args(argv)
     reader = data.open_dataset(args.data)
     if reader.domain.views != len(C.CAMERAS):
         raise ValueError(f"{args.data} is not a kitchen dataset (views: {reader.domain.views})")
+    if args.episode >= len(reader):
+        raise ValueError(f"--episode {args.episode}: {args.data} has {len(reader)} episodes")
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     figure(reader[args.episode], args.moments).save(args.out)
     print(f"wrote {args.out}")
 

@@ -128,6 +128,21 @@ def test_export_reruns_replace_the_bundle_whole(tmp_path):
     assert not [p for p in os.listdir(tmp_path) if ".incomplete-" in p or ".old-" in p]
 
 
+def test_export_says_which_models_the_replaced_bundle_loses(tmp_path, capsys):
+    from train import export
+
+    first, second, out = tmp_path / "first", tmp_path / "second", tmp_path / "bundle"
+    for name in ("video", "vlm", "inverse"):
+        save_toy(checkpoint.checkpoint_dir(first / name))
+    save_toy(checkpoint.checkpoint_dir(second / "video"))
+    export.main(["--workdir", str(first), "--out", str(out)])
+    assert "no longer holds" not in capsys.readouterr().err
+    export.main(["--workdir", str(second), "--out", str(out)])
+    assert capsys.readouterr().err.splitlines() == [
+        f"note: {out} no longer holds vlm, inverse (the bundle it replaced did; {second} has "
+        f"not trained them)"]
+
+
 def test_export_keeps_the_named_models_in_float32(tmp_path):
     from train import export
 

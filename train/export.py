@@ -11,13 +11,15 @@ Loading casts floating params back to float32. Each array's digest is recorded b
 The whole bundle is written to a temporary sibling of `out` and swapped in once complete
 (`vlp_jax.files.atomic_directory`): a bundle holds the models of one workdir, never a mix of two,
 a killed export leaves `out` as it was, and rerunning replaces `out` cleanly. An existing `out`
-is replaced only when it is empty or a bundle (every entry a model directory).
+is replaced only when it is empty or a bundle (every entry a model directory); the command says
+which of the replaced bundle's models the new one lacks.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -98,6 +100,11 @@ def _check_replaceable(out: str) -> None:
         )
 
 
+def _models_in(out: str) -> list[str]:
+    """The models of the bundle at `out`, in registry order ([] when there is none)."""
+    return [name for name in MODEL_NAMES if os.path.isdir(os.path.join(out, name))]
+
+
 def _drop_commit_markers(directory: str) -> None:
     """Removes Orbax's commit_success.txt files: each records the writer's absolute path, which a
     bundle shipped in a repository must not carry, and a local checkpoint is committed by an
@@ -117,8 +124,13 @@ def main(argv=None):
     parser.add_argument("--float32", nargs="*", default=[], metavar="MODEL",
                         help="models kept in float32 whatever --dtype says")
     args = parser.parse_args(argv)
+    before = _models_in(args.out)
     names = export(args.workdir, args.out, args.dtype, tuple(args.float32))
     print(f"exported {', '.join(names)} to {args.out}")
+    dropped = [name for name in before if name not in names]
+    if dropped:
+        print(f"note: {args.out} no longer holds {', '.join(dropped)} (the bundle it replaced "
+              f"did; {args.workdir} has not trained them)", file=sys.stderr)
 
 
 if __name__ == "__main__":

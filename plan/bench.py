@@ -25,6 +25,7 @@ import numpy as np
 from plan import search, stand_in
 from plan.config import SETTINGS, PlanConfig
 from plan.reference import plan_reference
+from vlp_jax import checks, errors
 from vlp_jax.flops import best_seconds, compiled_flops, matmul_peak, record_row
 
 PAPER = SETTINGS["video_plans"]  # B=2, A=4, D=4, H=16, 64 DDIM steps
@@ -126,10 +127,12 @@ def main(argv=None) -> None:
     )
     parser.add_argument("--bundle", help="trained bundle directory (default: conv stand-in models)")
     parser.add_argument("--out", help="write the rows as JSON here")
-    parser.add_argument("--problems", type=int, default=1, help="N problems planned at once")
-    parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument(
-        "--width", type=int, default=64, help="channels of the stand-in video model"
+        "--problems", type=checks.positive_int, default=1, help="N problems planned at once"
+    )
+    parser.add_argument("--repeats", type=checks.positive_int, default=3)
+    parser.add_argument(
+        "--width", type=checks.positive_int, default=64, help="channels of the stand-in video model"
     )
     parser.add_argument("--no-reference", action="store_true", help="skip the reference timings")
     parser.add_argument(
@@ -139,7 +142,7 @@ def main(argv=None) -> None:
     )
     parser.add_argument(
         "--reference-max-horizon",
-        type=int,
+        type=checks.positive_int,
         default=None,
         help="time the reference only for settings with horizon <= this (it is slow; the speed-up "
         "is then reported on those rows, both sides measured at the same horizon)",
@@ -202,4 +205,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    errors.run_main(main)

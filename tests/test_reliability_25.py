@@ -300,8 +300,13 @@ def test_the_evaluation_defaults_away_from_the_shipped_tables():
     ("envs.aloha.measure_expert", ["--attempts", "-1"], "--attempts: must be >= 1, got -1"),
     ("envs.aloha.views", ["--moments", "0"], "--moments: must be >= 1, got 0"),
     ("envs.aloha.views", ["--episode", "-1"], "--episode: must be >= 0, got -1"),
+    ("plan.bench", ["--repeats", "0"], "--repeats: must be >= 1, got 0"),
+    ("plan.bench", ["--problems", "-2"], "--problems: must be >= 1, got -2"),
+    ("envs.tabletop.bench", ["--batches", "1,0"], "--batches: must be >= 1, got 0"),
+    ("envs.tabletop.bench", ["--steps", "-1"], "--steps: must be >= 1, got -1"),
 ])
-def test_research_commands_refuse_bad_numbers_at_the_door(module, argv, message, capsys):
+def test_research_commands_and_benchmarks_refuse_bad_numbers_at_the_door(module, argv, message,
+                                                                         capsys):
     import importlib
 
     with pytest.raises(SystemExit) as exit_info:

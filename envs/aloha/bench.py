@@ -26,6 +26,7 @@ from envs.aloha import constants as C
 from envs.aloha import env as A
 from envs.aloha.render import GLRenderer, RayRenderer
 from envs.tabletop.bench import bench_parser, device_name, seconds_per_call
+from vlp_jax import errors
 from vlp_jax.files import save_json
 
 
@@ -128,4 +129,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    errors.run_main(main)

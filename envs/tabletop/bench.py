@@ -26,6 +26,7 @@ import numpy as np
 from envs.tabletop import constants as C
 from envs.tabletop.env import CEngine, TabletopEnv, mj_model, sample_layout
 from envs.tabletop.render import pixel_centres, render
+from vlp_jax import checks, errors
 from vlp_jax.files import save_json
 
 
@@ -123,9 +124,12 @@ def bench_parser(doc: str, batches: str) -> argparse.ArgumentParser:
         description=doc, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument(
-        "--batches", type=lambda text: [int(b) for b in text.split(",")], default=batches
+        "--batches", type=lambda text: [checks.positive_int(b) for b in text.split(",")],
+        default=batches,
     )
-    parser.add_argument("--steps", type=int, default=10, help="control steps per timed call")
+    parser.add_argument(
+        "--steps", type=checks.positive_int, default=10, help="control steps per timed call"
+    )
     parser.add_argument("--out", default=None)
     return parser
 
@@ -177,4 +181,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    errors.run_main(main)

@@ -83,6 +83,8 @@ def parse_budget(text: str) -> tuple[int, int, int]:
         b, a, d = (int(x) for x in text.lower().split("x"))
     except ValueError:
         raise argparse.ArgumentTypeError(f"a budget is BxAxD, e.g. 2x4x4; got {text!r}") from None
+    if min(b, a, d) < 1:
+        raise argparse.ArgumentTypeError(f"a budget's B, A and D must be >= 1, got {text!r}")
     return b, a, d
 
 
@@ -140,7 +142,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="BxAxD points of the budget sweep (default Figure 3's)",
     )
     sweeps.add_argument(
-        "--horizons", nargs="+", type=int, help="H points of the horizon sweep (default Table 3's)"
+        "--horizons", nargs="+", type=checks.positive_int,
+        help="H points of the horizon sweep (default Table 3's)",
     )
     sweeps.add_argument(
         "--sweep-tasks", nargs="+", default=list(SWEEP_TASKS), help="tasks of both sweeps"

@@ -304,13 +304,18 @@ def test_the_evaluation_defaults_away_from_the_shipped_tables():
     ("plan.bench", ["--problems", "-2"], "--problems: must be >= 1, got -2"),
     ("envs.tabletop.bench", ["--batches", "1,0"], "--batches: must be >= 1, got 0"),
     ("envs.tabletop.bench", ["--steps", "-1"], "--steps: must be >= 1, got -1"),
+    ("eval.tabletop", ["--random-models", "--budgets", "2x0x4"],
+     "--budgets: a budget's B, A and D must be >= 1, got '2x0x4'"),
+    ("eval.tabletop", ["--random-models", "--horizons", "1", "0"],
+     "--horizons: must be >= 1, got 0"),
 ])
 def test_research_commands_and_benchmarks_refuse_bad_numbers_at_the_door(module, argv, message,
                                                                          capsys):
     import importlib
 
+    command = importlib.import_module(module)
     with pytest.raises(SystemExit) as exit_info:
-        importlib.import_module(module).main(argv)
+        getattr(command, "parse_args", command.main)(argv)
     assert exit_info.value.code == 2 and re.search(message, capsys.readouterr().err)
 
 

@@ -82,6 +82,36 @@ def test_run_episodes_on_the_kitchen_with_a_fake_replanner(env):
 
 
 @pytest.mark.slow
+def test_expert_video_continues_the_episodes_expert_rather_than_restarting_it(env):
+    """The plan after 12 steps is the same expert's future from there: its frames are the views
+    a single expert rollout reaches at steps 15 and 18 (an expert made afresh would start its
+    primitive over from the approach: other frames). Two calls give the same frames and leave
+    the worlds as they were."""
+    obs = env.reset(5)
+    env.expert_video(1, 3)  # the plan's expert starts with the episode
+    expert = env.expert()
+    truth = []
+    for _ in range(18):
+        obs, _, _ = env.step(expert.act(obs))
+        truth.append(obs["image"])
+    obs = env.reset(5)
+    env.expert_video(1, 3)
+    expert = env.expert()
+    for _ in range(12):
+        obs, _, _ = env.step(expert.act(obs))
+    video = env.expert_video(2, 3)  # [2, 3, H, W, 12]: now, step 15, step 18
+    np.testing.assert_array_equal(video[:, 0], obs["image"])
+    np.testing.assert_array_equal(video[:, 1], truth[14])
+    np.testing.assert_array_equal(video[:, 2], truth[17])
+    np.testing.assert_array_equal(env.expert_video(2, 3), video)
+    fresh = env.expert()  # the old plan: a new expert from the worlds as they are
+    now = env._obs()
+    for _ in range(3):
+        now, _, _ = env.step(fresh.act(now))
+    assert not np.array_equal(now["image"], truth[14])
+
+
+@pytest.mark.slow
 def test_noop_holds_the_arms_still(env):
     loop = LoopConfig(max_steps=2)
     res = run_episodes(

@@ -17,6 +17,7 @@ the nearest reachable target, not refused. Only a wrong shape is an error.
 
 from __future__ import annotations
 
+import copy
 import functools
 
 import jax
@@ -76,6 +77,7 @@ class KitchenBatchEnv(base.BatchEnv):
         self._qvel = np.zeros((self.num_envs, self.engine.model.nv), np.float32)
         templates = T.GOAL_TEMPLATES
         self.goals = [templates[(seed + i) % len(templates)] for i in range(self.num_envs)]
+        self._schedule = None  # the expert whose future `expert_video` shows, made on first use
         return self._obs()
 
     def step(self, actions) -> tuple[dict, np.ndarray, np.ndarray]:
@@ -89,6 +91,10 @@ class KitchenBatchEnv(base.BatchEnv):
                 f"expected actions [{self.num_envs}, {C.ACTION_SIZE}] (per world, per arm left "
                 f"first: 6 joint targets then the gripper command), got {actions.shape}"
             )
+        if getattr(self, "_schedule", None) is not None:
+            # Its clock runs with the world: it acts on the world as it is before the step,
+            # as the expert would; its action is not taken.
+            self._schedule.act({"qpos": self._qpos})
         self._target = A.next_target(self._target, actions)
         ctrl = A.ctrl_from_action(self._target)
         for _ in range(RECORD_EVERY):
@@ -116,23 +122,38 @@ class KitchenBatchEnv(base.BatchEnv):
         """The scripted expert's own future from the worlds as they are now: uint8 [N, 1 +
         num_frames, H, W, 12], frame 0 the current views, then every `stride`-th dataset step of
         the expert's rollout (a perfect video plan). The worlds are left as they were; the
-        expert is deterministic, so `seed` is unused."""
+        expert is deterministic, so `seed` is unused.
+
+        The kitchen's expert is a schedule (pick-and-place primitives, each a timed path of
+        phases), not a reaction to the scene: an expert made afresh at every replan would start
+        its primitive over from the approach each time and never grasp (on 5 held-out layouts,
+        rebuilt every 12 steps, it placed nothing in 600 steps; the expert alone places 4.5 of
+        5). So the plan is the future of one expert of the episode, made at the first call
+        after `reset` and advanced by every `step` from the world as it is (its own action not
+        taken): its clock runs with the world, it notices a grasp that failed in the world and
+        tries again, and each plan shows what it would do from here. The rollout runs on a copy;
+        the schedule and the worlds are left as they were, so two calls give the same frames."""
         del seed
         if not hasattr(self, "_qpos"):
             raise RuntimeError("KitchenBatchEnv.expert_video before reset: call reset(seed) first")
         if num_frames < 1 or stride < 1:
             raise ValueError(f"num_frames and stride must be >= 1, got {num_frames}, {stride}")
-        saved = (self._qpos.copy(), self._qvel.copy(), self._target.copy())
+        if getattr(self, "_schedule", None) is None:
+            self._schedule = self.expert()
+        saved = (self._qpos.copy(), self._qvel.copy(), self._target.copy(), self._schedule)
         obs = self._obs()
         frames = [obs["image"]]
         try:
-            expert = self.expert()
+            # The MjModel and the env module are shared, not copied: the copy only reads them.
+            shared = {id(self.engine.model): self.engine.model, id(A): A}
+            expert = copy.deepcopy(self._schedule, shared)
+            self._schedule = None  # the rollout's steps do not advance the schedule
             for t in range(num_frames * stride):
                 obs, _, _ = self.step(expert.act(obs))
                 if (t + 1) % stride == 0:
                     frames.append(obs["image"])
         finally:
-            self._qpos, self._qvel, self._target = saved
+            self._qpos, self._qvel, self._target, self._schedule = saved
         return np.stack(frames, axis=1)  # [N, 1 + num_frames, H, W, 12]
 
     def _obs(self) -> dict:

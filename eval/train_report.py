@@ -41,6 +41,7 @@ _COMPARISONS = {
         ("value_mae_steps", "constant_value_mae_steps", False),
     ],
     "policy": [("action_mae_m", "zero_action_mae_m", False),
+               ("action_mae_m", "mean_action_mae_m", False),
                ("action_mae_m", "hold_joints_mae", False),
                ("action_mae_m", "hold_targets_mae", False)],
 }
@@ -179,6 +180,13 @@ def main(argv=None) -> None:
         held_out = dict(entry["held_out"])
         if _family(name) == "policy":
             held_out.update(hold.get(entry.get("data"), {}))
+            # Trained before the mean-action baseline was kept: measured now from its checkpoint.
+            if "mean_action_mae_m" not in held_out and os.path.isdir(
+                    os.path.join(args.workdir, name)):
+                from train import policy as policy_trainer
+
+                held_out.update({k: v for k, v in policy_trainer.measured_baselines(
+                    _saved_config(args.workdir, name)).items() if k not in held_out})
         row = {"held_out": held_out, "steps": entry["steps"], "wall_s": entry["wall_s"],
                "comparisons": comparisons(name, held_out)}
         if _family(name) == "video" and probe is not None:

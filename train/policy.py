@@ -104,6 +104,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
     state_keys = policy.option(model_config, "state_keys")
     if policy.option(model_config, "aux_keys") and not policy.option(model_config, "aux_mean"):
         _measure_aux(config, train)
+    if policy.reads_values(model_config) and not policy.option(model_config, "reader_mean"):
+        _measure_reader_values(config, train)
     sample = _sampler(config, tokenizer)
     image_keys = ("image",) if model_config.kind == "language" else ("image", "goal_image")
     condition = "text" if model_config.kind == "language" else "goal_image"
@@ -120,20 +122,19 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
     held = common.held_out(lambda r, n: sample(val, r, n), config.eval.num_examples, config.seed)
     inputs = ("image", condition, *state_keys)
 
+    mean_offset = train_mean_offset(model_config, sample(train, np.random.default_rng(
+        (config.seed, 3)), _MEAN_EXAMPLES))
+
     def eval_fn(params, ema_params, step):
         del params, step
         chunks = common.chunks({k: held[k] for k in inputs}, config.eval.batch_size)
         pred = np.concatenate([np.asarray(act(ema_params, c)) for c in chunks])  # [N, (K,) A]
+        origin, target = expressible(model_config, held)
         scale = model_config.action_scale
-        # The error against the action the policy can express (clipped to its head's range).
-        origin = np.asarray(policy.origin(model_config, policy.stack_state(model_config, held)))
-        target = origin + np.clip((held["action"] - origin) / scale, -1.0, 1.0) * scale
         return {
             "action_mse": float(np.mean(((pred - target) / scale) ** 2)),
             "action_mae_m": float(np.mean(np.abs(pred - target))),
-            # The trivial baseline: the zero action (stand still).
-            "zero_action_mse": float(np.mean((target / scale) ** 2)),
-            "zero_action_mae_m": float(np.mean(np.abs(target))),
+            **baselines(model_config, held, mean_offset),
         }
 
     if policy.option(model_config, "aux_keys"):
@@ -176,7 +177,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
         # Read, then act: the reader first (its own resumable run in workdir/reader), then the
         # head on its frozen readings of every training frame (no image passes per step).
         reader_params = train_reader(config, train, val, os.path.join(workdir, READER_DIR))
-        readings = read_frames(model_config, reader_params, train.image)  # [N, K, 2]
+        readings = read_frames(model_config, reader_params, train.image)  # [N, K, 2] / [N, V]
         init_fn = lambda rng: {**policy.init(model_config, rng), "reader": reader_params}
         frames = ("index",) if model_config.kind == "language" else ("index", "goal_index")
 
@@ -198,6 +199,55 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
         eval_fn=evaluate,
         extras=common.extras(tokenizer),
     )
+
+
+_MEAN_EXAMPLES = 8192  # training examples the mean action is measured on
+
+
+def expressible(model_config, batch: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(origin, target) of a batch: the point the head's zero stands for (zeros; the kitchen's
+    targets in force) and the batch's action as the policy can express it (its offset from the
+    origin clipped to the head's range); the error is measured against this target."""
+    origin = np.asarray(policy.origin(model_config, policy.stack_state(model_config, batch)))
+    scale = model_config.action_scale
+    action = np.asarray(batch["action"])
+    origin = np.broadcast_to(origin, action.shape)  # 0, [B, A], or [B, 1, A] for chunks
+    return origin, origin + np.clip((action - origin) / scale, -1.0, 1.0) * scale
+
+
+def train_mean_offset(model_config, batch: dict) -> np.ndarray:
+    """The training split's mean expressible action, as an offset from the origin [(K,) A]:
+    the constant of the mean-action baseline."""
+    origin, target = expressible(model_config, batch)
+    return (target - origin).mean(axis=0)
+
+
+def baselines(model_config, held: dict, mean_offset) -> dict:
+    """The trivial baselines' held-out errors: the zero action (the origin: stand still, hold
+    the targets) and the mean action (the origin plus the training split's mean offset), in the
+    loss's normalised units (`_mse`) and in the action's (`_mae_m`)."""
+    origin, target = expressible(model_config, held)
+    scale = model_config.action_scale
+    out = {}
+    for name, pred in (("zero_action", origin), ("mean_action", origin + mean_offset)):
+        out[f"{name}_mse"] = float(np.mean(((pred - target) / scale) ** 2))
+        out[f"{name}_mae_m"] = float(np.mean(np.abs(pred - target)))
+    return out
+
+
+def measured_baselines(saved: dict) -> dict:
+    """`baselines` of a trained policy from its saved training config (a dict): its held-out
+    set rebuilt as training built it (same sampler, same seed), its mean action measured on the
+    training split as training measures it. For reports on runs trained before the mean-action
+    baseline was kept."""
+    config, train, val, tokenizer = common.prepare(ml_collections.ConfigDict(saved))
+    if config.model.kind == "inverse" and config.data.get("inverse_spacing") is None:
+        config.data.inverse_spacing = int(config.data.frame_stride)
+    sample = _sampler(config, tokenizer)
+    held = common.held_out(lambda r, n: sample(val, r, n), config.eval.num_examples, config.seed)
+    mean = train_mean_offset(config.model, sample(train, np.random.default_rng((config.seed, 3)),
+                                                  _MEAN_EXAMPLES))
+    return baselines(config.model, held, mean)
 
 
 READER_DIR = "reader"  # the reader's own run, inside the policy's workdir
@@ -240,11 +290,13 @@ def train_reader(config, train, val, workdir: str, num_eval: int = 1024):
     channels = layers.channels(m)
     h, w = m.image_size
 
-    headings = bool(policy.option(m, "reader_yaw"))
+    values = policy.reads_values(m)
+    headings = bool(policy.option(m, "reader_yaw")) and not values
 
     def frames(ds, idx):
         state = {k: ds.state[k][idx] for k in ds.state}
-        out = {"image": ds.image[idx], "target": policy.reader_targets(m, state)}
+        target = (policy.reader_value_targets if values else policy.reader_targets)(m, state)
+        out = {"image": ds.image[idx], "target": target}
         if headings:
             out["heading"], mask = policy.reader_headings(m, state)
             out["heading_mask"] = np.broadcast_to(mask, out["heading"].shape[:2]).copy()
@@ -266,6 +318,12 @@ def train_reader(config, train, val, workdir: str, num_eval: int = 1024):
     def eval_fn(params, ema_params, step):
         del params, step
         pred = read_frames(m, ema_params, held["image"])
+        if values:  # standardised readings -> raw units, against the training mean's error
+            mean = np.asarray(policy.option(m, "reader_mean"), np.float32)
+            std = np.asarray(policy.option(m, "reader_std"), np.float32)
+            err = np.abs(pred * std + mean - held["target"])  # [N, V]
+            return {"value_mae": float(err.mean()), "value_mae_max": float(err.mean(0).max()),
+                    "mean_value_mae": float(np.abs(held["target"] - mean).mean())}
         err = np.linalg.norm(pred - held["target"], axis=-1)  # [N, K]
         return {"position_error_m": float(err.mean()),
                 "position_error_first_m": float(err[:, :-1].mean()),
@@ -284,11 +342,17 @@ def train_reader(config, train, val, workdir: str, num_eval: int = 1024):
 
 
 def read_frames(model_config, reader_params, images, size: int = 1024) -> np.ndarray:
-    """The reader's positions f32 [N, points, 2] (metres) of uint8 frames [N, H, W, C]."""
-    fn = _reader_apply(policy.option(model_config, "reader_points"),
-                       policy.option(model_config, "reader_width"),
-                       policy.option(model_config, "reader_extent"),
-                       bool(policy.option(model_config, "reader_yaw")))
+    """The reader's positions f32 [N, points, 2] (metres) of uint8 frames [N, H, W, C]; a value
+    reader's standardised values f32 [N, values]."""
+    if policy.reads_values(model_config):
+        fn = _value_reader_apply(policy.option(model_config, "reader_points"),
+                                 policy.option(model_config, "reader_width"),
+                                 len(policy.option(model_config, "reader_mean")))
+    else:
+        fn = _reader_apply(policy.option(model_config, "reader_points"),
+                           policy.option(model_config, "reader_width"),
+                           policy.option(model_config, "reader_extent"),
+                           bool(policy.option(model_config, "reader_yaw")))
     out = [np.asarray(fn(reader_params, images[s : s + size]))
            for s in range(0, len(images), size)]
     return np.concatenate(out).astype(np.float32)
@@ -300,6 +364,21 @@ def _reader_apply(points: int, width: int, extent: tuple, headings: bool):
     frame share its compilation."""
     reader = policy.Reader(points, width, extent, headings)
     return jax.jit(lambda p, x: reader.apply({"params": p}, common.to_float_images(x)))
+
+
+@functools.cache
+def _value_reader_apply(points: int, width: int, outputs: int):
+    reader = policy.ValueReader(points, width, outputs)
+    return jax.jit(lambda p, x: reader.apply({"params": p}, common.to_float_images(x)))
+
+
+def _measure_reader_values(config: ml_collections.ConfigDict, train) -> None:
+    """Sets config.model.reader_mean / reader_std: per value of a value reader's target over
+    the training split (a floor of 1e-3 keeps constant values finite)."""
+    target = policy.reader_value_targets(config.model, train.state)
+    with config.unlocked():
+        config.model.reader_mean = [float(v) for v in target.mean(axis=0)]
+        config.model.reader_std = [float(max(v, 1e-3)) for v in target.std(axis=0)]
 
 
 def _measure_aux(config: ml_collections.ConfigDict, train, count: int = 4096) -> None:

@@ -168,3 +168,73 @@ def test_a_frozen_subtree_keeps_its_values_while_the_rest_trains():
     tx, _ = loop.make_optimizer(cfg)
     with pytest.raises(ValueError, match=r"config.frozen names \['nothing'\]"):
         tx.init(params)
+
+
+def value_reader_config():
+    """The kitchen's read-then-act goal policy at the tiny sizes: a value reader of the joints."""
+    c = experiments.network("aloha_tiny", "goal_policy")
+    for key in ("aux_keys", "aux_weight", "aux_mean", "aux_std"):
+        if key in c:
+            del c[key]
+    c.arch, c.reader_values, c.reader_points, c.reader_width = "reader", ("joints",), 4, 8
+    c.reader_mean, c.reader_std = (0.0,) * 4, (1.0,) * 4
+    c.state_keys, c.state_dim = ("joint_targets", "joints", "goal_steps"), 29
+    c.goal_steps, c.goal_steps_scale = True, 3
+    return c
+
+
+def dots(rng, n):
+    """n four-view frames uint8 [n, 24, 40, 12], a dot in the first and the third view, and the
+    values they encode [n, 4]: each dot's row and column in [-1, 1]."""
+    pos = rng.integers(0, (24, 40), size=(n, 2, 2))  # [n, dot, (row, col)]
+    images = np.zeros((n, 24, 40, 12), np.uint8)
+    for k, view in enumerate((0, 2)):
+        images[np.arange(n), pos[:, k, 0], pos[:, k, 1], 3 * view:3 * view + 3] = 255
+    values = (pos / np.array([23, 39]) * 2 - 1).reshape(n, 4).astype(np.float32)
+    return images, values
+
+
+@pytest.mark.slow
+def test_a_value_reader_reads_numbers_off_where_things_are_in_each_view(adam_on_one_batch):
+    """`reader_values` (the kitchen: its joints): a ValueReader learns values that are where a
+    dot lies in one view or another, well past the training mean's error; the policy built on it
+    reads both frames and its head's zero holds the targets in force."""
+    config = value_reader_config()
+    rng = np.random.default_rng(0)
+    train_images, train_values = dots(rng, 256)
+    test_images, test_values = dots(rng, 128)
+    reader = policy.reader_module(config)
+    assert isinstance(reader, policy.ValueReader)
+    params = reader.init(jax.random.key(0), jnp.zeros((1, 24, 40, 12)))["params"]
+    images = jnp.asarray(train_images / 255.0, jnp.float32)
+    targets = jnp.asarray(train_values)
+
+    def loss(p, rng):
+        i = jax.random.randint(rng, (32,), 0, 256)
+        return policy.reader_loss(p, config, {"image": images[i], "target": targets[i]})
+
+    params, first, last = adam_on_one_batch(loss, params, 300)
+    pred = np.asarray(policy.read({"reader": params}, config, test_images / 255.0))
+    error = np.abs(pred - test_values).mean()
+    baseline = np.abs(train_values.mean(0) - test_values).mean()
+    assert last["value_mae"] < 0.5 * first["value_mae"]
+    assert error < 0.3 * baseline, (error, baseline)
+    # The policy: init, act from both frames and the state; the head's zero holds the targets.
+    full = policy.init(config, jax.random.key(1))
+    state = {"joint_targets": np.full((2, 14), 0.1, np.float32),
+             "joints": np.full((2, 14), 0.12, np.float32), "goal_steps": np.full(2, 3.0)}
+    s = policy.stack_state(config, state)
+    x = jnp.asarray(test_images[:2] / 255.0, jnp.float32)
+    u = policy.act(full, config, x, x[::-1], s)
+    assert u.shape == (2, 14) and (jnp.abs(u - 0.1) <= config.action_scale + 1e-6).all()
+    np.testing.assert_allclose(policy.act(_zero_last_dense(full), config, x, x[::-1], s), 0.1,
+                               atol=1e-6)
+    bad = value_reader_config()
+    bad.reader_std = (1.0, 0.0, 1.0, 1.0)
+    with pytest.raises(ValueError, match="reader_mean and reader_std of one length, std > 0"):
+        policy.init(bad, jax.random.key(0))
+
+
+def _zero_last_dense(params):
+    last = max((k for k in params if k.startswith("Dense_")), key=lambda k: int(k.split("_")[1]))
+    return {**params, last: jax.tree.map(jnp.zeros_like, params[last])}

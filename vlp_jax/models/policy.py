@@ -110,6 +110,14 @@ OPTIONAL_KEYS = layers.OPTIONAL_KEYS | {
     # frame, and the effector's setpoint from it (its velocity). An MLP can form differences
     # itself, but only approximately; an expert pushes by exactly these offsets.
     "reader_relative": False,
+    # A reader of values rather than positions (the kitchen: ("joints",), its 14 joint positions
+    # read off the four views): the state arrays the reader regresses, flattened per example,
+    # standardised by `reader_mean` / `reader_std` (per value; `train.policy` measures them on
+    # the training split). Set, the reader is a `ValueReader` and the head reads standardised
+    # values and the raw state; `reader_extent`, `reader_targets` and `reader_yaw` are unused.
+    "reader_values": (),
+    "reader_mean": (),
+    "reader_std": (),
 }
 ARCHS = ("keypoints", "conv_pool", "reader")
 GOAL_STEPS = "goal_steps"  # the state key of the steps left to the goal frame
@@ -119,7 +127,7 @@ def option(config, key: str):
     """config[key], or what omitting it means (OPTIONAL_KEYS)."""
     value = config.get(key, OPTIONAL_KEYS[key])
     tuples = ("state_keys", "aux_keys", "aux_mean", "aux_std", "reader_extent", "reader_targets",
-              "reader_yaw_orders")
+              "reader_yaw_orders", "reader_values", "reader_mean", "reader_std")
     return tuple(value) if key in tuples else value
 
 
@@ -239,12 +247,16 @@ class Policy(nn.Module):
         (training the head on a frozen reader); else the reader reads both images."""
         c = self.config
         reader = reader_module(c, name="reader")
-        centre, half = board_frame(c)
+        values = reads_values(c)
         if points is None:
             if c.kind == "language":
                 points = reader(images)[:, None]
             else:
                 points = jnp.stack([reader(images), reader(condition)], axis=1)
+        if values:  # [B, F, V], standardised by the reader itself
+            centre, half = 0.0, 1.0
+        else:
+            centre, half = board_frame(c)
         points = jax.lax.stop_gradient((points - centre) / half)  # [B, F, K, 2], board units
         b = points.shape[0]
         features = [points.reshape(b, -1)]
@@ -257,7 +269,11 @@ class Policy(nn.Module):
             )(condition, train)  # [B, L, D], [B, L]
             m = text_mask[..., None].astype(text.dtype)
             features.append((text * m).sum(axis=1) / jnp.maximum(m.sum(axis=1), 1.0))
-        if state_dim(c):
+        if state_dim(c) and values:  # joints and targets in radians: read as they are
+            features.append(state[:, : state_dim(c) - goal_steps_dim(c)])
+            if goal_steps_dim(c):
+                features.append(state[:, -1:] / option(c, "goal_steps_scale"))
+        elif state_dim(c):
             body = state[:, : state_dim(c) - goal_steps_dim(c)]
             pairs = body.reshape(b, -1, 2)
             features.append(((pairs - centre) / half).reshape(b, -1))  # positions, board units
@@ -340,6 +356,44 @@ class Reader(nn.Module):
         return (positions, heading) if with_headings else positions
 
 
+class ValueReader(nn.Module):
+    """Value reader: f32 images [M, H, W, 3 * views] in [0, 1] -> standardised values [M,
+    outputs] (the kitchen's 14 joint positions). Each view (3 channels) goes through the same
+    full-resolution convs over its pixels and x/y coordinate channels, then a spatial softmax
+    of `points` keypoints per view (Language Table's and robomimic's shape: where the arm's
+    parts are in each view) and the channels' maxima; an MLP reads every view's keypoints and
+    maxima, with a learned embedding of which view it is."""
+
+    points: int
+    width: int
+    outputs: int
+
+    @nn.compact
+    def __call__(self, images):
+        m, h, w, c = images.shape
+        views = c // 3
+        x = images.reshape(m, h, w, views, 3).transpose(0, 3, 1, 2, 4).reshape(m * views, h, w, 3)
+        rows = jnp.linspace(-1.0, 1.0, h)[:, None] * jnp.ones((1, w))
+        cols = jnp.ones((h, 1)) * jnp.linspace(-1.0, 1.0, w)[None, :]
+        coords = jnp.stack([rows, cols], -1)  # [H, W, 2]
+        x = jnp.concatenate([x * 2.0 - 1.0, jnp.broadcast_to(coords, (m * views, h, w, 2))], -1)
+        for size, dilation in ((5, 1), (3, 2), (3, 2)):
+            x = nn.relu(nn.Conv(self.width, (size, size), kernel_dilation=dilation)(x))
+        heat = nn.Conv(self.points, (1, 1), name="heatmaps")(x).reshape(m * views, h * w,
+                                                                        self.points)
+        attention = jax.nn.softmax(heat, axis=1)  # [M * V, P, K]
+        where = jnp.einsum("npk,pc->nkc", attention, coords.reshape(h * w, 2))  # [M * V, K, 2]
+        strength = x.max(axis=(1, 2))  # [M * V, width]
+        per_view = jnp.concatenate([where.reshape(m * views, -1), strength], -1).reshape(
+            m, views, -1)
+        embed = self.param("view_embedding", nn.initializers.normal(0.02),
+                           (views, per_view.shape[-1]))
+        hidden = (per_view + embed).reshape(m, -1)
+        for _ in range(2):
+            hidden = nn.gelu(nn.Dense(256)(hidden))
+        return nn.Dense(self.outputs)(hidden)  # [M, outputs]
+
+
 GLIMPSE = 7  # pixels on a side of the patch each keypoint looks at around its centroid
 
 
@@ -382,8 +436,16 @@ def board_frame(config) -> tuple[np.ndarray, np.ndarray]:
     return centre, half
 
 
-def reader_module(config, name: str | None = None) -> Reader:
-    """The "reader" arch's keypoint reader, as `config` sizes it."""
+def reads_values(config) -> bool:
+    """Whether a "reader" policy's reader regresses values (`reader_values`), not positions."""
+    return bool(option(config, "reader_values"))
+
+
+def reader_module(config, name: str | None = None) -> Reader | ValueReader:
+    """The "reader" arch's reader, as `config` sizes it: keypoint positions, or values."""
+    if reads_values(config):
+        return ValueReader(option(config, "reader_points"), option(config, "reader_width"),
+                           len(option(config, "reader_mean")), name=name)
     return Reader(option(config, "reader_points"), option(config, "reader_width"),
                   option(config, "reader_extent"), bool(option(config, "reader_yaw")), name=name)
 
@@ -391,6 +453,13 @@ def reader_module(config, name: str | None = None) -> Reader:
 def read(params, config, images) -> jax.Array:
     """The reader's positions [M, points, 2] (metres) of images f32 [M, H, W, C] ("reader")."""
     return reader_module(config).apply({"params": params["reader"]}, images)
+
+
+def reader_value_targets(config, states: dict) -> np.ndarray:
+    """A value reader's targets f32 [B, values] (raw: radians for the kitchen's joints): the
+    `reader_values` state arrays flattened per example and concatenated."""
+    parts = [np.asarray(states[k], np.float32) for k in option(config, "reader_values")]
+    return np.concatenate([p.reshape(p.shape[0], -1) for p in parts], axis=-1)
 
 
 def reader_targets(config, states: dict) -> np.ndarray:
@@ -532,6 +601,9 @@ def _check_inputs(config, images, condition, state=None) -> int:
 
 def check_reader(config) -> None:
     """ValueError naming the first "reader" setting no network can be built from."""
+    if reads_values(config):
+        _check_value_reader(config)
+        return
     extent = option(config, "reader_extent")
     if len(extent) != 4 or extent[0] == extent[1] or extent[2] == extent[3]:
         raise ValueError(
@@ -571,6 +643,26 @@ def check_reader(config) -> None:
             f"the reader arch reads its state as (x, y) positions in metres: state_dim "
             f"{state_dim(config)} (without goal_steps) must be even"
         )
+
+
+def _check_value_reader(config) -> None:
+    mean, std = option(config, "reader_mean"), option(config, "reader_std")
+    if not mean or len(mean) != len(std) or any(not v > 0 for v in std):
+        raise ValueError(
+            f"reader_values {list(option(config, 'reader_values'))} needs reader_mean and "
+            f"reader_std of one length, std > 0 (train.policy measures them); got {len(mean)} "
+            f"and {len(std)} values"
+        )
+    for key in ("reader_points", "reader_width", "reader_steps", "reader_batch"):
+        value = option(config, key)
+        if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
+            raise ValueError(f"config.{key} must be an int >= 1, got {value!r}")
+    if layers.channels(config) % 3:
+        raise ValueError(f"a value reader reads views of 3 channels; got {layers.channels(config)}")
+    keys = option(config, "state_keys")
+    if goal_steps_dim(config) and (config.kind != "goal" or not keys or keys[-1] != GOAL_STEPS):
+        raise ValueError(f"goal_steps is for the goal kind, with {GOAL_STEPS!r} the last of "
+                         f"state_keys; got kind {config.kind!r}, state_keys {list(keys)}")
 
 
 def _apply(params, config, images, condition, state, train=False, rng=None):
@@ -691,6 +783,14 @@ def reader_loss(reader_params, config, batch, rng=None, train: bool = True):
     (`reader_headings`), whose masked MSE joins the loss with that weight.
     Returns (scalar, metrics with the mean position error in metres)."""
     del rng, train
+    if reads_values(config):
+        layers.check_keys(batch, ("image", "target"), "batch for a policy's value reader")
+        mean = jnp.asarray(option(config, "reader_mean"), jnp.float32)
+        std = jnp.asarray(option(config, "reader_std"), jnp.float32)
+        pred = reader_module(config).apply({"params": reader_params}, batch["image"])
+        mse = jnp.mean((pred - (batch["target"] - mean) / std) ** 2)
+        return mse, {"value_mse": mse, "value_mae": jnp.mean(jnp.abs(pred * std + mean
+                                                                      - batch["target"]))}
     weight = float(option(config, "reader_yaw"))
     keys = ("image", "target", *(("heading", "heading_mask") if weight else ()))
     layers.check_keys(batch, keys, "batch for a policy's reader")

@@ -396,7 +396,9 @@ def test_bad_actions_give_clear_errors():
         env.step(np.zeros((2, 3)))
     with pytest.raises(ValueError, match="NaN"):
         env.step(np.array([[0.0, np.nan], [0.0, 0.0]]))
-    single = TabletopEnv("make_line")
+    # The C engine's reset: step checks the action before any physics, and MJX's forward pass
+    # run eagerly (op by op) takes minutes on a CPU.
+    single = TabletopEnv("make_line", backend="cpu")
     state = single.reset(jax.random.PRNGKey(0))
     with pytest.raises(ValueError, match="NaN"):
         single.step(state, jnp.array([jnp.nan, 0.0]))
@@ -407,7 +409,7 @@ def test_bad_actions_give_clear_errors():
 @pytest.mark.slow
 def test_nan_inside_jit_is_zeroed_and_counted():
     env = TabletopEnv("make_line")
-    state = env.reset(jax.random.PRNGKey(0))
+    state = jax.jit(env.reset)(jax.random.PRNGKey(0))  # eagerly, MJX's forward takes minutes
     after = jax.jit(env.step)(state, jnp.array([jnp.nan, 0.0]))
     assert float(after.metrics["invalid_action"]) == 1.0
     np.testing.assert_allclose(after.info["setpoint"], state.info["setpoint"])

@@ -70,7 +70,9 @@ def get_config():
             lang_policy_short=entry("lang_policy_short", policy, batch_size=32, eval=held_out,
                                     num_steps=1000),
         ),
-        plan=cpu.get_config().plan.to_dict() | dict(value_clip=15.0),
+        # The value clip in clips of progress: the paper's ALOHA 15 steps to go over this 12-step
+        # clip (4 frames, stride 3) are 1.25 clips.
+        plan=cpu.get_config().plan.to_dict() | dict(value_clip=1.25),
         # `make eval EVAL_CONFIG=aloha_cpu` (python -m eval.aloha): ten episodes per method with
         # a greedy search (one beam, H 1: A 2 x D 2 clips per replan) take about 25 min on the
         # 2-core CPU (5 min per five episodes of a VLP method); the execution setting's B 2, H 2

@@ -39,6 +39,7 @@ def get_config():
             lang_policy=entry("lang_policy", policy),
             lang_policy_short=entry("lang_policy_short", policy),
         ),
+        # value_clip in clips of progress: aloha_cpu's 1.25 (15 steps of a 12-step clip).
         plan=dict(beams=2, text_branch=2, video_branch=2, horizon=2, ddim_steps=2, guidance=2.0,
-                  value_clip=15.0),
+                  value_clip=1.25),
     )

@@ -49,7 +49,8 @@ def get_config():
     language = dict(num_steps=1800, batch_size=64, lr=1e-3, warmup_steps=50, ema_decay=0.99,
                     ckpt_every=300, model=policy_net, eval=held_out)
     # The planner's search at this size, written once: the demo's and `python -m plan`'s (with H 4)
-    # and every table's (each table sets its own horizon).
+    # and every table's (each table sets its own horizon). Its value clip is the bundle's (export
+    # records the paper's 0.78125 clips: 15.6 steps to go of a 20-step clip).
     search = dict(beams=2, text_branch=2, video_branch=2, ddim_steps=8, guidance=2.0)
     return common.experiment(
         name="cpu",

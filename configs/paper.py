@@ -52,8 +52,10 @@ def get_config():
             lang_policy=policy,
             lang_policy_short=policy,
         ),
-        # Algorithm 1 as the paper runs it: B2 A4 D4, H16, 64 DDIM steps, guidance 5.
-        plan=dict(beams=2, text_branch=4, video_branch=4, horizon=16, ddim_steps=64, guidance=5.0),
+        # Algorithm 1 as the paper runs it: B2 A4 D4, H16, 64 DDIM steps, guidance 5, value clip
+        # 50 steps to go over 16-frame clips at stride 4 (in clips of progress: 50 / 64).
+        plan=dict(beams=2, text_branch=4, video_branch=4, horizon=16, ddim_steps=64, guidance=5.0,
+                  value_clip=0.78125),
         # `make eval EVAL_CONFIG=paper`: the paper's planner settings unchanged, 50 episodes per
         # cell, Table 3's horizons 1, 2, 4, 16 (a GPU); every other field is python -m eval's
         # default, the paper's budget (eval.tabletop.PAPER_BUDGET).

@@ -147,7 +147,11 @@ class Runner:
             )
         search = experiments.section(args.config, "plan", args.overrides)
         search = {} if search is None else search.to_dict()
-        self.plan = setting("execution", keep_tree_clips=False, **(search | args.plan_overrides))
+        # The value clip made explicit (in clips) for the bundle, so an episode's key names it.
+        self.plan = plan_config.for_bundle(
+            setting("execution", keep_tree_clips=False, **(search | args.plan_overrides)),
+            models.bundle,
+        )
         max_steps = args.max_steps or max(1, int(data.max_steps) // RECORD_EVERY)
         clip_len = models.bundle.clip_len if models.bundle is not None else 16
         self.loop = execution_loop(
@@ -201,7 +205,7 @@ class Runner:
         s = TB.summarize_execution(records)
         s["budget"] = {"name": self.budget_name, "loop": dataclasses.asdict(self.loop)}
         if method in VIDEO_METHODS:
-            s["budget"]["plan"] = describe("execution", self.plan)
+            s["budget"]["plan"] = describe("execution", self.plan, self.models.bundle)
         return s
 
     @property
@@ -226,7 +230,7 @@ def _about(args, runner: Runner) -> list[str]:
         f"hardware: {hardware.describe()}; "
         f"physics MuJoCo's C engine, {args.num_envs} worlds at a time.",
         f"Budget: {runner.budget_name}. Planner (video methods): "
-        f"{describe('execution', runner.plan)}.",
+        f"{describe('execution', runner.plan, runner.models.bundle)}.",
         f"Closed loop: {loop.max_steps} steps at most (one step = {RECORD_EVERY} control ticks at "
         f"50 Hz; stop at success), the first {loop.frames_per_plan} plan frames, "
         f"{loop.calls_per_frame} goal-policy calls per frame ({loop.extraction}); expert: the "

@@ -34,7 +34,7 @@ from eval import tables as TB
 from eval.closed_loop import execution_loop
 from eval.methods import replanner
 from eval.models import load_models
-from plan.config import PlanConfig, describe, parse_overrides, setting
+from plan.config import PlanConfig, describe, for_bundle, parse_overrides, setting
 from train.common import device_description
 from vlp_jax import checks, errors, files
 
@@ -102,8 +102,10 @@ def main(argv=None) -> dict:
     rows = []
     for label, (name, plan) in plans.items():
         paper = label.endswith("(paper)")
+        plan = for_bundle(plan, models.bundle)
         for boards in (1,) if paper else sorted({1, args.boards}):
-            print(f"timing {label} on {boards} board(s): {describe(name, plan)}", flush=True)
+            print(f"timing {label} on {boards} board(s): {describe(name, plan, models.bundle)}",
+                  flush=True)
             row = dict(
                 time_replan(models, plan, boards), setting=label, plan=dataclasses.asdict(plan)
             )

@@ -34,7 +34,7 @@ from eval.closed_loop import LoopConfig, video_chunk
 from eval.models import EvalModels, load_models
 from eval.runner import reset_seed
 from plan import viz as plan_viz
-from plan.config import PlanConfig, add_plan_flags, plan_from_flags
+from plan.config import PlanConfig, add_plan_flags, for_bundle, plan_from_flags
 from plan.search import Plan, plan
 from train.common import device_description
 from vlp_jax import checks, errors, files, viz
@@ -191,7 +191,8 @@ def main(argv=None) -> int:
     if models.bundle is None or models.goal_policy is None:
         raise FileNotFoundError(f"{args.bundle} lacks the planner or the goal-conditioned policy")
     stride = models.frame_stride
-    first = plan_from_flags(args, PlanConfig(**search), fields=DEMO_FLAGS)
+    first = for_bundle(plan_from_flags(args, PlanConfig(**search), fields=DEMO_FLAGS),
+                       models.bundle)
     replan_config = dataclasses.replace(first, horizon=args.replan_horizon, keep_tree_clips=False)
     loop = LoopConfig(
         max_steps=args.max_steps,

@@ -197,9 +197,12 @@ def _float_images(images) -> jax.Array:
     return jnp.asarray(images, jnp.float32)
 
 
-def vlm_bundle(vlm: Part, video: Part, tokenizer: Tokenizer) -> Bundle:
-    """The planner's Bundle from a VLM (policy + value) and a text-action video model."""
-    return bundle_lib.from_models(vlm.params, vlm.config, video.params, video.config, tokenizer)
+def vlm_bundle(vlm: Part, video: Part, tokenizer: Tokenizer, frame_stride: int) -> Bundle:
+    """The planner's Bundle from a VLM (policy + value) and a text-action video model whose
+    clips' frames are `frame_stride` control steps apart."""
+    return bundle_lib.from_models(
+        vlm.params, vlm.config, video.params, video.config, tokenizer, frame_stride=frame_stride
+    )
 
 
 def random_models(seed: int = 0, size: str = "tiny") -> EvalModels:
@@ -229,7 +232,7 @@ def random_models(seed: int = 0, size: str = "tiny") -> EvalModels:
     vlm = Part(vlm_model.init(mc, k_vlm), mc, name="vlm")
     goal, language = policy("goal_policy", k_goal), policy("lang_policy", k_text)
     return EvalModels(
-        bundle=vlm_bundle(vlm, video, tokenizer),
+        bundle=vlm_bundle(vlm, video, tokenizer, experiment.frame_stride),
         goal_policy=goal,
         inverse=dataclasses.replace(goal, spacing=experiment.frame_stride, name="inverse"),
         lava=language,

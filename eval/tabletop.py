@@ -252,8 +252,13 @@ class Runner:
         clip_len = models.bundle.clip_len if models.bundle is not None else 16
         self.loop = execution_loop(clip_len, models.frame_stride, **args.execution_loop)
         self.paper_loop = execution_loop(clip_len, models.frame_stride)
-        self.video_plans = setting("video_plans", keep_tree_clips=False, **args.video_plans_plan)
-        self.execution = setting("execution", keep_tree_clips=False, **args.execution_plan)
+        # The value clip made explicit (in clips) for the bundle, so an episode's key names it.
+        self.video_plans = plan_config.for_bundle(
+            setting("video_plans", keep_tree_clips=False, **args.video_plans_plan), models.bundle
+        )
+        self.execution = plan_config.for_bundle(
+            setting("execution", keep_tree_clips=False, **args.execution_plan), models.bundle
+        )
         self.source = "random-models" if args.random_models else os.path.normpath(args.workdir)
         self.models_digest = models.digest()
         self._envs: dict[str, BatchEnv] = {}
@@ -294,7 +299,9 @@ class Runner:
         b = {"name": self.args.budget_name}
         if method in PLANNER_METHODS or kind == "video":
             name = "video_plans" if kind == "video" else "execution"
-            b.update(setting=name, plan=describe(name, plan), differs=differences(name, plan))
+            bundle = self.models.bundle
+            b.update(setting=name, plan=describe(name, plan, bundle),
+                     differs=differences(name, plan, bundle))
         if kind == "execution":
             b["loop"] = dataclasses.asdict(loop)
             changed = {
@@ -388,11 +395,13 @@ def _about(args, runner: Runner, kind: str, extra: str = "") -> list[str]:
         f"Budget: {args.budget_name}.",
     ]
     if kind in ("video", "sweep"):
-        lines.append("Video plans: " + describe("video_plans", runner.video_plans) + ".")
+        video_plans = describe("video_plans", runner.video_plans, runner.models.bundle)
+        lines.append("Video plans: " + video_plans + ".")
     if kind in ("execution", "sweep"):
         loop = runner.loop
         lines.append(
-            "Execution: " + describe("execution", runner.execution) + f"; closed loop: "
+            "Execution: " + describe("execution", runner.execution, runner.models.bundle)
+            + "; closed loop: "
             f"{loop.max_steps} steps at most (stop at success), the first {loop.frames_per_plan} "
             f"plan frames, {loop.calls_per_frame} policy calls per frame (paper: 1500 steps, "
             f"{runner.paper_loop.frames_per_plan} frames, {runner.paper_loop.calls_per_frame} "

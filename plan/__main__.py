@@ -19,7 +19,15 @@ from PIL import Image
 
 import configs as experiments
 from plan import viz
-from plan.config import SETTINGS, PlanConfig, add_plan_flags, plan_from_flags, setting
+from plan.config import (
+    SETTINGS,
+    PlanConfig,
+    add_plan_flags,
+    describe,
+    for_bundle,
+    plan_from_flags,
+    setting,
+)
 from plan.search import plan
 from vlp_jax import checks, errors
 from vlp_jax.text import Tokenizer
@@ -150,8 +158,9 @@ def main(argv=None) -> None:
     search = experiments.section(args.config, "plan", overrides)
     search = {} if search is None else search.to_dict()
     base = setting(args.setting, use_value=not args.no_value, **search)
-    config = plan_from_flags(args, base)
     bundle = _load_bundle(args)
+    config = for_bundle(plan_from_flags(args, base), bundle)
+    print(f"planner: {describe(args.setting, config, bundle)}")
     if args.goal is None:
         if args.stand_in:
             parser.error("--goal is required with --stand-in")

@@ -2,8 +2,9 @@
 Language Table):
 
   video_plans  Table 1 (video-plan accuracy): H 16, B 2, A 4, D 4, 64 DDIM steps, guidance 5,
-               temperature 0.3, value clip 50, the worst beam replaced every 5 steps (Sec. 2.2).
-               These are PlanConfig's field defaults.
+               temperature 0.3, value clip 50 steps to go over 16-frame clips at a frame stride of
+               4 (PAPER_VALUE_CLIP, 0.78125 clips), the worst beam replaced every 5 steps
+               (Sec. 2.2). These are PlanConfig's field defaults.
   execution    Table 2 (closed-loop execution): the same with H 2; "branching factor 16" is read
                as A * D = 4 * 4 = 16 candidates per beam, the product Table 1 also uses. The loop
                around it (16-frame clips, the goal policy 4 times on each of the first 16 frames,
@@ -16,6 +17,15 @@ from __future__ import annotations
 
 import dataclasses
 import math
+
+# The paper's value clip (Language Table): 50 steps to go over clips of 16 frames 4 control steps
+# apart, i.e. 50 / 64 of the progress one clip makes on pace. In clips, so that it scales with
+# the clip's span: 50 steps would discard a paper clip's 64 steps of progress, and admit 2.5x the
+# 20 a `cpu` clip (4 frames, stride 5) can make.
+PAPER_VALUE_CLIP = 50 / (16 * 4)  # clips
+# A clip admits at most one clip of progress on pace; a value clip of more clips than this
+# discards nothing and is far likelier steps written where clips were meant.
+MAX_VALUE_CLIP = 10.0  # clips
 
 # Classifier-free guidance past this only saturates frames (the paper uses 5); a larger value
 # is far likelier a typo than an experiment.
@@ -33,9 +43,13 @@ class PlanConfig:
     beams B, text_branch A (actions proposed per beam), video_branch D (clips per action), horizon H
     (planning steps; the plan has 1 + H * S frames). Every `replace_every` steps (the paper: 5) the
     worst beam is replaced by a copy of the best. A candidate whose value exceeds its beam's
-    current value by more than `value_clip` (in steps-to-go) is discarded, which stops the planner
-    from exploiting the value function. `use_value=False` is the paper's "VLP (No Value
-    Function)": each beam takes the policy's first action and a random one of its clips.
+    current value by more than `value_clip` clips of progress is discarded, which stops the
+    planner from exploiting the value function: in the value's steps to go the threshold is
+    value_clip x the bundle's clip span (`Bundle.clip_span`: S frames x frame_stride control
+    steps; `value_clip_in_steps`). None takes the bundle's own clip (`Bundle.value_clip`,
+    recorded at export), or the paper's PAPER_VALUE_CLIP for a bundle that records none.
+    `use_value=False` is the paper's "VLP (No Value Function)": each beam takes the policy's
+    first action and a random one of its clips.
     `max_candidates_per_call` bounds how many clips one video-model call generates (None: all
     N * B * A * D at once). The field defaults are the paper's video_plans setting (the module
     docstring)."""
@@ -45,7 +59,7 @@ class PlanConfig:
     video_branch: int = 4
     horizon: int = 16
     replace_every: int = 5
-    value_clip: float = 50.0
+    value_clip: float | None = None  # clips of progress; None: the bundle's, else the paper's
     ddim_steps: int = 64
     guidance: float = 5.0
     temperature: float = 0.3
@@ -78,8 +92,8 @@ class PlanConfig:
             )
         if self.ddim_steps < 1:
             raise ValueError(f"PlanConfig.ddim_steps must be >= 1, got {self.ddim_steps}")
-        if not self.value_clip > 0:
-            raise ValueError(f"PlanConfig.value_clip must be > 0 steps, got {self.value_clip}")
+        if self.value_clip is not None:
+            check_value_clip(self.value_clip, "PlanConfig.value_clip")
         if not 0 <= self.temperature < math.inf:
             raise ValueError(
                 f"PlanConfig.temperature must be finite and >= 0, got {self.temperature}"
@@ -100,6 +114,39 @@ class PlanConfig:
         return self
 
 
+def check_value_clip(value, name: str) -> float:
+    """`value` as a float when it is a value clip (clips of progress, in (0, MAX_VALUE_CLIP]);
+    else one ValueError line naming `name`."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"{name} must be a number of clips, got {value!r}")
+    if not 0 < value <= MAX_VALUE_CLIP:
+        raise ValueError(
+            f"{name} must be in (0, {MAX_VALUE_CLIP:g}] clips of progress (the paper's 50 steps "
+            f"to go over 16-frame clips at stride 4 are {PAPER_VALUE_CLIP} clips), got {value!r}"
+        )
+    return float(value)
+
+
+def value_clip_in_clips(config: PlanConfig, bundle=None) -> float:
+    """The value clip `config` plans with on `bundle`, in clips: the config's own, else the
+    bundle's recorded clip (`bundle.value_clip`), else the paper's."""
+    if config.value_clip is not None:
+        return float(config.value_clip)
+    recorded = getattr(bundle, "value_clip", None)
+    return PAPER_VALUE_CLIP if recorded is None else float(recorded)
+
+
+def value_clip_in_steps(config: PlanConfig, bundle) -> float:
+    """The value clip in the value's units (steps to go): clips x the bundle's clip span."""
+    return value_clip_in_clips(config, bundle) * bundle.clip_span
+
+
+def for_bundle(config: PlanConfig, bundle) -> PlanConfig:
+    """`config` with its value clip made explicit (in clips) for `bundle` (or None), so a stored
+    setting says which clip it planned with."""
+    return dataclasses.replace(config, value_clip=value_clip_in_clips(config, bundle))
+
+
 SETTINGS = {
     "video_plans": PlanConfig(),
     "execution": PlanConfig(horizon=2),
@@ -117,29 +164,44 @@ def setting(name: str, **overrides) -> PlanConfig:
     return dataclasses.replace(SETTINGS[name], **overrides).validate()
 
 
-def differences(name: str, config: PlanConfig) -> dict:
+def differences(name: str, config: PlanConfig, bundle=None) -> dict:
     """field -> (value, paper's value) where `config` differs from the named setting's search
-    budget and sampling (fields that only shape the output, like keep_tree_clips, are left out)."""
+    budget and sampling (fields that only shape the output, like keep_tree_clips, are left out).
+    The value clip is compared in clips, as planned with on `bundle` (`value_clip_in_clips`)."""
     paper = SETTINGS[name]
     skip = {"keep_tree_clips", "max_candidates_per_call"}
-    return {
-        f.name: (getattr(config, f.name), getattr(paper, f.name))
-        for f in dataclasses.fields(PlanConfig)
-        if f.name not in skip and getattr(config, f.name) != getattr(paper, f.name)
-    }
+    out = {}
+    for f in dataclasses.fields(PlanConfig):
+        ours, theirs = getattr(config, f.name), getattr(paper, f.name)
+        if f.name == "value_clip":
+            ours, theirs = value_clip_in_clips(config, bundle), PAPER_VALUE_CLIP
+        if f.name not in skip and ours != theirs:
+            out[f.name] = (ours, theirs)
+    return out
 
 
-def describe(name: str, config: PlanConfig) -> str:
-    """E.g. "execution (paper: H 2, B 2, A 4, D 4, 64 DDIM steps, guidance 5.0)" or, at a smaller
-    budget, "video_plans, smaller than the paper's: horizon 4 (paper 16), ddim_steps 16 (paper 64);
-    ..." with the full budget after it."""
+def describe_value_clip(config: PlanConfig, bundle=None) -> str:
+    """The value clip in clips and in steps to go over `bundle`'s clip span, e.g. "value clip
+    0.78 clips (15.6 steps)" (only the clips without a bundle)."""
+    clips = value_clip_in_clips(config, bundle)
+    if bundle is None:
+        return f"value clip {clips:.2f} clips"
+    return f"value clip {clips:.2f} clips ({clips * bundle.clip_span:.1f} steps)"
+
+
+def describe(name: str, config: PlanConfig, bundle=None) -> str:
+    """E.g. "execution (paper: H 2, B 2, A 4, D 4, 64 DDIM steps, guidance 5.0, ...)" or, at a
+    smaller budget, "video_plans, smaller than the paper's: horizon 4 (paper 16), ddim_steps 16
+    (paper 64); ..." with the full budget after it. The value clip is printed in clips and, given
+    the `bundle` planned with, in its steps to go ("value clip 0.78 clips (15.6 steps)")."""
     c = config
     budget = (
         f"H {c.horizon}, B {c.beams}, A {c.text_branch}, D {c.video_branch}, {c.ddim_steps} DDIM "
-        f"steps, guidance {c.guidance}, temperature {c.temperature}, value clip {c.value_clip}, "
-        f"replace every {c.replace_every}" + ("" if c.use_value else ", no value")
+        f"steps, guidance {c.guidance}, temperature {c.temperature}, "
+        f"{describe_value_clip(c, bundle)}, replace every {c.replace_every}"
+        + ("" if c.use_value else ", no value")
     )
-    diff = differences(name, config)
+    diff = differences(name, config, bundle)
     if not diff:
         return f"{name} (the paper's: {budget})"
     changed = ", ".join(f"{k} {v} (paper {p})" for k, (v, p) in diff.items())
@@ -160,7 +222,8 @@ _HELP = {
     "ddim_steps": "DDIM steps per clip",
     "guidance": "classifier-free guidance weight",
     "temperature": "sampling temperature of the VLM policy",
-    "value_clip": "discard clips whose value jumps by more than this (steps to go)",
+    "value_clip": "discard clips whose value jumps by more than this many clips of progress "
+    "(one clip: S frames x frame stride steps to go; default: the bundle's, else 50/64)",
 }
 
 
@@ -218,7 +281,7 @@ def parse_overrides(items, *configs) -> list[dict]:
                     raise ValueError
                 typed = value.lower() in ("1", "true", "yes")
             elif "float" in kind:
-                typed = float(value)
+                typed = None if "None" in kind and value.lower() == "none" else float(value)
             elif "int" in kind:
                 typed = None if value.lower() == "none" else int(value)
             else:

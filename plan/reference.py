@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from plan.config import PlanConfig
+from plan.config import PlanConfig, value_clip_in_steps
 from plan.search import (
     Plan,
     assemble_plan,
@@ -41,6 +41,7 @@ def _plan_one(bundle: Bundle, image, goal, key, config: PlanConfig) -> dict:
     propose, video, value = _jitted(bundle.propose_fn, bundle.video_fn, bundle.value_fn)
     params = bundle.params
     B, A, D, H = config.beams, config.text_branch, config.video_branch, config.horizon
+    clip_steps = value_clip_in_steps(config, bundle)  # the threshold in steps to go
 
     def value_of(frame):  # [h, w, C] -> np.float32
         return np.float32(value(params, frame[None], goal)[0])
@@ -101,7 +102,7 @@ def _plan_one(bundle: Bundle, image, goal, key, config: PlanConfig) -> dict:
             forced = False
             if config.use_value:
                 jumps = [np.float32(v - beam["value"]) for v in values]
-                discarded = [bool(j > config.value_clip) for j in jumps]
+                discarded = [bool(j > clip_steps) for j in jumps]
                 survivors = [c for c in range(A * D) if not discarded[c]]
                 if survivors:
                     choice = survivors[0]

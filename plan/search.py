@@ -4,7 +4,9 @@ Parallel hill climbing over B beams for H steps. Per step, for every problem n a
 policy proposes A text actions from the beam's last frame; the video model rolls out D clips per
 action, all N * B * A * D clips in one batched call (chunked with `lax.map` only when
 `max_candidates_per_call` asks); the VLM value scores every clip's last frame; clips whose value
-jumps by more than `value_clip` over the beam's value are discarded (if all of a beam's clips are,
+jumps by more than the value clip over the beam's value are discarded (the clip is in clips of
+progress, `plan.config.value_clip_in_steps` turns it into the value's steps to go over the
+bundle's clip span; if all of a beam's clips are,
 the smallest jump is kept and the step is marked forced); each beam appends its best clip; every
 `replace_every` steps the worst beam becomes a copy of the best. The best-valued beam is returned.
 
@@ -31,7 +33,7 @@ import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from plan.config import PlanConfig
+from plan.config import PlanConfig, value_clip_in_steps
 from vlp_jax.bundle import Bundle
 from vlp_jax.sharding import DATA_AXIS, make_mesh
 
@@ -98,15 +100,16 @@ def step_keys(problem_key: jax.Array, t, config: PlanConfig):
     )
 
 
-def select(values: jax.Array, beam_value: jax.Array, value_clip: float):
+def select(values: jax.Array, beam_value: jax.Array, value_clip_steps: float):
     """The value-jump filter and choice of Algorithm 1 for any leading batch shape [...].
 
-    values [..., C] of a beam's C = A * D candidates, beam_value [...] the beam's current value.
-    A candidate is discarded when values - beam_value > value_clip. The choice is the first
+    values [..., C] of a beam's C = A * D candidates, beam_value [...] the beam's current value,
+    both in steps to go (negated). A candidate is discarded when values - beam_value >
+    value_clip_steps. The choice is the first
     highest-valued survivor; with no survivor it is the first smallest jump (forced).
     Returns choice int32 [...], kept bool [..., C], discarded bool [..., C], forced bool [...]."""
     jump = values - beam_value[..., None]
-    discarded = jump > value_clip
+    discarded = jump > value_clip_steps
     forced = jnp.all(discarded, axis=-1)
     best_kept = jnp.argmax(jnp.where(discarded, -jnp.inf, values), axis=-1)
     choice = jnp.where(forced, jnp.argmin(jump, axis=-1), best_kept).astype(jnp.int32)
@@ -164,8 +167,12 @@ def _check_shape(name: str, array, expected: tuple):
 
 
 @functools.lru_cache(maxsize=32)
-def _program(propose_fn, video_fn, value_fn, clip_len: int, config: PlanConfig, devices: tuple):
-    """The whole search, jitted once per (models, config, devices); jax.jit caches per shape."""
+def _program(
+    propose_fn, video_fn, value_fn, clip_len: int, value_clip_steps: float, config: PlanConfig,
+    devices: tuple,
+):
+    """The whole search, jitted once per (models, value clip in steps to go, config, devices);
+    jax.jit caches per shape."""
     B, A, D, H, S = config.beams, config.text_branch, config.video_branch, config.horizon, clip_len
     mesh = make_mesh(devices)
 
@@ -254,7 +261,7 @@ def _program(propose_fn, video_fn, value_fn, clip_len: int, config: PlanConfig, 
                 cand_values = values_of(params, clips[:, -1], goals_m.reshape(-1, lg))
                 cand_values = cand_values.reshape(n, B, A * D)  # [N, B, A*D]
                 choice, kept, discarded, forced = select(
-                    cand_values, carry["value"], config.value_clip
+                    cand_values, carry["value"], value_clip_steps
                 )
             else:
                 cand_values = jnp.full((n, B, A * D), jnp.nan, jnp.float32)
@@ -430,7 +437,13 @@ def plan(
     keys = problem_keys(rng, images.shape[0])
     devices = tuple(jax.devices() if devices is None else devices)
     program = _program(
-        bundle.propose_fn, bundle.video_fn, bundle.value_fn, bundle.clip_len, config, devices
+        bundle.propose_fn,
+        bundle.video_fn,
+        bundle.value_fn,
+        bundle.clip_len,
+        value_clip_in_steps(config, bundle),
+        config,
+        devices,
     )
     params = place_params(bundle.params, devices)
     raw = program(params, jnp.asarray(images), jnp.asarray(goal_tokens), keys)

@@ -131,8 +131,10 @@ def line_bundle(
     noise: float = NOISE,
     goal_len: int = 8,
     channels: int = 3,
+    frame_stride: int = 1,
 ) -> Bundle:
-    """The line world as a Bundle (no parameters) on frames of `channels` channels."""
+    """The line world as a Bundle (no parameters) on frames of `channels` channels, whose clips'
+    frames stand for `frame_stride` control steps each."""
     return Bundle(
         params={},
         propose_fn=propose_fn,
@@ -144,6 +146,7 @@ def line_bundle(
         clip_len=clip_len,
         configs={"stand_in": "line"},
         channels=channels,
+        frame_stride=frame_stride,
     )
 
 

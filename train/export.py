@@ -8,6 +8,12 @@ Optimiser state and raw params are dropped (they are 3x the EMA params); bfloat1
 Loading casts floating params back to float32. Each array's digest is recorded beside it
 (`vlp_jax.checkpoint`), so a bundle damaged later is refused when loaded.
 
+The bundle records the planner's value clip it ships with, in clips of progress (one clip: the
+video model's S frames x frame stride control steps; `plan.config.PlanConfig.value_clip`), in
+the VLM's extras (`vlp_jax.bundle.VALUE_CLIP_KEY`): `--value-clip`, by default the `plan`
+section's of the experiment the VLM was trained in (`configs/<name>.py`), else (no clip set,
+no experiment recorded) the paper's 50 / (16 x 4) = 0.78125.
+
 The whole bundle is written to a temporary sibling of `out` and swapped in once complete
 (`vlp_jax.files.atomic_directory`): a bundle holds the models of one workdir, never a mix of two,
 a killed export leaves `out` as it was, and rerunning replaces `out` cleanly. An existing `out`
@@ -24,19 +30,27 @@ import sys
 import jax
 import jax.numpy as jnp
 
+import configs as experiments
+from plan.config import PAPER_VALUE_CLIP, check_value_clip
 from vlp_jax import checkpoint, errors, files
-from vlp_jax.bundle import INFERENCE_PARAMS
+from vlp_jax.bundle import INFERENCE_PARAMS, VALUE_CLIP_KEY
 from vlp_jax.registry import MODEL_NAMES
 
 
-def export(workdir: str, out: str, dtype: str = "bfloat16", keep_float32=()) -> list[str]:
+def export(
+    workdir: str, out: str, dtype: str = "bfloat16", keep_float32=(), value_clip=None
+) -> list[str]:
     """Writes every trained model of `workdir` as the bundle `out` (replacing a bundle there);
     returns the exported model names. The models named in `keep_float32` keep float32 params
-    (the `cpu` goal policy: its reader's sub-centimetre readings lose to bfloat16).
+    (the `cpu` goal policy: its reader's sub-centimetre readings lose to bfloat16). The VLM
+    records `value_clip` (clips; None: the VLM's experiment's, see `experiment_value_clip`).
 
     Raises FileNotFoundError when `workdir` does not exist or holds no trained model,
     FileExistsError when `out` holds something other than a bundle, ValueError when one of the
-    two lies inside the other, and `LockedError` while another export writes `out`."""
+    two lies inside the other or the value clip is not a number of clips in range, and
+    `LockedError` while another export writes `out`."""
+    if value_clip is not None:
+        value_clip = check_value_clip(value_clip, "--value-clip")
     cast = jnp.dtype(dtype)
     unknown = sorted(set(keep_float32) - set(MODEL_NAMES))
     if unknown:
@@ -63,6 +77,12 @@ def export(workdir: str, out: str, dtype: str = "bfloat16", keep_float32=()) -> 
                 lambda x, to=to: x.astype(to) if jnp.issubdtype(x.dtype, jnp.floating) else x,
                 restored.state[INFERENCE_PARAMS],
             )
+            extras = restored.extras
+            if name == "vlm":  # the value the clip bounds is the VLM's
+                clip = value_clip
+                if clip is None:
+                    clip = experiment_value_clip((restored.config.get("data") or {}).get("name"))
+                extras = extras | {VALUE_CLIP_KEY: clip}
             manager = checkpoint.make_manager(
                 checkpoint.checkpoint_dir(os.path.join(tmp, name)), max_to_keep=1
             )
@@ -71,12 +91,30 @@ def export(workdir: str, out: str, dtype: str = "bfloat16", keep_float32=()) -> 
                 restored.step,
                 {INFERENCE_PARAMS: params},
                 config=restored.config,
-                extras=restored.extras,
+                extras=extras,
             )
             checkpoint.wait(manager)
             manager.close()
             _drop_commit_markers(os.path.join(tmp, name))
     return trained
+
+
+def experiment_value_clip(name) -> float:
+    """The value clip (clips) of experiment `name`'s `plan` section; the paper's where it sets
+    none or no experiment is named (None). Raises ValueError when `name` is no experiment of
+    `configs/` (pass --value-clip) or its clip is out of range."""
+    if name is None:
+        return PAPER_VALUE_CLIP
+    if name not in experiments.names():
+        raise ValueError(
+            f"the VLM was trained in experiment {name!r}, not one of configs/ "
+            f"({', '.join(experiments.names())}): pass --value-clip CLIPS"
+        )
+    plan = experiments.load(name).get("plan") or {}
+    clip = plan.get("value_clip")
+    if clip is None:
+        return PAPER_VALUE_CLIP
+    return check_value_clip(clip, f"configs/{name}.py plan.value_clip")
 
 
 def _inside(path: str, folder: str) -> bool:
@@ -123,9 +161,13 @@ def main(argv=None):
     parser.add_argument("--dtype", default="bfloat16", choices=("bfloat16", "float16", "float32"))
     parser.add_argument("--float32", nargs="*", default=[], metavar="MODEL",
                         help="models kept in float32 whatever --dtype says")
+    parser.add_argument("--value-clip", type=float, default=None, metavar="CLIPS",
+                        help="the planner's value clip the bundle records, in clips of progress "
+                             "(default: the VLM's experiment's plan.value_clip, else the "
+                             f"paper's {PAPER_VALUE_CLIP})")
     args = parser.parse_args(argv)
     before = _models_in(args.out)
-    names = export(args.workdir, args.out, args.dtype, tuple(args.float32))
+    names = export(args.workdir, args.out, args.dtype, tuple(args.float32), args.value_clip)
     print(f"exported {', '.join(names)} to {args.out}")
     dropped = [name for name in before if name not in names]
     if dropped:

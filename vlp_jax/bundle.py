@@ -22,6 +22,7 @@ hands each model the channels it reads: the video model all C, the VLM its first
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from collections.abc import Callable
 from typing import Any
@@ -49,6 +50,16 @@ class Bundle:
     clip_len: int  # S, frames generated after the first
     configs: dict[str, Any] = dataclasses.field(default_factory=dict)
     channels: int = 3  # C of every frame, 3 per camera view
+    frame_stride: int = 1  # control steps between consecutive frames of a clip
+    # The planner's value clip the bundle was exported with, in clips of progress (one clip:
+    # clip_span steps to go; see plan.config.PlanConfig); None for a bundle exported before
+    # bundles recorded one, or a training workdir.
+    value_clip: float | None = None
+
+    @property
+    def clip_span(self) -> int:
+        """Control steps one clip spans: S frames, frame_stride steps apart."""
+        return self.clip_len * self.frame_stride
 
     def validate(self, need_value: bool = True) -> Bundle:
         """Raises ValueError naming the first missing or malformed part; returns self.
@@ -81,6 +92,16 @@ class Bundle:
             raise ValueError(f"bundle.clip_len must be a positive int, got {self.clip_len!r}")
         if not (isinstance(self.channels, int) and self.channels >= 3 and self.channels % 3 == 0):
             raise ValueError(f"bundle.channels must be 3 per view (3, 6, ...), got {self.channels}")
+        stride = self.frame_stride
+        if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+            raise ValueError(f"bundle.frame_stride must be a positive int, got {stride!r}")
+        clip = self.value_clip
+        if clip is not None and (
+            isinstance(clip, bool) or not isinstance(clip, (int, float)) or not 0 < clip < math.inf
+        ):
+            raise ValueError(
+                f"bundle.value_clip must be None or a finite number of clips > 0, got {clip!r}"
+            )
         return self
 
 
@@ -103,6 +124,7 @@ class TrainedModel:
     tokenizer: Any  # vlp_jax.text.Tokenizer the model's text inputs were encoded with
     step: int  # training steps of the checkpoint
     data: dict = dataclasses.field(default_factory=dict)  # the training config's data section
+    extras: dict = dataclasses.field(default_factory=dict)  # its checkpoint's other extras
 
 
 def _flat_keys(tree) -> set[str]:
@@ -222,7 +244,12 @@ def load_model(workdir, name: str, step: int | None = None) -> TrainedModel:
         Tokenizer.from_dict(restored.extras["tokenizer"]),
         restored.step,
         dict(saved.get("data") or {}),
+        {k: v for k, v in restored.extras.items() if k != "tokenizer"},
     )
+
+
+# The VLM checkpoint's extras key under which `train.export` records the bundle's value clip.
+VALUE_CLIP_KEY = "value_clip"
 
 
 def load(workdir) -> Bundle:
@@ -230,7 +257,9 @@ def load(workdir) -> Bundle:
 
     propose_fn decodes `vlm.action_len` tokens at the planner's temperature; video_fn samples the
     video model's `frames` frames after the first; value_fn is -(predicted steps to go). The
-    bundle's configs hold both model configs ("vlm", "video"). Errors as `load_model`, plus a
+    bundle's configs hold both model configs ("vlm", "video"); its frame_stride is the video
+    model's training data's, its value_clip the one export recorded with the VLM (None where
+    none is: a workdir, or a bundle exported before). Errors as `load_model`, plus a
     ValueError when the two models were trained with different tokenizers or image sizes.
     """
     vlm_model, video_model = load_model(workdir, "vlm"), load_model(workdir, "video")
@@ -239,17 +268,29 @@ def load(workdir) -> Bundle:
             f"the VLM and video model in {workdir} were trained with different tokenizers "
             f"({vlm_model.tokenizer} vs {video_model.tokenizer}); train both on one dataset"
         )
+    if "frame_stride" not in video_model.data:
+        raise checkpoint.ConfigMismatchError(
+            f"the video model in {workdir} records no data.frame_stride (its clips' spacing); "
+            f"retrain it with `make {registry.get('video').make_target}`"
+        )
     return from_models(
         vlm_model.params,
         vlm_model.config,
         video_model.params,
         video_model.config,
         vlm_model.tokenizer,
+        frame_stride=int(video_model.data["frame_stride"]),
+        value_clip=vlm_model.extras.get(VALUE_CLIP_KEY),
     )
 
 
-def from_models(vlm_params, vlm_config, video_params, video_config, tokenizer) -> Bundle:
-    """Wires a VLM (policy + value) and a text-conditioned video model into the planner's Bundle.
+def from_models(
+    vlm_params, vlm_config, video_params, video_config, tokenizer, frame_stride: int = 1,
+    value_clip: float | None = None,
+) -> Bundle:
+    """Wires a VLM (policy + value) and a text-conditioned video model into the planner's Bundle,
+    whose clips' frames are `frame_stride` control steps apart, with the value clip (in clips)
+    it ships with.
 
     The bundle's frames have the video model's channels C; the VLM reads their first
     `layers.channels(vlm_config)`. Raises ValueError when the two disagree on image size, the VLM
@@ -305,6 +346,8 @@ def from_models(vlm_params, vlm_config, video_params, video_config, tokenizer) -
         clip_len=int(video_config.frames),
         configs={"vlm": vlm_config, "video": video_config},
         channels=channels,
+        frame_stride=frame_stride,
+        value_clip=value_clip,
     ).validate()
 
 

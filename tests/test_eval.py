@@ -19,7 +19,7 @@ from eval.methods import METHODS, replanner
 from eval.models import EvalModels, Part
 from eval.tabletop import main as eval_main
 from plan import stand_in
-from plan.config import SETTINGS, PlanConfig, describe, setting
+from plan.config import SETTINGS, PlanConfig, describe, setting, value_clip_in_clips
 from vlp_jax.models import policy as P
 from vlp_jax.models import video as V
 from vlp_jax.text import Tokenizer
@@ -362,7 +362,8 @@ def test_named_settings_are_the_papers():
     video, execution = SETTINGS["video_plans"], SETTINGS["execution"]
     assert (video.horizon, video.beams, video.text_branch, video.video_branch) == (16, 2, 4, 4)
     assert (video.ddim_steps, video.guidance, video.temperature) == (64, 5.0, 0.3)
-    assert video.value_clip == 50.0 and video.replace_every == 5 == PlanConfig().replace_every
+    assert value_clip_in_clips(video) == 50 / (16 * 4)  # the paper's 50 steps, in clips
+    assert video.replace_every == 5 == PlanConfig().replace_every
     assert execution.horizon == 2 and execution.beams == 2
     assert execution.text_branch * execution.video_branch == 16
     assert dataclasses.replace(execution, horizon=16) == video

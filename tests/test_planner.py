@@ -9,14 +9,15 @@ import numpy as np
 import pytest
 
 from plan import stand_in
-from plan.config import PlanConfig, setting
+from plan.config import PlanConfig, setting, value_clip_in_steps
 from plan.reference import plan_reference
 from plan.search import place_params, plan, select
 
-# Noisy rollouts and a tight clip so that the filter discards, forces and beams get replaced.
+# Noisy rollouts and a tight clip so that the filter discards, forces and beams get replaced:
+# 4 clips of the stand-in's 3-step clips (frame stride 1) are 12 steps to go.
 BUNDLE = stand_in.line_bundle(clip_len=3, noise=0.1)
 CONFIG = PlanConfig(
-    beams=2, text_branch=2, video_branch=2, horizon=6, replace_every=2, value_clip=12.0
+    beams=2, text_branch=2, video_branch=2, horizon=6, replace_every=2, value_clip=4.0
 )
 GOALS = [stand_in.goal_text(8), stand_in.goal_text(1)]
 IMAGES = np.asarray(stand_in.render(np.array([0.2, 0.9])) * 255 + 0.5).astype(
@@ -53,7 +54,7 @@ def test_named_settings_plan_as_the_reference(name):
     # The paper's settings, smaller in A, D and H where that keeps the test quick; video_plans
     # keeps a horizon past its replacement step (every 5 steps), so replacement is exercised.
     small = {"video_plans": dict(horizon=6), "execution": {}}[name]
-    config = setting(name, text_branch=2, video_branch=2, ddim_steps=1, value_clip=12.0, **small)
+    config = setting(name, text_branch=2, video_branch=2, ddim_steps=1, value_clip=4.0, **small)
     assert config.replace_every == 5 and config.beams == 2
     p = plan(BUNDLE, IMAGES, GOALS, config, KEYS)
     assert p.video.shape[1] == 1 + config.horizon * 3
@@ -97,7 +98,7 @@ def test_filter_discards_exactly_large_jumps(jitted):
             if p.replaced[n, t - 1].any():
                 held[n, t, p.replaced[n, t - 1]] = p.beam_values[n, t - 1].max()
     jump = p.tree_values - held[..., None, None]  # [N, H, B, A, D]
-    np.testing.assert_array_equal(p.tree_discarded, jump > CONFIG.value_clip)
+    np.testing.assert_array_equal(p.tree_discarded, jump > value_clip_in_steps(CONFIG, BUNDLE))
     flat_values = p.tree_values.reshape(p.tree_values.shape[:3] + (-1,))
     flat_jump = jump.reshape(flat_values.shape)
     forced = p.tree_discarded.reshape(flat_values.shape).all(-1)

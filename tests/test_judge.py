@@ -140,7 +140,8 @@ def test_judge_report_and_round_trip(judge, tmp_path):
 @pytest.mark.slow
 def test_judge_command_writes_the_report(tmp_path):
     out = str(tmp_path / "judge.npz")
-    J.main(["--out", out, "--steps", "2", "--batch", "8", "--validation-frames", "16"])
+    # 64 validation frames: the frame samplers test_judge_report_and_round_trip compiled.
+    J.main(["--out", out, "--steps", "2", "--batch", "8", "--validation-frames", "64"])
     report = json.load(open(tmp_path / "judge.json"))
     for key in ("success_agreement", "false_positive_rate", "clean_accepted", "steps", "command"):
         assert key in report

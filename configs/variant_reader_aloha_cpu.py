@@ -11,6 +11,14 @@ softmax, then an MLP) learns to read the 14 joint positions off the four views, 
 dataset frame; then an MLP head reads its readings of the observation and the goal frame, their
 difference, the joint targets in force and the joints (ACT's proprioception) and the steps
 left to the goal frame, and regresses the new targets as their offset from those in force.
+
+Measured (data/aloha_cpu: 100 + 8 expert episodes, seed 0, the 2-core CPU): the reader (4000
+steps at batch 64, 9.6 min) reads the joints 0.21 rad off on held-out frames (0.15 on training
+frames; the training mean 0.41); the head (20000 steps at batch 512, 19 min) predicts the
+expert's new targets to 0.0068 rad held-out, where holding the targets in force errs by 0.0214
+and the mean action by 0.0217 (68% better). Following the expert's own frames (`python -m
+eval.aloha --workdir workdirs/aloha_gp_reader --methods oracle_plan --episodes 10`) the arms now
+reach toward the objects the plan reaches for, but grasp none: 0 placements in 10 episodes.
 """
 
 from configs import aloha_cpu
@@ -26,7 +34,7 @@ def get_config():
     model |= dict(
         kind="goal", arch="reader", width=128,
         reader_values=("joints",), reader_points=8, reader_width=16,
-        reader_steps=12000, reader_batch=64,
+        reader_steps=4000, reader_batch=64,
         state_keys=("joint_targets", "joints", "goal_steps"), state_dim=29,
         goal_steps=True, goal_steps_scale=3,
     )

@@ -238,3 +238,59 @@ def test_a_value_reader_reads_numbers_off_where_things_are_in_each_view(adam_on_
 def _zero_last_dense(params):
     last = max((k for k in params if k.startswith("Dense_")), key=lambda k: int(k.split("_")[1]))
     return {**params, last: jax.tree.map(jnp.zeros_like, params[last])}
+
+
+@pytest.mark.slow
+def test_a_pair_reader_reads_how_far_things_move_between_the_frames(adam_on_one_batch):
+    """`reader_pair`: the reader sees the observation and the goal frame together and reads the
+    change of the values between them (a dot moved by up to 10 pixels in two views), well past
+    predicting no change; the policy built on it reads the pair once and its head's zero holds
+    the targets."""
+    config = value_reader_config()
+    config.reader_pair = True
+    rng = np.random.default_rng(0)
+
+    def blobs(pos):  # 3x3 dots: the reader's first conv halves the resolution
+        images = np.zeros((len(pos), 24, 40, 12), np.uint8)
+        for k, view in enumerate((0, 2)):
+            for dr in (-1, 0, 1):
+                for dc in (-1, 0, 1):
+                    r, c = np.clip(pos[:, k, 0] + dr, 0, 23), np.clip(pos[:, k, 1] + dc, 0, 39)
+                    images[np.arange(len(pos)), r, c, 3 * view:3 * view + 3] = 255
+        return images
+
+    def pairs(n):
+        pos = rng.integers(0, (24, 40), size=(n, 2, 2))  # [n, dot, (row, col)]
+        moved = np.clip(pos + rng.integers(-10, 11, size=(n, 2, 2)), 0, [23, 39])
+        change = ((moved - pos) / np.array([23, 39]) * 2).reshape(n, 4).astype(np.float32)
+        return np.concatenate([blobs(pos), blobs(moved)], -1), change
+
+    train_images, train_change = pairs(256)
+    test_images, test_change = pairs(128)
+    config.reader_std = tuple(float(v) for v in train_change.std(0))
+    reader = policy.reader_module(config)
+    assert reader.pair
+    params = reader.init(jax.random.key(0), jnp.zeros((1, 24, 40, 24)))["params"]
+    images, targets = jnp.asarray(train_images / 255.0, jnp.float32), jnp.asarray(train_change)
+
+    def loss(p, rng):
+        i = jax.random.randint(rng, (32,), 0, 256)
+        return policy.reader_loss(p, config, {"image": images[i], "target": targets[i]})
+
+    params, first, last = adam_on_one_batch(loss, params, 300)
+    pred = np.asarray(reader.apply({"params": params}, test_images / 255.0)) * np.asarray(
+        config.reader_std)
+    error, no_change = np.abs(pred - test_change).mean(), np.abs(test_change).mean()
+    assert error < 0.6 * no_change, (error, no_change)
+    full = policy.init(config, jax.random.key(1))
+    x = jnp.asarray(test_images[:2, ..., :12] / 255.0, jnp.float32)
+    g = jnp.asarray(test_images[:2, ..., 12:] / 255.0, jnp.float32)
+    state = {"joint_targets": np.full((2, 14), 0.1, np.float32),
+             "joints": np.full((2, 14), 0.12, np.float32), "goal_steps": np.full(2, 3.0)}
+    s = policy.stack_state(config, state)
+    assert policy.act(full, config, x, g, s).shape == (2, 14)
+    np.testing.assert_allclose(policy.act(_zero_last_dense(full), config, x, g, s), 0.1, atol=1e-6)
+    language = value_reader_config()
+    language.kind, language.reader_pair = "language", True
+    with pytest.raises(ValueError, match="reader_pair reads an observation and a goal frame"):
+        policy.check_reader(language)

@@ -177,13 +177,21 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
         # Read, then act: the reader first (its own resumable run in workdir/reader), then the
         # head on its frozen readings of every training frame (no image passes per step).
         reader_params = train_reader(config, train, val, os.path.join(workdir, READER_DIR))
-        readings = read_frames(model_config, reader_params, train.image)  # [N, K, 2] / [N, V]
+        pair = bool(policy.option(model_config, "reader_pair"))
+        if pair:  # every training step's pair with each later step the sampler can draw
+            readings = read_pairs(model_config, reader_params, train,
+                                  int(config.data.max_horizon))  # [N, H, V]
+        else:
+            readings = read_frames(model_config, reader_params, train.image)  # [N, K, 2] / [N, V]
         init_fn = lambda rng: {**policy.init(model_config, rng), "reader": reader_params}
         frames = ("index",) if model_config.kind == "language" else ("index", "goal_index")
 
         def batch_fn(rng, batch_size):
             b = sample(train, rng, batch_size)
-            points = np.stack([readings[b[k]] for k in frames], axis=1)  # [B, F, K, 2]
+            if pair:
+                points = readings[b["index"], b["goal_index"] - b["index"] - 1][:, None]
+            else:
+                points = np.stack([readings[b[k]] for k in frames], axis=1)  # [B, F, K, 2]
             keep = ("action", "text", *state_keys)
             return {"points": points, **{k: v for k, v in b.items() if k in keep}}
 
@@ -291,6 +299,7 @@ def train_reader(config, train, val, workdir: str, num_eval: int = 1024):
     h, w = m.image_size
 
     values = policy.reads_values(m)
+    pair = values and bool(policy.option(m, "reader_pair"))
     headings = bool(policy.option(m, "reader_yaw")) and not values
 
     def frames(ds, idx):
@@ -303,6 +312,8 @@ def train_reader(config, train, val, workdir: str, num_eval: int = 1024):
         return out
 
     def batch_fn(rng, batch_size):
+        if pair:
+            return value_pairs(m, train, rng, batch_size, int(config.data.max_horizon))
         return frames(train, rng.integers(0, train.num_steps, batch_size))
 
     def loss_fn(params, batch, rng):
@@ -312,8 +323,12 @@ def train_reader(config, train, val, workdir: str, num_eval: int = 1024):
         image = image + std * jax.random.normal(k_noise, image.shape)
         return policy.reader_loss(params, m, {**batch, "image": image})
 
-    held = frames(val, np.random.default_rng((config.seed, 3)).integers(0, val.num_steps,
-                                                                      num_eval))
+    if pair:
+        held = value_pairs(m, val, np.random.default_rng((config.seed, 3)), num_eval,
+                           int(config.data.max_horizon))
+    else:
+        held = frames(val, np.random.default_rng((config.seed, 3)).integers(0, val.num_steps,
+                                                                          num_eval))
 
     def eval_fn(params, ema_params, step):
         del params, step
@@ -323,7 +338,8 @@ def train_reader(config, train, val, workdir: str, num_eval: int = 1024):
             std = np.asarray(policy.option(m, "reader_std"), np.float32)
             err = np.abs(pred * std + mean - held["target"])  # [N, V]
             return {"value_mae": float(err.mean()), "value_mae_max": float(err.mean(0).max()),
-                    "mean_value_mae": float(np.abs(held["target"] - mean).mean())}
+                    "mean_value_mae": float(np.abs(held["target"] - mean).mean()),
+                    "zero_value_mae": float(np.abs(held["target"]).mean())}
         err = np.linalg.norm(pred - held["target"], axis=-1)  # [N, K]
         return {"position_error_m": float(err.mean()),
                 "position_error_first_m": float(err[:, :-1].mean()),
@@ -332,7 +348,8 @@ def train_reader(config, train, val, workdir: str, num_eval: int = 1024):
     reader = policy.reader_module(m)
     loop.train_and_evaluate(
         rconfig, workdir,
-        init_fn=lambda rng: reader.init(rng, jax.numpy.zeros((1, h, w, channels)))["params"],
+        init_fn=lambda rng: reader.init(
+            rng, jax.numpy.zeros((1, h, w, channels * (2 if pair else 1))))["params"],
         loss_fn=loss_fn, batch_fn=batch_fn, eval_fn=eval_fn,
     )
     restored = checkpoint.restore_params(
@@ -347,7 +364,8 @@ def read_frames(model_config, reader_params, images, size: int = 1024) -> np.nda
     if policy.reads_values(model_config):
         fn = _value_reader_apply(policy.option(model_config, "reader_points"),
                                  policy.option(model_config, "reader_width"),
-                                 len(policy.option(model_config, "reader_mean")))
+                                 len(policy.option(model_config, "reader_mean")),
+                                 bool(policy.option(model_config, "reader_pair")))
     else:
         fn = _reader_apply(policy.option(model_config, "reader_points"),
                            policy.option(model_config, "reader_width"),
@@ -366,16 +384,45 @@ def _reader_apply(points: int, width: int, extent: tuple, headings: bool):
     return jax.jit(lambda p, x: reader.apply({"params": p}, common.to_float_images(x)))
 
 
+def value_pairs(model_config, ds, rng, batch: int, max_horizon: int) -> dict:
+    """A pair reader's examples: "image" uint8 [B, H, W, 2C] (step t's frame, then step t + h's,
+    h as the goal policy's sampler draws it) and "target" f32 [B, values], the values' change."""
+    b = data.sample_goal_policy(ds, rng, batch, max_horizon)
+    target = (policy.reader_value_targets(model_config, b["goal_state"])
+              - policy.reader_value_targets(model_config, b["state"]))
+    return {"image": np.concatenate([b["image"], b["goal_image"]], -1), "target": target}
+
+
+def read_pairs(model_config, reader_params, ds, max_horizon: int, size: int = 1024):
+    """A pair reader's standardised readings f32 [N, max_horizon, values] of every step t with
+    step min(t + h, its episode's last) for h = 1 .. max_horizon."""
+    steps = np.arange(ds.num_steps)
+    out = np.zeros((ds.num_steps, max_horizon, len(policy.option(model_config, "reader_mean"))),
+                   np.float32)
+    for h in range(1, max_horizon + 1):
+        goal = np.minimum(steps + h, ds.episode_end)
+        for s in range(0, ds.num_steps, size):
+            e = min(s + size, ds.num_steps)
+            images = np.concatenate([ds.image[s:e], ds.image[goal[s:e]]], -1)
+            out[s:e, h - 1] = read_frames(model_config, reader_params, images, size)
+    return out
+
+
 @functools.cache
-def _value_reader_apply(points: int, width: int, outputs: int):
-    reader = policy.ValueReader(points, width, outputs)
+def _value_reader_apply(points: int, width: int, outputs: int, pair: bool):
+    reader = policy.ValueReader(points, width, outputs, pair)
     return jax.jit(lambda p, x: reader.apply({"params": p}, common.to_float_images(x)))
 
 
 def _measure_reader_values(config: ml_collections.ConfigDict, train) -> None:
     """Sets config.model.reader_mean / reader_std: per value of a value reader's target over
-    the training split (a floor of 1e-3 keeps constant values finite)."""
-    target = policy.reader_value_targets(config.model, train.state)
+    the training split, or over 8192 of its pairs for a pair reader (a floor of 1e-3 keeps
+    constant values finite)."""
+    if policy.option(config.model, "reader_pair"):
+        target = value_pairs(config.model, train, np.random.default_rng((config.seed, 7)),
+                             _MEAN_EXAMPLES, int(config.data.max_horizon))["target"]
+    else:
+        target = policy.reader_value_targets(config.model, train.state)
     with config.unlocked():
         config.model.reader_mean = [float(v) for v in target.mean(axis=0)]
         config.model.reader_std = [float(max(v, 1e-3)) for v in target.std(axis=0)]

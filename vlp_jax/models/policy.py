@@ -118,6 +118,12 @@ OPTIONAL_KEYS = layers.OPTIONAL_KEYS | {
     "reader_values": (),
     "reader_mean": (),
     "reader_std": (),
+    # A value reader of the pair (the goal kind): it reads the observation and the goal frame
+    # together, each view's two frames and their difference, and returns how far the values
+    # move from the one to the other (the goal frame's less the observation's; `reader_mean` /
+    # `reader_std` are then those of the change). A few plan steps move a kitchen joint by a
+    # few hundredths of a radian, below what reading each frame alone resolves.
+    "reader_pair": False,
 }
 ARCHS = ("keypoints", "conv_pool", "reader")
 GOAL_STEPS = "goal_steps"  # the state key of the steps left to the goal frame
@@ -251,6 +257,8 @@ class Policy(nn.Module):
         if points is None:
             if c.kind == "language":
                 points = reader(images)[:, None]
+            elif option(c, "reader_pair"):
+                points = reader(jnp.concatenate([images, condition], axis=-1))[:, None]
             else:
                 points = jnp.stack([reader(images), reader(condition)], axis=1)
         if values:  # [B, F, V], standardised by the reader itself
@@ -261,7 +269,8 @@ class Policy(nn.Module):
         b = points.shape[0]
         features = [points.reshape(b, -1)]
         if c.kind != "language":
-            features.append((points[:, 1] - points[:, 0]).reshape(b, -1))
+            if points.shape[1] > 1:  # a pair reader's one reading is already the change
+                features.append((points[:, 1] - points[:, 0]).reshape(b, -1))
         else:
             text, text_mask = layers.TextEncoder(
                 c.vocab_size, c.width, c.text_depth, c.heads, c.text_len, c.mlp_ratio,
@@ -367,22 +376,30 @@ class ValueReader(nn.Module):
     points: int
     width: int
     outputs: int
+    pair: bool = False  # images [M, H, W, 2 * 3 * views]: the observation's views, the goal's
 
     @nn.compact
     def __call__(self, images):
         m, h, w, c = images.shape
-        views = c // 3
-        x = images.reshape(m, h, w, views, 3).transpose(0, 3, 1, 2, 4).reshape(m * views, h, w, 3)
-        rows = jnp.linspace(-1.0, 1.0, h)[:, None] * jnp.ones((1, w))
-        cols = jnp.ones((h, 1)) * jnp.linspace(-1.0, 1.0, w)[None, :]
-        coords = jnp.stack([rows, cols], -1)  # [H, W, 2]
-        x = jnp.concatenate([x * 2.0 - 1.0, jnp.broadcast_to(coords, (m * views, h, w, 2))], -1)
-        for size, dilation in ((5, 1), (3, 2), (3, 2)):
-            x = nn.relu(nn.Conv(self.width, (size, size), kernel_dilation=dilation)(x))
-        heat = nn.Conv(self.points, (1, 1), name="heatmaps")(x).reshape(m * views, h * w,
+        frames = 2 if self.pair else 1
+        views = c // (3 * frames)
+        x = images.reshape(m, h, w, frames, views, 3).transpose(0, 4, 1, 2, 3, 5)
+        x = x.reshape(m * views, h, w, frames, 3)  # [M * V, H, W, F, 3]
+        if self.pair:  # each view's two frames and their difference
+            x = jnp.concatenate([x, 0.5 + 0.5 * (x[..., 1:, :] - x[..., :1, :])], axis=3)
+        x = x.reshape(m * views, h, w, -1)
+        x = jnp.concatenate([x * 2.0 - 1.0, jnp.broadcast_to(_coords(h, w), (m * views, h, w, 2))],
+                            -1)
+        # The first conv halves the resolution: four views cost a 2-core CPU four times one, and
+        # the soft-argmax still places a keypoint to a fraction of a (half-resolution) pixel.
+        x = nn.relu(nn.Conv(self.width, (5, 5), strides=2)(x))  # [M * V, H / 2, W / 2, width]
+        for _ in range(2):
+            x = nn.relu(nn.Conv(self.width, (3, 3))(x))
+        _, h2, w2, _ = x.shape
+        heat = nn.Conv(self.points, (1, 1), name="heatmaps")(x).reshape(m * views, h2 * w2,
                                                                         self.points)
         attention = jax.nn.softmax(heat, axis=1)  # [M * V, P, K]
-        where = jnp.einsum("npk,pc->nkc", attention, coords.reshape(h * w, 2))  # [M * V, K, 2]
+        where = jnp.einsum("npk,pc->nkc", attention, _coords(h2, w2).reshape(h2 * w2, 2))
         strength = x.max(axis=(1, 2))  # [M * V, width]
         per_view = jnp.concatenate([where.reshape(m * views, -1), strength], -1).reshape(
             m, views, -1)
@@ -392,6 +409,13 @@ class ValueReader(nn.Module):
         for _ in range(2):
             hidden = nn.gelu(nn.Dense(256)(hidden))
         return nn.Dense(self.outputs)(hidden)  # [M, outputs]
+
+
+def _coords(h: int, w: int) -> jax.Array:
+    """(row, col) of every pixel [h, w, 2], each from -1 to 1 across the image."""
+    rows = jnp.linspace(-1.0, 1.0, h)[:, None] * jnp.ones((1, w))
+    cols = jnp.ones((h, 1)) * jnp.linspace(-1.0, 1.0, w)[None, :]
+    return jnp.stack([rows, cols], -1)
 
 
 GLIMPSE = 7  # pixels on a side of the patch each keypoint looks at around its centroid
@@ -445,7 +469,8 @@ def reader_module(config, name: str | None = None) -> Reader | ValueReader:
     """The "reader" arch's reader, as `config` sizes it: keypoint positions, or values."""
     if reads_values(config):
         return ValueReader(option(config, "reader_points"), option(config, "reader_width"),
-                           len(option(config, "reader_mean")), name=name)
+                           len(option(config, "reader_mean")), bool(option(config, "reader_pair")),
+                           name=name)
     return Reader(option(config, "reader_points"), option(config, "reader_width"),
                   option(config, "reader_extent"), bool(option(config, "reader_yaw")), name=name)
 
@@ -659,6 +684,9 @@ def _check_value_reader(config) -> None:
             raise ValueError(f"config.{key} must be an int >= 1, got {value!r}")
     if layers.channels(config) % 3:
         raise ValueError(f"a value reader reads views of 3 channels; got {layers.channels(config)}")
+    if option(config, "reader_pair") and config.kind == "language":
+        raise ValueError("reader_pair reads an observation and a goal frame: not for the "
+                         "language kind")
     keys = option(config, "state_keys")
     if goal_steps_dim(config) and (config.kind != "goal" or not keys or keys[-1] != GOAL_STEPS):
         raise ValueError(f"goal_steps is for the goal kind, with {GOAL_STEPS!r} the last of "

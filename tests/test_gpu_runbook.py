@@ -123,9 +123,17 @@ def test_cpu_stage_trains_three_groups_side_by_side_and_ships_at_most_eight_file
     env = dict(
         os.environ, JAX_PLATFORMS="cpu", OUT=str(out), SCRATCH=str(tmp_path / "scratch"),
         PY=sys.executable, CPU_CONFIG="tiny", CPU_TRAIN_S="6", CPU_PROBE_STEPS="2",
-        CPU_MIN_STEPS="3",
+        CPU_MIN_STEPS="3", CPU_GEN_ARGS="--episodes 6 --validation-episodes 2",
+        # The device command's 510 s would skip the report and export on a busy 2-core machine
+        # (the stage is cut at its budget by design): here the limit is the subprocess timeout.
+        BUDGET="840",
         # Multiples of the 8 CPU devices the tests fake (conftest), which the subprocesses inherit.
-        CPU_VIDEO_BATCH="8", CPU_POLICY_BATCH="8", CPU_REPORT_ARGS="--probe-steps 5 --clips 2",
+        CPU_VIDEO_BATCH="8", CPU_POLICY_BATCH="8",
+        # The shipped judge, as the stage's default: the report trains no probe of its own.
+        CPU_REPORT_ARGS="--probe results/judge.npz --clips 2",
+        # The probe's held-out clips (fill's), so that the run after it reads its programs back
+        # from the compile cache instead of compiling them again.
+        CPU_VIDEO_ARGS="--config.lr=7e-4 --config.warmup_steps=200 --config.eval.num_clips=4",
         CPU1_GROUPS="video -- goal_policy vlm -- lang_policy_short",  # one of each trainer
         CPU_CURVE_POINTS="2", CPU_CURVE_ARGS="--clips 4",
     )
@@ -136,7 +144,7 @@ def test_cpu_stage_trains_three_groups_side_by_side_and_ships_at_most_eight_file
     files = sorted(p.name for p in out.iterdir())
     assert len(files) <= 8, files  # what one device command may bring back
     text = (out / "cpu1.log").read_text()
-    assert "stage cpu1 done" in text
+    assert "stage cpu1 done" in text and "budget spent" not in text
     for model in ("video", "goal_policy", "vlm", "lang_policy_short"):
         assert f"train {model}: " in text and f"end {model}: rc 0," in text, text
     report = json.loads((out / "train_report_cpu_gpu_1.json").read_text())

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from plan import search, stand_in
-from plan.config import SETTINGS, PlanConfig
+from plan.config import SETTINGS, PlanConfig, value_clip_in_steps
 from plan.reference import plan_reference
 from vlp_jax import checks, errors
 from vlp_jax.flops import best_seconds, compiled_flops, matmul_peak, record_row
@@ -88,6 +88,7 @@ def bench_config(
         bundle.video_fn,
         bundle.value_fn,
         bundle.clip_len,
+        value_clip_in_steps(config, bundle),
         config,
         tuple(jax.devices()),
     )

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from plan import search, stand_in
-from plan.config import SETTINGS, PlanConfig, value_clip_in_steps
+from plan.config import SETTINGS, PlanConfig
 from plan.reference import plan_reference
 from vlp_jax import checks, errors
 from vlp_jax.flops import best_seconds, compiled_flops, matmul_peak, record_row
@@ -83,15 +83,7 @@ def bench_config(
     plan_seconds = best_seconds(run, repeats)
 
     f32_images, goal_tokens = search.prepare_inputs(bundle, images, goals, config)
-    program = search._program(
-        bundle.propose_fn,
-        bundle.video_fn,
-        bundle.value_fn,
-        bundle.clip_len,
-        value_clip_in_steps(config, bundle),
-        config,
-        tuple(jax.devices()),
-    )
+    program = search.bundle_program(bundle, config, tuple(jax.devices()))
     arguments = (bundle.params, jnp.asarray(f32_images), jnp.asarray(goal_tokens), keys)
     xla_flops = compiled_flops(program.lower(*arguments).compile())
     model_flops = matmul_flops(jax.make_jaxpr(program)(*arguments).jaxpr)

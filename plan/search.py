@@ -166,6 +166,13 @@ def _check_shape(name: str, array, expected: tuple):
         raise ValueError(f"{name} returned shape {tuple(array.shape)}, expected {tuple(expected)}")
 
 
+def bundle_program(bundle: Bundle, config: PlanConfig, devices: tuple):
+    """The jitted search (`_program`) of `bundle`'s models at `config`, its value clip in the
+    bundle's steps to go, sharded over `devices`."""
+    return _program(bundle.propose_fn, bundle.video_fn, bundle.value_fn, bundle.clip_len,
+                    value_clip_in_steps(config, bundle), config, tuple(devices))
+
+
 @functools.lru_cache(maxsize=32)
 def _program(
     propose_fn, video_fn, value_fn, clip_len: int, value_clip_steps: float, config: PlanConfig,
@@ -436,15 +443,7 @@ def plan(
     images, goal_tokens = prepare_inputs(bundle, images, goals, config)
     keys = problem_keys(rng, images.shape[0])
     devices = tuple(jax.devices() if devices is None else devices)
-    program = _program(
-        bundle.propose_fn,
-        bundle.video_fn,
-        bundle.value_fn,
-        bundle.clip_len,
-        value_clip_in_steps(config, bundle),
-        config,
-        devices,
-    )
+    program = bundle_program(bundle, config, devices)
     params = place_params(bundle.params, devices)
     raw = program(params, jnp.asarray(images), jnp.asarray(goal_tokens), keys)
     refuse_nonfinite(raw.pop("finite"))

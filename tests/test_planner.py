@@ -292,17 +292,13 @@ def test_viz_writes_gif_and_tree(jitted, tmp_path):
 
 def test_bench_counts_every_denoising_step():
     from plan.bench import matmul_flops
-    from plan.config import value_clip_in_steps
-    from plan.search import _program, prepare_inputs
+    from plan.search import bundle_program, prepare_inputs
 
     bundle = stand_in.conv_bundle(width=4, clip_len=2, image_shape=(8, 8))
     config = PlanConfig(beams=1, text_branch=2, video_branch=2, horizon=3, ddim_steps=5)
     images = np.full((1, 8, 8, 3), 128, np.uint8)
     f32_images, goal_tokens = prepare_inputs(bundle, images, GOALS[:1], config)
-    program = _program(
-        bundle.propose_fn, bundle.video_fn, bundle.value_fn, 2,
-        value_clip_in_steps(config, bundle), config, tuple(jax.devices())
-    )
+    program = bundle_program(bundle, config, tuple(jax.devices()))
     jaxpr = jax.make_jaxpr(program)(bundle.params, f32_images, goal_tokens, KEYS[:1]).jaxpr
     clips = config.horizon * config.beams * config.text_branch * config.video_branch
     assert matmul_flops(jaxpr) == clips * stand_in.conv_video_flops(4, 2, (8, 8), 5)

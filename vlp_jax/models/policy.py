@@ -626,19 +626,31 @@ def _check_inputs(config, images, condition, state=None) -> int:
 
 def check_reader(config) -> None:
     """ValueError naming the first "reader" setting no network can be built from."""
+    for key in ("reader_points", "reader_width", "reader_steps", "reader_batch"):
+        value = option(config, key)
+        if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
+            raise ValueError(f"config.{key} must be an int >= 1, got {value!r}")
     if reads_values(config):
         _check_value_reader(config)
-        return
+    else:
+        _check_position_reader(config)
+    keys = option(config, "state_keys")
+    if goal_steps_dim(config):
+        if config.kind != "goal":
+            raise ValueError(f"goal_steps is for the goal kind, not {config.kind!r}")
+        if not keys or keys[-1] != GOAL_STEPS:
+            raise ValueError(
+                f"goal_steps needs {GOAL_STEPS!r} as the last of state_keys, got {list(keys)}"
+            )
+
+
+def _check_position_reader(config) -> None:
     extent = option(config, "reader_extent")
     if len(extent) != 4 or extent[0] == extent[1] or extent[2] == extent[3]:
         raise ValueError(
             f"reader_extent must be (x_top, x_bottom, y_left, y_right) in metres with two "
             f"distinct values per axis, got {extent!r}"
         )
-    for key in ("reader_points", "reader_width", "reader_steps", "reader_batch"):
-        value = option(config, key)
-        if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
-            raise ValueError(f"config.{key} must be an int >= 1, got {value!r}")
     weight, orders = option(config, "reader_yaw"), option(config, "reader_yaw_orders")
     if not isinstance(weight, (int, float)) or isinstance(weight, bool) or not 0 <= weight < float(
             "inf"):
@@ -652,14 +664,6 @@ def check_reader(config) -> None:
     lr = option(config, "reader_lr")
     if not isinstance(lr, (int, float)) or isinstance(lr, bool) or not 0 < lr < float("inf"):
         raise ValueError(f"config.reader_lr must be a finite number > 0, got {lr!r}")
-    keys = option(config, "state_keys")
-    if goal_steps_dim(config):
-        if config.kind != "goal":
-            raise ValueError(f"goal_steps is for the goal kind, not {config.kind!r}")
-        if not keys or keys[-1] != GOAL_STEPS:
-            raise ValueError(
-                f"goal_steps needs {GOAL_STEPS!r} as the last of state_keys, got {list(keys)}"
-            )
     if option(config, "reader_relative") and state_dim(config) - goal_steps_dim(config) < 2:
         raise ValueError("reader_relative reads the readings from the effector: state_keys must "
                          "start with its (x, y) position")
@@ -678,19 +682,11 @@ def _check_value_reader(config) -> None:
             f"reader_std of one length, std > 0 (train.policy measures them); got {len(mean)} "
             f"and {len(std)} values"
         )
-    for key in ("reader_points", "reader_width", "reader_steps", "reader_batch"):
-        value = option(config, key)
-        if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
-            raise ValueError(f"config.{key} must be an int >= 1, got {value!r}")
     if layers.channels(config) % 3:
         raise ValueError(f"a value reader reads views of 3 channels; got {layers.channels(config)}")
     if option(config, "reader_pair") and config.kind == "language":
         raise ValueError("reader_pair reads an observation and a goal frame: not for the "
                          "language kind")
-    keys = option(config, "state_keys")
-    if goal_steps_dim(config) and (config.kind != "goal" or not keys or keys[-1] != GOAL_STEPS):
-        raise ValueError(f"goal_steps is for the goal kind, with {GOAL_STEPS!r} the last of "
-                         f"state_keys; got kind {config.kind!r}, state_keys {list(keys)}")
 
 
 def _apply(params, config, images, condition, state, train=False, rng=None):

@@ -98,8 +98,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
             f"train.policy trains {MODEL_NAMES}, got model_name {config.model_name!r}"
         )
     config, train, val, tokenizer = common.prepare(config)
-    if config.model.kind == "inverse" and config.data.get("inverse_spacing") is None:
-        config.data.inverse_spacing = int(config.data.frame_stride)
+    _default_spacing(config)
     model_config = config.model
     state_keys = policy.option(model_config, "state_keys")
     if policy.option(model_config, "aux_keys") and not policy.option(model_config, "aux_mean"):
@@ -119,22 +118,20 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
         state = policy.stack_state(model_config, batch)
         return policy.act_chunk(params, model_config, batch["image"], batch[condition], state)
 
-    held = common.held_out(lambda r, n: sample(val, r, n), config.eval.num_examples, config.seed)
+    held, mean_offset = _held_and_mean(config, sample, train, val)
     inputs = ("image", condition, *state_keys)
-
-    mean_offset = train_mean_offset(model_config, sample(train, np.random.default_rng(
-        (config.seed, 3)), _MEAN_EXAMPLES))
+    _, target = expressible(model_config, held)
+    fixed = baselines(model_config, held, mean_offset)  # the same at every evaluation
 
     def eval_fn(params, ema_params, step):
         del params, step
         chunks = common.chunks({k: held[k] for k in inputs}, config.eval.batch_size)
         pred = np.concatenate([np.asarray(act(ema_params, c)) for c in chunks])  # [N, (K,) A]
-        origin, target = expressible(model_config, held)
         scale = model_config.action_scale
         return {
             "action_mse": float(np.mean(((pred - target) / scale) ** 2)),
             "action_mae_m": float(np.mean(np.abs(pred - target))),
-            **baselines(model_config, held, mean_offset),
+            **fixed,
         }
 
     if policy.option(model_config, "aux_keys"):
@@ -249,13 +246,23 @@ def measured_baselines(saved: dict) -> dict:
     training split as training measures it. For reports on runs trained before the mean-action
     baseline was kept."""
     config, train, val, tokenizer = common.prepare(ml_collections.ConfigDict(saved))
+    _default_spacing(config)
+    held, mean = _held_and_mean(config, _sampler(config, tokenizer), train, val)
+    return baselines(config.model, held, mean)
+
+
+def _default_spacing(config: ml_collections.ConfigDict) -> None:
+    """An inverse model without data.inverse_spacing is trained on the plan frames' spacing."""
     if config.model.kind == "inverse" and config.data.get("inverse_spacing") is None:
         config.data.inverse_spacing = int(config.data.frame_stride)
-    sample = _sampler(config, tokenizer)
+
+
+def _held_and_mean(config, sample, train, val) -> tuple[dict, np.ndarray]:
+    """The fixed held-out set (`common.held_out` on the validation split) and the training
+    split's mean offset (`train_mean_offset` on `_MEAN_EXAMPLES` of its examples)."""
     held = common.held_out(lambda r, n: sample(val, r, n), config.eval.num_examples, config.seed)
-    mean = train_mean_offset(config.model, sample(train, np.random.default_rng((config.seed, 3)),
-                                                  _MEAN_EXAMPLES))
-    return baselines(config.model, held, mean)
+    examples = sample(train, np.random.default_rng((config.seed, 3)), _MEAN_EXAMPLES)
+    return held, train_mean_offset(config.model, examples)
 
 
 READER_DIR = "reader"  # the reader's own run, inside the policy's workdir

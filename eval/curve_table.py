@@ -28,6 +28,20 @@ def _cells(point: dict) -> list[str]:
             f"{point['psnr']:.2f}", f"{point['ssim']:.3f}"]
 
 
+def _recipe(command: str) -> str:
+    """The training command's overrides of its experiment: every `--config.KEY=VALUE`, and every
+    `--config FILE` after the first (a variant config laid over the experiment)."""
+    words, kept, configs = command.split(), [], 0
+    for i, w in enumerate(words):
+        if w.startswith("--config."):
+            kept.append(w)
+        elif w == "--config" and i + 1 < len(words):
+            configs += 1
+            if configs > 1:
+                kept.append(os.path.basename(words[i + 1]))
+    return " ".join(kept) or "as configured"
+
+
 def rows(curves: dict[str, dict]) -> list[list[str]]:
     """One row per (curve, best / last point) of `curves` (name -> video_curve JSON)."""
     out = []
@@ -37,7 +51,7 @@ def rows(curves: dict[str, dict]) -> list[list[str]]:
             raise ValueError(f"{name}: the curve has no measured points")
         best = min(points, key=lambda p: p["block_error_m"])
         recipe = (c.get("run") or {}).get("command", c.get("command", ""))
-        recipe = " ".join(w for w in recipe.split() if w.startswith("--config.")) or "as configured"
+        recipe = _recipe(recipe)
         info = [recipe, str(c.get("episodes", "?")), str(c.get("device", "?"))]
         out.append([name, *info, "best", *_cells(best)])
         if best is not points[-1]:

@@ -101,3 +101,9 @@ def test_curve_table_names_the_best_point_and_the_last_when_the_run_got_worse(tm
     assert out.read_text().startswith("Command: `python -m eval.curve_table")
     with pytest.raises(ValueError, match="no measured points"):
         curve_table.rows({"empty": _curve([])})
+    # A variant config laid over the experiment is named beside the key overrides.
+    command = ("train --model video --config cpu --config configs/variant_video_moving_cpu.py "
+               "--config.model.moving_weight=3.0")
+    assert curve_table._recipe(command) == (
+        "variant_video_moving_cpu.py --config.model.moving_weight=3.0")
+    assert curve_table._recipe("train --model video --config cpu") == "as configured"

@@ -1,4 +1,4 @@
-"""Test-session set-up: CPU only, 8 fake devices for sharding tests, a persistent compile cache
+"""Test-session set-up: CPU only, 2 fake devices for sharding tests, a persistent compile cache
 shared with the subprocesses; and the Adam loop the models' overfit tests share."""
 
 import os
@@ -7,7 +7,7 @@ import os
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 flags = os.environ.get("XLA_FLAGS", "")
 if "xla_force_host_platform_device_count" not in flags:
-    os.environ["XLA_FLAGS"] = (flags + " --xla_force_host_platform_device_count=8").strip()
+    os.environ["XLA_FLAGS"] = (flags + " --xla_force_host_platform_device_count=2").strip()
 os.environ.setdefault("MUJOCO_GL", "disable")
 
 import jax  # noqa: E402

@@ -127,7 +127,7 @@ def test_cpu_stage_trains_three_groups_side_by_side_and_ships_at_most_eight_file
         # The device command's 510 s would skip the report and export on a busy 2-core machine
         # (the stage is cut at its budget by design): here the limit is the subprocess timeout.
         BUDGET="840",
-        # Multiples of the 8 CPU devices the tests fake (conftest), which the subprocesses inherit.
+        # Multiples of the CPU devices the tests fake (conftest), which the subprocesses inherit.
         CPU_VIDEO_BATCH="8", CPU_POLICY_BATCH="8",
         # The shipped judge, as the stage's default: the report trains no probe of its own.
         CPU_REPORT_ARGS="--probe results/judge.npz --clips 2",

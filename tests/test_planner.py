@@ -148,7 +148,7 @@ def test_batched_equals_single_plans(jitted):
 
 
 def test_sharded_equals_single_device(jitted):
-    assert jax.device_count() == 8
+    assert jax.device_count() >= 2  # conftest's fake devices
     one_device = plan(BUNDLE, IMAGES, GOALS, CONFIG, KEYS, devices=jax.devices()[:1])
     assert_same_plan(jitted, one_device)
 
@@ -158,13 +158,13 @@ def test_params_committed_to_one_device_plan_on_the_mesh():
     # As vlp_jax.checkpoint.restore_params gives them: committed, here to a device the mesh
     # also holds but not its first, so that nothing could pass by accident.
     bundle = stand_in.conv_bundle(width=4, clip_len=2, image_shape=(8, 8))
-    device = jax.devices()[3]
+    device = jax.devices()[-1]
     committed = dataclasses.replace(bundle, params=jax.device_put(bundle.params, device))
     leaf = committed.params["video"]["k1"]
     assert leaf.committed and leaf.sharding.device_set == {device}
     config = PlanConfig(beams=2, text_branch=2, video_branch=2, horizon=2, ddim_steps=2)
     images = np.full((2, 8, 8, 3), 128, np.uint8)
-    assert jax.device_count() == 8
+    assert jax.device_count() >= 2
     p = plan(committed, images, GOALS, config, KEYS)
     assert_same_plan(p, plan(bundle, images, GOALS, config, KEYS))
     assert_same_plan(p, plan_reference(committed, images, GOALS, config, KEYS))

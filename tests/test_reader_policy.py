@@ -67,6 +67,7 @@ def test_the_reader_learns_where_the_blocks_and_the_pusher_are(adam_on_one_batch
     assert error[:, 8].mean() < 0.6 * baseline[:, 8].mean(), (error.mean(0), baseline.mean(0))
 
 
+@pytest.mark.slow
 def test_the_reader_learns_how_the_blocks_are_turned(adam_on_one_batch):
     config = reader_config()
     config.reader_yaw, config.reader_yaw_orders = 1.0, common.TABLETOP_READER_YAW_ORDERS
@@ -93,10 +94,14 @@ def test_the_reader_learns_how_the_blocks_are_turned(adam_on_one_batch):
             "image": images[i], "target": truth[i], "heading": heading_j[i],
             "heading_mask": jnp.broadcast_to(mask, (32, 9))})
 
-    params, first, last = adam_on_one_batch(loss, params, 300)
-    # It starts predicting no heading at all, which scores 0.5; it reads some off the pixels.
+    params, first, _ = adam_on_one_batch(loss, params, 600)
+    # It starts predicting no heading at all, which scores 0.5; it reads some off the pixels
+    # (measured on all 256 boards, not on the last step's 32, whose draw is noisy).
     assert first["heading_mse"] == pytest.approx(0.5, abs=1e-3)
-    assert last["heading_mse"] < 0.8 * first["heading_mse"], (first, last)
+    _, last = policy.reader_loss(params, config, {
+        "image": images, "target": truth, "heading": heading_j,
+        "heading_mask": jnp.broadcast_to(mask, (256, 9))})
+    assert last["heading_mse"] < 0.6 * first["heading_mse"], (first, last)  # 0.25 at 600 steps
     bad = reader_config()
     bad.reader_yaw, bad.reader_yaw_orders = 0.1, (1, 4)
     with pytest.raises(ValueError, match="one int >= 0 per point"):

@@ -10,7 +10,7 @@ NUMBERS = ("train_samples_per_s", "train_flops_per_step", "train_tflops", "peak_
 
 def test_bench_writes_finite_positive_rows(tmp_path):
     out = tmp_path / "bench.json"
-    # Batch 8: a multiple of the 8 fake CPU devices the test session sets up.
+    # Batch 8: a multiple of the fake CPU devices the test session sets up.
     bench.main(
         [
             "--config",

@@ -133,7 +133,7 @@ def test_main_trains_a_baseline_policy_and_writes_the_summary(dataset, workdir):
         summary = json.load(f)
     entry = summary["lang_policy_short"]
     assert_finite(entry["held_out"], ["action_mse", "action_mae_m"])
-    assert entry["steps"] == STEPS and entry["device"].startswith("8x")
+    assert entry["steps"] == STEPS and entry["device"].startswith(f"{jax.device_count()}x")
     policies = bundle.load_policies(workdir)
     assert list(policies) == ["lang_policy_short"]
     model = policies["lang_policy_short"]

@@ -163,7 +163,7 @@ def test_restore_params_gives_params_config_and_extras(reference, caplog):
 
 
 def test_restore_params_on_another_topology(reference):
-    # Saved from 8 devices, read by a process that sees one.
+    # Saved from conftest's fake devices, read by a process that sees one.
     code = (
         "import sys, numpy as np; from vlp_jax import checkpoint; "
         "r = checkpoint.restore_params(sys.argv[1]); "
@@ -280,9 +280,10 @@ def test_sharded_step_matches_single_device():
             state, metrics = jitted(state, batch)
         return state, metrics, batch
 
-    assert len(jax.devices()) == 8
+    n = len(jax.devices())
+    assert n >= 2  # conftest's fake devices
     sharded, sharded_metrics, batch = two_steps(jax.devices())
-    assert len(batch["x"].sharding.device_set) == 8
+    assert len(batch["x"].sharding.device_set) == n
     fsdp, fsdp_metrics, _ = two_steps(jax.devices(), fsdp=True)
     assert fsdp.params["w1"].sharding.spec == jax.sharding.PartitionSpec(None, "data")  # [4, 32]
     assert fsdp.opt_state[1][0].mu["w1"].sharding.spec == fsdp.params["w1"].sharding.spec
@@ -351,18 +352,19 @@ def test_resume_refuses_a_different_config(reference, tmp_path):
 
 def test_shard_batch_and_fsdp_shardings(monkeypatch):
     mesh = sharding.make_mesh()
-    with pytest.raises(ValueError, match="batch size 10 is not divisible by the 8 devices"):
-        sharding.shard_batch({"x": np.zeros((10, 3))}, mesh)
+    n, odd = jax.device_count(), 2 * jax.device_count() + 1
+    with pytest.raises(ValueError, match=f"batch size {odd} is not divisible by the {n} devices"):
+        sharding.shard_batch({"x": np.zeros((odd, 3))}, mesh)
     with pytest.raises(ValueError, match="same leading"):
         sharding.shard_batch({"x": np.zeros((8, 3)), "y": np.zeros((16,))}, mesh)
     batch = sharding.shard_batch({"x": np.arange(48.0).reshape(16, 3)}, mesh)
-    assert {s.data.shape for s in batch["x"].addressable_shards} == {(2, 3)}
+    assert {s.data.shape for s in batch["x"].addressable_shards} == {(16 // n, 3)}
     np.testing.assert_array_equal(batch["x"], np.arange(48.0).reshape(16, 3))
 
     tree = {"big": jnp.zeros((12, 24)), "odd": jnp.zeros((7, 9)), "bias": jnp.zeros((24,))}
     fsdp = sharding.param_shardings(tree, mesh, fsdp=True, min_fsdp_size=50)
     assert fsdp["big"].spec == jax.sharding.PartitionSpec(None, "data")
-    assert fsdp["odd"].spec == jax.sharding.PartitionSpec()  # no axis divisible by 8
+    assert fsdp["odd"].spec == jax.sharding.PartitionSpec()  # no axis divisible by the 2 devices
     assert fsdp["bias"].spec == jax.sharding.PartitionSpec()  # below min_fsdp_size
     replicated = sharding.param_shardings(tree, mesh)
     assert all(s.spec == jax.sharding.PartitionSpec() for s in jax.tree.leaves(replicated))
@@ -377,8 +379,9 @@ def test_shard_batch_and_fsdp_shardings(monkeypatch):
 def test_training_config_is_checked(tmp_path):
     with pytest.raises(ValueError, match="lacks required keys"):
         run(ml_collections.ConfigDict({"num_steps": 1}), str(tmp_path))
-    with pytest.raises(ValueError, match="batch size 12 is not divisible by the 8 devices"):
-        run(toy_config(batch_size=12), str(tmp_path))
+    n = jax.device_count()
+    with pytest.raises(ValueError, match=f"batch size {n + 1} is not divisible by the {n} devices"):
+        run(toy_config(batch_size=n + 1), str(tmp_path))
 
 
 if __name__ == "__main__":

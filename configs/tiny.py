@@ -10,13 +10,12 @@ from configs import common
 
 def get_config():
     video_net = dict(
+        arch="dit",  # the shipped bundles' patch transformer (configs/cpu.py), at a tenth the width
+        residual=True,
         frames=4,
         height=24,
         width=40,
-        base_width=16,
-        channel_mult=(1, 2),
-        num_res_blocks=1,
-        heads=2,
+        dit=dict(width=32, depth=1, heads=2, patch=(4, 4), mlp_ratio=2),
         text=dict(width=32, depth=1, heads=2),
         dtype="float32",
         sample_steps=16,

@@ -1,5 +1,5 @@
-"""Test-session set-up: CPU only, 2 fake devices for sharding tests, a persistent compile cache
-shared with the subprocesses; and the Adam loop the models' overfit tests share."""
+"""Test-session set-up: CPU only, 2 fake devices for sharding tests, cheap LLVM passes, a
+persistent compile cache shared with the subprocesses; and the Adam loop the overfit tests share."""
 
 import os
 
@@ -7,7 +7,12 @@ import os
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 flags = os.environ.get("XLA_FLAGS", "")
 if "xla_force_host_platform_device_count" not in flags:
-    os.environ["XLA_FLAGS"] = (flags + " --xla_force_host_platform_device_count=2").strip()
+    flags += " --xla_force_host_platform_device_count=2"
+# The suite compiles far more than it runs: LLVM's expensive passes cost compile time that tiny
+# programs never earn back (test_video_model.py + test_reader_policy.py: 169 s against 185 s).
+if "xla_llvm_disable_expensive_passes" not in flags:
+    flags += " --xla_llvm_disable_expensive_passes=true"
+os.environ["XLA_FLAGS"] = flags.strip()
 os.environ.setdefault("MUJOCO_GL", "disable")
 
 import jax  # noqa: E402

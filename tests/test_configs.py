@@ -47,13 +47,13 @@ def test_the_config_file_reproduces_the_shipped_bundle(name):
 def test_overrides_keep_types_and_name_unknown_keys():
     c = configs.get_config(
         "video", "tiny",
-        ["num_steps=7", "lr=1", "model.channel_mult=[1, 3]", "model.cross_attention=False",
+        ["num_steps=7", "lr=1", "model.dit.patch=[2, 8]", "model.cross_attention=False",
          "data.path=elsewhere", "model.dtype=bfloat16"],
     )
     assert c.num_steps == 7 and c.lr == 1.0 and isinstance(c.lr, float)
-    assert c.model.channel_mult == (1, 3) and c.model.cross_attention is False
+    assert c.model.dit.patch == (2, 8) and c.model.cross_attention is False
     assert c.data.path == "elsewhere" and c.model.dtype == "bfloat16"
-    with pytest.raises(ValueError, match="no key 'model.depth'.*model.base_width"):
+    with pytest.raises(ValueError, match="no key 'model.depth'.*model.dit.depth"):
         configs.get_config("video", "tiny", ["model.depth=3"])
     with pytest.raises(ValueError, match="expected a int like 20, got 0.5"):
         configs.get_config("video", "tiny", ["num_steps=0.5"])

@@ -150,6 +150,7 @@ def _zero_head(params):
     return {**params, last: jax.tree.map(jnp.zeros_like, params[last])}
 
 
+@pytest.mark.slow
 def test_keypoint_policy_reads_where_things_are(adam_on_one_batch):
     """A dot in the observation and another in the goal image, anywhere on the 24 x 40 frame: the
     action is the normalised offset between them (as far as 30 px). The keypoint network fits it
@@ -178,6 +179,7 @@ def test_keypoint_policy_reads_where_things_are(adam_on_one_batch):
     assert losses["keypoints"][1] < 0.25 * losses["conv_pool"][1], losses
 
 
+@pytest.mark.slow
 def test_auxiliary_head_learns_where_things_are_and_leaves_act_alone(adam_on_one_batch):
     """With aux_keys and the trainer's aux_mean / aux_std, a second head regresses the state of
     the observation and the goal frame (standardised) beside the action; act is unchanged in

@@ -44,6 +44,7 @@ def test_the_readers_pixel_grid_is_the_cameras():
         policy.reader_grid(24, 40, (0.1, 0.2))
 
 
+@pytest.mark.slow
 def test_the_reader_learns_where_the_blocks_and_the_pusher_are(adam_on_one_batch):
     config = reader_config()
     reader = policy.Reader(9, 16, tuple(C.IMAGE_EXTENT))
@@ -111,6 +112,7 @@ def test_the_reader_learns_how_the_blocks_are_turned(adam_on_one_batch):
         policy.init(bad, jax.random.key(0))
 
 
+@pytest.mark.slow
 def test_the_head_acts_from_readings_as_act_does_from_images(adam_on_one_batch):
     config = reader_config()
     rng = np.random.default_rng(0)

@@ -149,6 +149,7 @@ def test_main_trains_a_baseline_policy_and_writes_the_summary(dataset, workdir):
         video.train_and_evaluate(tiny("vlm", dataset), os.path.join(workdir, "x"))
 
 
+@pytest.mark.slow
 def test_inverse_dynamics_is_trained_and_applied_on_the_plan_frame_spacing(dataset, workdir):
     from eval.closed_loop import LoopConfig, video_chunk
     from eval.models import load_models
@@ -173,6 +174,7 @@ def test_inverse_dynamics_is_trained_and_applied_on_the_plan_frame_spacing(datas
         video_chunk(video, None, models.inverse, dataclasses.replace(loop, calls_per_frame=1))
 
 
+@pytest.mark.slow
 def test_a_read_then_act_goal_policy_trains_its_reader_first_and_keeps_it_frozen(
     dataset, tmp_path
 ):

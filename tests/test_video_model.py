@@ -14,9 +14,18 @@ from vlp_jax.models import layers, superres, video
 N, L = 2, 6
 
 
+def _unet_config():
+    """The U-Net denoiser (the `paper` and `small` sizes' architecture) at the test size: `tiny`
+    trains the shipped patch transformer, which `_small_dit_config` also covers here."""
+    c = experiments.network("tiny", "video")
+    c.arch, c.residual = "unet", False
+    c.base_width, c.channel_mult, c.num_res_blocks, c.heads = 16, (1, 2), 1, 2
+    return c
+
+
 @pytest.fixture(scope="module")
 def config():
-    return experiments.network("tiny", "video")
+    return _unet_config()
 
 
 @pytest.fixture(scope="module")
@@ -259,7 +268,7 @@ def test_four_views_are_generated_at_once_as_twelve_channels(arch):
     """A 4-view scene (channels = 12): loss, sampler and FLOPs of both denoisers on 12-channel
     clips, traced abstractly; only the layers that read or write pixels change shape, by the
     factor of 4 (input: noisy clip + first frame, 2C = 24; output: C = 12)."""
-    make = {"unet": lambda: experiments.network("tiny", "video"), "dit": _small_dit_config}[arch]
+    make = {"unet": _unet_config, "dit": _small_dit_config}[arch]
     rgb, views = make(), make()
     views.channels = 12
     assert layers.channels(rgb) == 3 and layers.channels(views) == 12
@@ -316,6 +325,7 @@ def test_channels_must_be_whole_views(bad):
         layers.channels(config)
 
 
+@pytest.mark.slow
 def test_the_moving_pixel_weight_weighs_only_pixels_that_change():
     """`moving_weight`: 0 (or a clip where nothing moves) is the plain loss; a clip where a
     patch moves weighs that patch's errors 1 + w, so the loss grows."""

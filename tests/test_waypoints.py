@@ -3,11 +3,13 @@
 import json
 
 import numpy as np
+import pytest
 
 from envs.tabletop.env import BatchEnv
 from eval import waypoints
 
 
+@pytest.mark.slow
 def test_replay_is_the_expert_and_a_follower_steers_at_its_pusher(tmp_path):
     out = tmp_path / "w.json"
     res = waypoints.main(["--episodes", "2", "--spacings", "1", "--max-steps", "60", "--frames",
@@ -30,6 +32,7 @@ def test_replay_is_the_expert_and_a_follower_steers_at_its_pusher(tmp_path):
     np.testing.assert_allclose(obs["effector_translation"], positions[:, -1], atol=1e-6)
 
 
+@pytest.mark.slow
 def test_the_state_oracle_trains_on_true_states_and_runs_the_plan_loop(tmp_path):
     """eval.state_oracle: the MLP on true states learns the expert's action (its error well under
     the zero action's after a short run) and runs the oracle_plan loop; the noisy-expert row with

@@ -18,6 +18,7 @@ from vlp_jax.checkpoint import CheckpointNotFoundError
 BUNDLE = os.path.join(os.path.dirname(__file__), "..", "bundles", "cpu")
 
 
+@pytest.mark.slow
 def test_every_model_loads_at_the_cpu_size():
     for name in registry.MODEL_NAMES:
         model = bundle_module.load_model(BUNDLE, name)  # checks params against the code's shapes

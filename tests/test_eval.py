@@ -171,6 +171,7 @@ def test_succeeded_worlds_stop_acting():
     )
 
 
+@pytest.mark.slow
 def test_judge_with_oracle_probe_matches_ground_truth():
     images, poses, task_id, argument = jax.device_get(J.sample_frames(jax.random.PRNGKey(3), 64))
     table = {img.tobytes(): p[:, :2] for img, p in zip(images, poses, strict=True)}

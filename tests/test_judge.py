@@ -148,6 +148,7 @@ def test_judge_command_writes_the_report(tmp_path):
     assert report["steps"] == 2 and J.StateProbe.load(out).image_shape == (24, 40)
 
 
+@pytest.mark.slow
 def test_shipped_judge_rejects_every_degenerate_kind_and_reads_clean_boards(frames, boards):
     """The judge `make eval` uses (results/judge.npz, `make judge`) on this file's fixtures: each
     degenerate kind is rejected, clean frames are accepted and their blocks read to ~1 cm."""

@@ -216,6 +216,7 @@ def test_auxiliary_head_learns_where_things_are_and_leaves_act_alone(adam_on_one
                     jax.random.key(0))
 
 
+@pytest.mark.slow
 def test_an_action_chunk_overfits_in_order_and_act_keeps_its_first_action(adam_on_one_batch):
     """chunk = k: the head predicts k actions [B, k, A] in order (ACT's action chunk); act still
     returns one action per example (the chunk's first), act_chunk all k; a one-action target, a

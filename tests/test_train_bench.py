@@ -3,11 +3,14 @@
 import json
 import math
 
+import pytest
+
 from train import bench
 
 NUMBERS = ("train_samples_per_s", "train_flops_per_step", "train_tflops", "peak_fraction")
 
 
+@pytest.mark.slow
 def test_bench_writes_finite_positive_rows(tmp_path):
     out = tmp_path / "bench.json"
     # Batch 8: a multiple of the fake CPU devices the test session sets up.

@@ -97,6 +97,7 @@ def test_configs_cover_every_model_and_size():
         configs.get_config("diffusion", "tiny")
 
 
+@pytest.mark.slow
 def test_tokenizer_knows_every_world_text(dataset):
     config = tiny("vlm", dataset)
     config2, train, val, tokenizer = common.prepare(config)

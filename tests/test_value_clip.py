@@ -46,6 +46,7 @@ def test_the_threshold_in_steps_scales_with_the_clip_span(stride):
     assert value_clip_in_steps(config, bundle) == 1.25 * 3 * stride
 
 
+@pytest.mark.slow
 def test_one_clip_at_stride_4_plans_as_four_clips_at_stride_1():
     # Both are 12 steps to go: the same filter, so the same plan; and a jump the filter passes
     # at stride 4 (12 steps) is one it discards at stride 1 (3 steps).

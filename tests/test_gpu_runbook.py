@@ -134,7 +134,8 @@ def test_cpu_stage_trains_three_groups_side_by_side_and_ships_at_most_eight_file
         # The probe's held-out clips (fill's), so that the run after it reads its programs back
         # from the compile cache instead of compiling them again.
         CPU_VIDEO_ARGS="--config.lr=7e-4 --config.warmup_steps=200 --config.eval.num_clips=4",
-        CPU1_GROUPS="video -- goal_policy vlm -- lang_policy_short",  # one of each trainer
+        # One model of each of the three trainers (the smoke stage trains the VLM's).
+        CPU1_GROUPS="video -- goal_policy -- lang_policy_short",
         CPU_CURVE_POINTS="2", CPU_CURVE_ARGS="--clips 4",
     )
     subprocess.run(
@@ -145,7 +146,7 @@ def test_cpu_stage_trains_three_groups_side_by_side_and_ships_at_most_eight_file
     assert len(files) <= 8, files  # what one device command may bring back
     text = (out / "cpu1.log").read_text()
     assert "stage cpu1 done" in text and "budget spent" not in text
-    for model in ("video", "goal_policy", "vlm", "lang_policy_short"):
+    for model in ("video", "goal_policy", "lang_policy_short"):
         assert f"train {model}: " in text and f"end {model}: rc 0," in text, text
     report = json.loads((out / "train_report_cpu_gpu_1.json").read_text())
     assert set(report["models"]) >= {"video", "goal_policy", "lang_policy_short"}

@@ -10,7 +10,7 @@ from configs import common
 
 def get_config():
     video_net = dict(
-        arch="dit",  # the shipped bundles' patch transformer (configs/cpu.py), at a tenth the width
+        arch="dit",  # the shipped bundles' patch transformer (configs/cpu.py), a sixth as wide
         residual=True,
         frames=4,
         height=24,

@@ -1,5 +1,6 @@
 """Test-session set-up: CPU only, 2 fake devices for sharding tests, cheap LLVM passes, a
-persistent compile cache shared with the subprocesses; and the Adam loop the overfit tests share."""
+persistent compile cache shared with the subprocesses; the Adam loop the overfit tests share and
+the nudge that wakes fresh video params."""
 
 import os
 
@@ -54,3 +55,18 @@ def adam_on_one_batch():
         return params, first, metrics
 
     return fit
+
+
+@pytest.fixture(scope="session")
+def perturbed():
+    """`nudge(params, scale=0.05)`: params with every leaf nudged (seed 1). Fresh video params have
+    zero-initialised output layers, so the network would predict v = 0 whatever its inputs."""
+
+    def nudge(params, scale=0.05):
+        leaves, tree = jax.tree.flatten(params)
+        keys = jax.random.split(jax.random.key(1), len(leaves))
+        return tree.unflatten(
+            [x + scale * jax.random.normal(k, x.shape) for k, x in zip(keys, leaves, strict=True)]
+        )
+
+    return nudge

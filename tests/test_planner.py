@@ -327,7 +327,7 @@ VIEWS_IMAGES = np.random.default_rng(0).integers(0, 256, (2, 24, 40, 12), dtype=
 
 
 @pytest.fixture(scope="module")
-def four_view_bundle():
+def four_view_bundle(perturbed):
     """Tiny random models of a 4-view scene: the video model makes 12-channel frames, the VLM
     reads their first 6 (the top and front views)."""
     import configs as experiments
@@ -341,14 +341,9 @@ def four_view_bundle():
     vlm_config.vocab_size, vlm_config.channels = tokenizer.vocab_size, 6
     video_config = experiments.network("tiny", "video")
     video_config.text.vocab_size, video_config.channels = tokenizer.vocab_size, 12
-    # Every leaf nudged: fresh params predict v = 0, and the residual patch transformer would
-    # then copy the first frame into every plan frame.
-    video_params = video.init(video_config, k_video)
-    leaves, tree = jax.tree.flatten(video_params)
-    noise = jax.random.split(jax.random.key(1), len(leaves))
-    video_params = tree.unflatten(
-        [x + 0.05 * jax.random.normal(k, x.shape) for x, k in zip(leaves, noise, strict=True)]
-    )
+    # Nudged: fresh params predict v = 0, and the residual patch transformer would then copy the
+    # first frame into every plan frame.
+    video_params = perturbed(video.init(video_config, k_video))
     return bundle.from_models(
         vlm.init(vlm_config, k_vlm), vlm_config, video_params, video_config, tokenizer
     )

@@ -39,15 +39,6 @@ def param_shapes(config):
     return jax.eval_shape(lambda: video.init(config, jax.random.key(0)))
 
 
-def _perturbed(params, scale=0.05):
-    """Params with every leaf nudged: fresh params have zero-initialised output layers, so the
-    network would predict v = 0 whatever its inputs."""
-    leaves, tree = jax.tree.flatten(params)
-    keys = jax.random.split(jax.random.key(1), len(leaves))
-    noisy = [x + scale * jax.random.normal(k, x.shape) for k, x in zip(keys, leaves, strict=True)]
-    return tree.unflatten(noisy)
-
-
 def _batch(config, batch=N):
     k1, k2 = jax.random.split(jax.random.key(2))
     h, w, c = config.height, config.width, layers.channels(config)
@@ -71,8 +62,8 @@ def test_configs_and_size(config, param_shapes):
 
 
 @pytest.mark.slow
-def test_sample_shapes_determinism_and_guidance(config, params):
-    p = _perturbed(params)
+def test_sample_shapes_determinism_and_guidance(config, params, perturbed):
+    p = perturbed(params)
     b = _batch(config)
     sample = jax.jit(
         lambda key, guidance: video.sample(p, config, key, b["first_frame"], b["text"], 2, guidance)
